@@ -1,0 +1,219 @@
+"""The reference backend: every stage in plain NumPy, obviously correct first, fast second.
+
+It defines what each stage computes; the GPU backend is verified against it (``sph compare``). Pairs of
+neighbours are found as the paper does (cell hash, sort, table of cells, the 27 surrounding cells), then
+every sum over neighbours is a ``bincount`` over the explicit list of (i, j) pairs.
+
+The three cells ix-1..ix+1 of one row of the grid are consecutive hashes, so their particles are one
+contiguous run of the sorted table: each particle looks up 9 runs instead of 27 cells.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sph.kernels import get_kernel
+from sph.solver import Grid, Parameters
+from sph.state import ParticleState
+
+# Bound on candidate pairs examined at once, so memory stays modest at 10^6 particles.
+CANDIDATES_PER_CHUNK = 4_000_000
+
+
+@dataclass
+class CellTable:
+    """The broad phase of one step.
+
+    order:       (N,) int64, particle indices sorted by cell hash (stable)
+    sorted_hash: (N,) int64, the hashes in that order
+    cells:       (C,) int64, the occupied cells' hashes, increasing
+    first:       (C+1,) int64, first entry of each occupied cell in the sorted table; first[C] = N
+    count:       (C,) int64, particles in each occupied cell
+    """
+
+    order: np.ndarray
+    sorted_hash: np.ndarray
+    cells: np.ndarray
+    first: np.ndarray
+    count: np.ndarray
+
+
+@dataclass
+class Workspace:
+    """Per-step data shared by the stages: the cell table and the neighbour pairs it yields."""
+
+    table: CellTable | None = None
+    pair_i: np.ndarray | None = None   # (P,) int64, the particle receiving the contribution
+    pair_j: np.ndarray | None = None   # (P,) int64, its neighbour (every i is its own neighbour too)
+    pair_r: np.ndarray | None = None   # (P,) distances |x_i - x_j| in m
+    pair_dx: np.ndarray | None = None  # (P, 3) x_i - x_j in m
+
+
+def cell_coordinates(position: np.ndarray, grid: Grid) -> np.ndarray:
+    """(N, 3) int64 cell of each particle, clamped into the grid (a particle on the far wall is in the last cell)."""
+    origin = np.asarray(grid.origin, dtype=position.dtype)
+    cells = np.floor((position - origin) / position.dtype.type(grid.cell_size)).astype(np.int64)
+    return np.clip(cells, 0, np.asarray(grid.dims) - 1)
+
+
+def cell_hash(cells: np.ndarray, grid: Grid) -> np.ndarray:
+    """Linear cell index ix + nx (iy + ny iz): the paper's hash."""
+    nx, ny, _ = grid.dims
+    return cells[..., 0] + nx * (cells[..., 1] + ny * cells[..., 2])
+
+
+def build_cell_table(position: np.ndarray, grid: Grid) -> CellTable:
+    """Hash, stable sort by hash, and the table of occupied cells (hash, first, count)."""
+    hashes = cell_hash(cell_coordinates(position, grid), grid)
+    order = np.argsort(hashes, kind="stable")
+    sorted_hash = hashes[order]
+    cells, first, count = np.unique(sorted_hash, return_index=True, return_counts=True)
+    first = np.append(first, len(order)).astype(np.int64)
+    return CellTable(order, sorted_hash, cells, first, count)
+
+
+def neighbour_pairs(position: np.ndarray, grid: Grid, table: CellTable, radius: float):
+    """All pairs (i, j) with |x_i - x_j| < radius, i == j included, found through the 27 surrounding cells.
+
+    Returns (i, j, r, dx) with i, j (P,) int64, r (P,) and dx (P, 3) = x_i - x_j, grouped by i in sorted
+    order. ``radius`` must not exceed the cell size.
+    """
+    n = len(position)
+    nx, ny, nz = grid.dims
+    cells = cell_coordinates(position, grid)[table.order]          # (N, 3), in sorted order
+    offsets = np.array([(dy, dz) for dz in (-1, 0, 1) for dy in (-1, 0, 1)])  # (9, 2)
+    row_y = cells[:, None, 1] + offsets[None, :, 0]                 # (N, 9)
+    row_z = cells[:, None, 2] + offsets[None, :, 1]
+    valid = (row_y >= 0) & (row_y < ny) & (row_z >= 0) & (row_z < nz)
+    x_lo = np.maximum(cells[:, 0] - 1, 0)[:, None]
+    x_hi = np.minimum(cells[:, 0] + 1, nx - 1)[:, None]
+    row_base = nx * (row_y + ny * row_z)
+    # First and one-past-last sorted entry of the run of cells x_lo..x_hi in each row.
+    begin = table.first[np.searchsorted(table.cells, row_base + x_lo, side="left")]
+    end = table.first[np.searchsorted(table.cells, row_base + x_hi, side="right")]
+    counts = np.where(valid, end - begin, 0).ravel()
+    begin = begin.ravel()
+
+    radius2 = radius * radius
+    pieces = []
+    per_particle = counts.reshape(n, 9).sum(axis=1)
+    start = 0
+    while start < n:
+        budget = np.cumsum(per_particle[start:])
+        stop = start + max(1, int(np.searchsorted(budget, CANDIDATES_PER_CHUNK, side="right")))
+        rows = slice(9 * start, 9 * stop)
+        c = counts[rows]
+        total = int(c.sum())
+        s_i = np.repeat(np.arange(start, stop).repeat(9), c)
+        run_start = np.cumsum(c) - c
+        s_j = np.repeat(begin[rows] - run_start, c) + np.arange(total)
+        i = table.order[s_i]
+        j = table.order[s_j]
+        dx = position[i] - position[j]
+        r2 = np.einsum("ij,ij->i", dx, dx)
+        keep = r2 < radius2
+        pieces.append((i[keep], j[keep], np.sqrt(r2[keep]), dx[keep]))
+        start = stop
+    i, j, r, dx = (np.concatenate(parts) for parts in zip(*pieces))
+    return i, j, r, dx
+
+
+class NumpyBackend:
+    """Reference implementation of every stage (see backends/protocol.py for the contract)."""
+
+    name = "numpy"
+    xp = np
+
+    def __init__(self, dtype: str = "float64"):
+        self.dtype = np.dtype(dtype)
+
+    def device_name(self) -> str:
+        return "CPU (NumPy reference)"
+
+    def upload(self, host: ParticleState) -> ParticleState:
+        def convert(name, array):
+            return np.array(array, dtype=np.int32 if name == "id" else self.dtype, copy=True)
+
+        return host.replace(**{name: convert(name, a) for name, a in host.arrays().items()})
+
+    def download(self, state: ParticleState) -> ParticleState:
+        return state.map_arrays(lambda a: np.array(a, copy=True))
+
+    def to_numpy(self, array) -> np.ndarray:
+        return np.asarray(array)
+
+    def synchronize(self) -> None:
+        pass
+
+    def allocate(self, count: int, grid: Grid, params: Parameters) -> Workspace:
+        return Workspace()
+
+    def upload_terrain(self, terrain):
+        return terrain.astype(self.dtype) if hasattr(terrain, "astype") else terrain
+
+    def repeat(self, stages, steps: int) -> None:
+        for _ in range(steps):
+            stages()
+
+    # --- stages ------------------------------------------------------------------------------------------
+
+    def build_grid(self, state: ParticleState, grid: Grid, workspace: Workspace) -> None:
+        workspace.table = build_cell_table(state.position, grid)
+        workspace.pair_i, workspace.pair_j, workspace.pair_r, workspace.pair_dx = neighbour_pairs(
+            state.position, grid, workspace.table, grid.cell_size)
+
+    def density_pressure(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
+        """rho_i = m sum_j W(r_ij) over all neighbours, self included (2); P_i = k (rho_i - rho0) (5)."""
+        kernel = get_kernel(params.kernel)
+        w = kernel.w(workspace.pair_r, self.dtype.type(params.support_radius))
+        n = state.count
+        state.density[:] = params.particle_mass * np.bincount(workspace.pair_i, weights=w, minlength=n)
+        state.pressure[:] = params.stiffness * (state.density - params.rest_density)
+
+    def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
+        """a_i = sum_j [ -m (P_i + P_j) / (2 rho_i rho_j) F(r_ij) (x_i - x_j)
+                       + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g,
+
+        F = (dW/dr)/r and L the viscosity kernel (sph/kernels.py). Each pair term is antisymmetric in (i, j)
+        for equal masses, so total momentum is conserved to rounding.
+        """
+        kernel = get_kernel(params.kernel)
+        i, j, r, dx = workspace.pair_i, workspace.pair_j, workspace.pair_r, workspace.pair_dx
+        R = self.dtype.type(params.support_radius)
+        rho, p, v = state.density, state.pressure, state.velocity
+        m = params.particle_mass
+        rho_ij = rho[i] * rho[j]
+        pressure_coeff = -m * (p[i] + p[j]) / (2.0 * rho_ij) * kernel.grad_factor(r, R)
+        viscous_coeff = (params.viscosity * m) / rho_ij * kernel.laplacian(r, R)
+        dv = v[j] - v[i]
+        n = state.count
+        for axis in range(3):
+            contribution = pressure_coeff * dx[:, axis] + viscous_coeff * dv[:, axis]
+            state.acceleration[:, axis] = np.bincount(i, weights=contribution, minlength=n) + params.gravity[axis]
+
+    def integrate(self, state: ParticleState, params: Parameters) -> None:
+        """Semi-implicit Euler (7)-(8): the new velocity moves the particle."""
+        dt = self.dtype.type(params.dt)
+        state.velocity += dt * state.acceleration
+        state.position += dt * state.velocity
+
+    def collide(self, state: ParticleState, params: Parameters, terrain) -> None:
+        if terrain is not None:
+            from sph.terrain import collide_with_terrain
+
+            collide_with_terrain(np, state.position, state.velocity, terrain)
+        collide_with_box(np, state.position, state.velocity, params)
+
+
+def collide_with_box(xp, position, velocity, params: Parameters) -> None:
+    """Clamp particles into the domain box; a particle that crossed a wall moving outwards has its normal
+    velocity reversed and scaled by the wall restitution e (v_n <- -e v_n). In place."""
+    e = params.wall_restitution
+    for axis in range(3):
+        x, v = position[:, axis], velocity[:, axis]
+        low = x < params.domain_min[axis]
+        high = x > params.domain_max[axis]
+        v[:] = xp.where((low & (v < 0)) | (high & (v > 0)), -e * v, v)
+        x[:] = xp.clip(x, params.domain_min[axis], params.domain_max[axis])

@@ -1,0 +1,444 @@
+"""Case files: a TOML document loaded into a typed, immutable :class:`Case`.
+
+The schema is the set of frozen dataclasses below. Each field carries its unit, its allowed range and a
+one-line description in ``metadata``; the loader walks the dataclasses, so an unknown key, a wrong type or an
+out-of-range value is reported with its dotted key path (``fluid.viscosity``) and what was expected, and
+``docs/case-format.md`` documents the same fields. Nothing in a case file is executed: it is parsed by
+:mod:`tomllib` and checked field by field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from .errors import CaseError
+
+Vector3 = tuple[float, float, float]
+Vector2 = tuple[float, float]
+
+KERNELS = ("cubic_spline", "gaussian", "muller")
+OUTPUT_FIELDS = ("velocity", "density", "pressure", "id", "acceleration", "speed")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Range checks: each returns None when the value is fine, else the text of what was expected.
+
+
+def positive(value: float) -> str | None:
+    return None if value > 0 and math.isfinite(value) else "a finite number > 0"
+
+
+def non_negative(value: float) -> str | None:
+    return None if value >= 0 and math.isfinite(value) else "a finite number >= 0"
+
+
+def unit_interval(value: float) -> str | None:
+    return None if 0.0 <= value <= 1.0 else "a number in [0, 1]"
+
+
+def finite_vector(value: tuple) -> str | None:
+    return None if all(math.isfinite(v) for v in value) else "finite numbers"
+
+
+def positive_int(value: int) -> str | None:
+    return None if value > 0 else "an integer > 0"
+
+
+def one_of(*choices: str) -> Callable[[str], str | None]:
+    def check(value: str) -> str | None:
+        return None if value in choices else "one of " + ", ".join(repr(c) for c in choices)
+
+    check.choices = choices  # type: ignore[attr-defined]
+    return check
+
+
+def spec(default: Any = dataclasses.MISSING, *, unit: str = "", doc: str = "", check=None):
+    """A schema field: its default (none means required), SI unit, description and range check."""
+    meta = {"unit": unit, "doc": doc, "check": check}
+    if isinstance(default, (list, dict)):
+        raise TypeError("use tuples for defaults")
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------------------------------------
+# The schema.
+
+
+@dataclass(frozen=True, kw_only=True)
+class FluidConfig:
+    """Material and discretisation of the fluid (one fluid, equal particle masses)."""
+
+    rest_density: float = spec(1000.0, unit="kg/m^3", doc="rest density rho0 of the EOS (5)", check=positive)
+    particle_mass: float | None = spec(
+        None, unit="kg", doc="mass m of every particle; give this or `spacing`", check=positive
+    )
+    spacing: float | None = spec(
+        None, unit="m", doc="lattice spacing of the initial bodies; m = rho0 * spacing^3 if mass is not given",
+        check=positive,
+    )
+    stiffness: float = spec(unit="m^2/s^2", doc="k in P = k (rho - rho0); speed of sound c = sqrt(k)", check=positive)
+    viscosity: float = spec(unit="Pa s", doc="dynamic viscosity mu of the viscosity force (6)", check=non_negative)
+    kernel: str = spec("cubic_spline", doc="smoothing kernel", check=one_of(*KERNELS))
+    support_radius: float = spec(
+        unit="m", doc="radius beyond which the kernel is zero; also the neighbour-grid cell size", check=positive
+    )
+    gravity: Vector3 = spec((0.0, 0.0, -9.81), unit="m/s^2", doc="body acceleration", check=finite_vector)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SphereBody:
+    """A ball of fluid: lattice points within `radius` of `center`."""
+
+    shape: str = spec(doc="'sphere'", check=one_of("sphere"))
+    center: Vector3 = spec(unit="m", doc="centre of the sphere", check=finite_vector)
+    radius: float = spec(unit="m", doc="radius of the sphere", check=positive)
+    velocity: Vector3 = spec((0.0, 0.0, 0.0), unit="m/s", doc="initial velocity", check=finite_vector)
+
+
+@dataclass(frozen=True, kw_only=True)
+class BoxBody:
+    """An axis-aligned block of fluid filled with a lattice from `min` to `max`."""
+
+    shape: str = spec(doc="'box'", check=one_of("box"))
+    min: Vector3 = spec(unit="m", doc="lower corner", check=finite_vector)
+    max: Vector3 = spec(unit="m", doc="upper corner", check=finite_vector)
+    velocity: Vector3 = spec((0.0, 0.0, 0.0), unit="m/s", doc="initial velocity", check=finite_vector)
+
+
+BODY_SHAPES: dict[str, type] = {"sphere": SphereBody, "box": BoxBody}
+
+
+@dataclass(frozen=True, kw_only=True)
+class DomainConfig:
+    """The box that holds the simulation; its walls clamp particles and reflect their normal velocity."""
+
+    min: Vector3 = spec(unit="m", doc="lower corner of the domain box", check=finite_vector)
+    max: Vector3 = spec(unit="m", doc="upper corner of the domain box", check=finite_vector)
+    restitution: float = spec(
+        0.3, doc="fraction of the normal velocity kept (reversed) on hitting a wall", check=unit_interval
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class TimeConfig:
+    """Time stepping: semi-implicit Euler (7)-(8) with a fixed step."""
+
+    dt: float = spec(unit="s", doc="time step", check=positive)
+    end: float = spec(unit="s", doc="simulated time at which the run ends", check=positive)
+    ignore_stability_limits: bool = spec(
+        False, doc="run even when dt exceeds the Courant, viscous or body-force limit"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class OutputConfig:
+    """What is written, and how often."""
+
+    interval: float = spec(unit="s", doc="simulated time between output frames", check=positive)
+    fields: tuple[str, ...] = spec(
+        ("velocity", "density", "pressure", "id"), doc="point data written into each frame",
+        check=lambda v: None if set(v) <= set(OUTPUT_FIELDS) else "a subset of " + ", ".join(OUTPUT_FIELDS),
+    )
+    checkpoint_every: int = spec(
+        10, doc="write a checkpoint every this many output frames (and always at the end)", check=positive_int
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class TerrainConfig:
+    """A landscape from a height map (and optionally a normal map) that particles collide with."""
+
+    height_map: Path = spec(doc="16- or 8-bit grayscale PNG, or .npy of heights (rows along the second axis)")
+    normal_map: Path | None = spec(None, doc="RGB PNG of normals; derived from the height map when absent")
+    origin: Vector2 = spec((0.0, 0.0), unit="m", doc="world position of the map's first pixel centre",
+                           check=finite_vector)
+    extent: Vector2 = spec(unit="m", doc="horizontal size covered by the map (first to last pixel centre)",
+                           check=lambda v: None if all(x > 0 and math.isfinite(x) for x in v) else "two numbers > 0")
+    height_range: Vector2 = spec(unit="m", doc="heights that the lowest and highest pixel values map to",
+                                 check=finite_vector)
+    up: str = spec("z", doc="the world axis along which heights are measured", check=one_of("x", "y", "z"))
+    normal_convention: str = spec("opengl", doc="green channel of the normal map: +y (opengl) or -y (directx)",
+                                  check=one_of("opengl", "directx"))
+    normal_tolerance_deg: float = spec(
+        10.0, unit="deg", doc="mean angle between normal map and height-map gradients beyond which loading fails",
+        check=positive,
+    )
+    restitution: float = spec(0.2, doc="fraction of the normal velocity kept (reversed) on impact",
+                              check=unit_interval)
+    friction: float = spec(0.1, doc="fraction of the tangential velocity removed on impact", check=unit_interval)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CaseInfo:
+    name: str = spec("case", doc="short name used in outputs")
+    description: str = spec("", doc="what the case models")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Case:
+    """A whole case file, validated. ``source`` is the file it was read from (None if built in code)."""
+
+    fluid: FluidConfig
+    bodies: tuple[SphereBody | BoxBody, ...]
+    domain: DomainConfig
+    time: TimeConfig
+    output: OutputConfig
+    case: CaseInfo = CaseInfo()
+    terrain: TerrainConfig | None = None
+    source: Path | None = None
+
+    @property
+    def particle_mass(self) -> float:
+        """m in kg, from the mass or the spacing given in the case."""
+        f = self.fluid
+        return f.particle_mass if f.particle_mass is not None else f.rest_density * f.spacing**3
+
+    @property
+    def spacing(self) -> float:
+        """Initial lattice spacing in m: given, or (m / rho0)^(1/3)."""
+        f = self.fluid
+        return f.spacing if f.spacing is not None else (f.particle_mass / f.rest_density) ** (1.0 / 3.0)
+
+
+SECTIONS = {  # top-level table name -> (Case attribute, schema)
+    "case": ("case", CaseInfo),
+    "fluid": ("fluid", FluidConfig),
+    "domain": ("domain", DomainConfig),
+    "time": ("time", TimeConfig),
+    "output": ("output", OutputConfig),
+    "terrain": ("terrain", TerrainConfig),
+}
+REQUIRED_SECTIONS = ("fluid", "body", "domain", "time", "output")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Loading.
+
+
+def _suggest(name: str, known: typing.Iterable[str]) -> str:
+    close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _unknown_keys(table: dict, known: typing.Iterable[str], where: str) -> None:
+    known = list(known)
+    for key in table:
+        if key not in known:
+            path = f"{where}.{key}" if where else key
+            raise CaseError(
+                f"unknown key '{path}'{_suggest(key, known)}; expected one of: " + ", ".join(known)
+            )
+
+
+def _type_name(annotation) -> str:
+    return {
+        float: "a number", int: "an integer", bool: "true or false", str: "a string", Path: "a file path (string)",
+        Vector3: "an array of 3 numbers", Vector2: "an array of 2 numbers", tuple[str, ...]: "an array of strings",
+    }.get(annotation, str(annotation))
+
+
+def _coerce(value: Any, annotation, path: str, base: Path):
+    """Check ``value`` against ``annotation``; return it converted (int -> float, list -> tuple, str -> Path)."""
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(annotation) if a is not type(None)]
+        return _coerce(value, options[0], path, base)
+
+    def fail():
+        raise CaseError(f"'{path}' must be {_type_name(annotation)}, got {value!r}")
+
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            fail()
+        return float(value)
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail()
+        return value
+    if annotation is bool:
+        if not isinstance(value, bool):
+            fail()
+        return value
+    if annotation is str:
+        if not isinstance(value, str):
+            fail()
+        return value
+    if annotation is Path:
+        if not isinstance(value, str) or not value:
+            fail()
+        resolved = (base / value).resolve()
+        if not resolved.is_file():
+            raise CaseError(f"'{path}': file not found: {resolved}")
+        return resolved
+    if origin is tuple:
+        args = typing.get_args(annotation)
+        if not isinstance(value, list):
+            fail()
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{path}[{i}]", base) for i, v in enumerate(value))
+        if len(value) != len(args):
+            fail()
+        try:
+            return tuple(_coerce(v, a, f"{path}[{i}]", base) for i, (v, a) in enumerate(zip(value, args)))
+        except CaseError:
+            fail()
+    raise TypeError(f"unsupported annotation {annotation!r}")  # a schema bug, not a user error
+
+
+def _build(schema: type, table: Any, where: str, base: Path):
+    """Make a ``schema`` dataclass from a TOML table, checking keys, types and ranges."""
+    if not isinstance(table, dict):
+        raise CaseError(f"'{where}' must be a table (section), got {table!r}")
+    hints = typing.get_type_hints(schema)
+    fields = [f for f in dataclasses.fields(schema)]
+    _unknown_keys(table, [f.name for f in fields], where)
+    values = {}
+    for f in fields:
+        path = f"{where}.{f.name}"
+        if f.name not in table:
+            if f.default is dataclasses.MISSING:
+                raise CaseError(f"missing key '{path}': {f.metadata['doc']}"
+                                + (f" [{f.metadata['unit']}]" if f.metadata["unit"] else ""))
+            values[f.name] = f.default
+            continue
+        value = _coerce(table[f.name], hints[f.name], path, base)
+        check = f.metadata.get("check")
+        if check is not None:
+            problem = check(value)
+            if problem:
+                raise CaseError(f"'{path}' must be {problem}, got {table[f.name]!r}")
+        values[f.name] = value
+    return schema(**values)
+
+
+def _build_body(table: Any, where: str, base: Path):
+    if not isinstance(table, dict):
+        raise CaseError(f"'{where}' must be a table with a 'shape' key")
+    shape = table.get("shape")
+    if shape not in BODY_SHAPES:
+        raise CaseError(f"'{where}.shape' must be one of " + ", ".join(repr(s) for s in BODY_SHAPES)
+                        + f", got {shape!r}")
+    return _build(BODY_SHAPES[shape], table, where, base)
+
+
+def case_from_dict(document: dict, base: Path = Path("."), source: Path | None = None) -> Case:
+    """Validate a parsed TOML document into a :class:`Case`; paths resolve relative to ``base``."""
+    _unknown_keys(document, list(SECTIONS) + ["body"], "")
+    for name in REQUIRED_SECTIONS:
+        if name not in document:
+            raise CaseError(f"missing section '[{name}]'" if name != "body"
+                            else "missing fluid bodies: add at least one '[[body]]' table (shape = 'sphere' or 'box')")
+    values: dict[str, Any] = {"source": source}
+    for name, (attribute, schema) in SECTIONS.items():
+        if name in document:
+            values[attribute] = _build(schema, document[name], name, base)
+    bodies = document["body"]
+    if not isinstance(bodies, list) or not bodies:
+        raise CaseError("'body' must be an array of tables: write each fluid body as '[[body]]'")
+    values["bodies"] = tuple(_build_body(b, f"body[{i}]", base) for i, b in enumerate(bodies))
+    case = Case(**values)
+    _check_consistency(case)
+    return case
+
+
+def load_case(path: str | Path) -> Case:
+    """Read and validate a case file. Raises :class:`CaseError` with the key path on any problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise CaseError(f"case file not found: {path}")
+    try:
+        document = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as error:
+        raise CaseError(f"{path}: not a text file ({error.reason})") from None
+    except tomllib.TOMLDecodeError as error:
+        raise CaseError(f"{path}: malformed TOML: {error}") from None
+    try:
+        return case_from_dict(document, base=path.parent.resolve(), source=path.resolve())
+    except CaseError as error:
+        raise CaseError(f"{path}: {error}") from None
+
+
+# --------------------------------------------------------------------------------------------------------
+# Checks across fields.
+
+
+def _check_consistency(case: Case) -> None:
+    from .kernels import get_kernel
+    from .seeding import body_particle_count
+
+    f = case.fluid
+    if (f.particle_mass is None) == (f.spacing is None):
+        raise CaseError("give exactly one of 'fluid.particle_mass' and 'fluid.spacing'")
+    lo, hi = case.domain.min, case.domain.max
+    for axis in range(3):
+        if not hi[axis] > lo[axis]:
+            raise CaseError(f"'domain.max[{axis}]' must be greater than 'domain.min[{axis}]'")
+    if any((hi[a] - lo[a]) < f.support_radius for a in range(3)):
+        raise CaseError("'domain' must be at least one support radius wide along every axis")
+    cells = math.prod(math.ceil((hi[a] - lo[a]) / f.support_radius) for a in range(3))
+    if cells > 2**31 - 2:
+        raise CaseError(f"'domain' holds {cells:.3g} neighbour cells of size fluid.support_radius; "
+                        "at most 2^31 are supported: shrink the domain")
+    if case.output.interval < case.time.dt:
+        raise CaseError(f"'output.interval' ({case.output.interval} s) must be at least 'time.dt' ({case.time.dt} s)")
+    for i, body in enumerate(case.bodies):
+        where = f"body[{i}]"
+        if isinstance(body, BoxBody):
+            if any(not body.max[a] > body.min[a] for a in range(3)):
+                raise CaseError(f"'{where}.max' must be greater than '{where}.min' on every axis")
+            points = (body.min, body.max)
+        else:
+            points = (tuple(c - body.radius for c in body.center), tuple(c + body.radius for c in body.center))
+        if any(points[0][a] < lo[a] or points[1][a] > hi[a] for a in range(3)):
+            raise CaseError(f"'{where}' is not inside the domain box {lo} .. {hi}")
+        if body_particle_count(body, case.spacing) == 0:
+            raise CaseError(f"'{where}' holds no particle at spacing {case.spacing:.4g} m: make it larger")
+
+    limits = stability_limits(case, get_kernel(f.kernel))
+    worst = min(limits, key=limits.get)
+    if case.time.dt > limits[worst] and not case.time.ignore_stability_limits:
+        text = ", ".join(f"{name} {value:.3g} s" for name, value in limits.items())
+        raise CaseError(
+            f"'time.dt' = {case.time.dt} s exceeds the {worst} stability limit {limits[worst]:.3g} s "
+            f"(limits: {text}); lower the time step, or set 'time.ignore_stability_limits = true' to run anyway"
+        )
+
+
+def stability_limits(case: Case, kernel) -> dict[str, float]:
+    """Largest stable time steps in s, after Monaghan (1992) and Morris et al. (1997).
+
+    With the smoothing length h_s = support_radius / kernel.support_ratio, sound speed c = sqrt(k) and
+    kinematic viscosity nu = mu / rho0:
+    Courant dt <= 0.25 h_s / c;  viscous dt <= 0.125 h_s^2 / nu;  body force dt <= 0.25 sqrt(h_s / |g|).
+    """
+    f = case.fluid
+    h = f.support_radius / kernel.support_ratio
+    limits = {"Courant": 0.25 * h / math.sqrt(f.stiffness)}
+    nu = f.viscosity / f.rest_density
+    if nu > 0:
+        limits["viscous"] = 0.125 * h * h / nu
+    g = math.sqrt(sum(c * c for c in f.gravity))
+    if g > 0:
+        limits["body-force"] = 0.25 * math.sqrt(h / g)
+    return limits
+
+
+def with_changes(case: Case, **sections) -> Case:
+    """A copy of ``case`` with whole sections replaced, e.g. ``with_changes(case, time=TimeConfig(...))``."""
+    return dataclasses.replace(case, **sections)
+
+
+def schema_fields(schema: type):
+    """(name, type text, default, unit, doc, range text) for each field of a schema, for the docs."""
+    hints = typing.get_type_hints(schema)
+    for f in dataclasses.fields(schema):
+        default = "required" if f.default is dataclasses.MISSING else repr(f.default)
+        yield f.name, _type_name(hints[f.name]), default, f.metadata.get("unit", ""), f.metadata.get("doc", "")

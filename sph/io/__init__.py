@@ -1,0 +1,1 @@
+"""Output: VTK particle frames, the .pvd/.series indices ParaView reads, summaries, checkpoints."""

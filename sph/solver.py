@@ -1,0 +1,172 @@
+"""The SPH step, written once; a backend supplies each stage.
+
+One step (Shapovalova & Forsyuk 2012, sections 2-3; docs/method.md gives every equation):
+
+1. ``build_grid``: hash each particle to its cell (cell size = support radius), sort by cell, build the
+   table of cells (first particle, count): the paper's broad phase.
+2. ``density_pressure``: rho_i = sum_j m W(r_ij) (2), P_i = k (rho_i - rho0) (5).
+3. ``forces``: a_i = -sum_j m (P_i + P_j) / (2 rho_i rho_j) grad W_ij
+                  + mu / rho_i sum_j m (v_j - v_i) / rho_j L(r_ij)  (6)  + g.
+4. ``integrate``: semi-implicit Euler, v += dt a, then x += dt v (7)-(8).
+5. ``collide``: terrain (if any), then the walls of the domain box.
+
+The solver never looks at a backend's name; the backend is a value passed in (see backends/protocol.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import Case
+from .kernels import get_kernel
+from .seeding import seed_particles
+from .state import ParticleState
+
+
+@dataclass(frozen=True)
+class Parameters:
+    """The scalars of one simulation, in SI units, as every stage reads them."""
+
+    particle_mass: float        # m, kg
+    rest_density: float         # rho0, kg/m^3
+    stiffness: float            # k, m^2/s^2
+    viscosity: float            # mu, Pa s
+    support_radius: float       # R, m
+    kernel: str                 # name in sph.kernels.KERNEL_TABLE
+    gravity: tuple[float, float, float]  # m/s^2
+    dt: float                   # s
+    domain_min: tuple[float, float, float]  # m
+    domain_max: tuple[float, float, float]  # m
+    wall_restitution: float     # fraction of normal speed kept at the walls
+
+    @classmethod
+    def from_case(cls, case: Case) -> "Parameters":
+        f = case.fluid
+        return cls(
+            particle_mass=case.particle_mass, rest_density=f.rest_density, stiffness=f.stiffness,
+            viscosity=f.viscosity, support_radius=f.support_radius, kernel=f.kernel, gravity=f.gravity,
+            dt=case.time.dt, domain_min=case.domain.min, domain_max=case.domain.max,
+            wall_restitution=case.domain.restitution,
+        )
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The uniform grid of the neighbour search over the domain box.
+
+    Cell (ix, iy, iz) covers origin + cell_size * [ix, ix+1) x ...; its hash is the linear index
+    ix + nx (iy + ny iz), x varying fastest, so the three cells ix-1..ix+1 of one row are consecutive.
+    """
+
+    origin: tuple[float, float, float]  # m
+    cell_size: float                    # m, equal to the support radius
+    dims: tuple[int, int, int]          # cells along x, y, z
+
+    @classmethod
+    def for_domain(cls, lower, upper, cell_size: float) -> "Grid":
+        dims = tuple(max(1, math.ceil((upper[a] - lower[a]) / cell_size)) for a in range(3))
+        return cls(tuple(float(v) for v in lower), float(cell_size), dims)
+
+    @property
+    def cell_count(self) -> int:
+        return self.dims[0] * self.dims[1] * self.dims[2]
+
+
+class Solver:
+    """Holds a case's state on a backend and advances it step by step.
+
+    ``state`` (optional) is a host :class:`ParticleState` to start from (a checkpoint); by default the case's
+    bodies are seeded.
+    """
+
+    def __init__(self, case: Case, backend, state: ParticleState | None = None, terrain=None):
+        self.case = case
+        self.backend = backend
+        self.params = Parameters.from_case(case)
+        self.kernel = get_kernel(self.params.kernel)
+        self.grid = Grid.for_domain(case.domain.min, case.domain.max, case.fluid.support_radius)
+        host = state if state is not None else seed_particles(case)
+        if terrain is None and case.terrain is not None:
+            from .terrain import load_terrain
+
+            terrain = load_terrain(case.terrain)
+        self.host_terrain = terrain
+        self.state = backend.upload(host)
+        self.workspace = backend.allocate(self.state.count, self.grid, self.params)
+        self.terrain = backend.upload_terrain(terrain) if terrain is not None else None
+
+    # The step, stage by stage. Kept free of host work so a backend may capture it as a CUDA graph.
+    def _stages(self) -> None:
+        b, s, w, p = self.backend, self.state, self.workspace, self.params
+        b.build_grid(s, self.grid, w)
+        b.density_pressure(s, p, w)
+        b.forces(s, p, w)
+        b.integrate(s, p)
+        b.collide(s, p, self.terrain)
+
+    def advance(self, steps: int) -> None:
+        """Take ``steps`` steps. Time is kept as step * dt, so it does not accumulate rounding."""
+        if steps <= 0:
+            return
+        self.backend.repeat(self._stages, steps)
+        self.state.step += steps
+        self.state.time = self.state.step * self.params.dt
+
+    def step(self) -> None:
+        self.advance(1)
+
+    def refresh_fields(self) -> None:
+        """Recompute density, pressure and acceleration for the current positions (e.g. for frame 0)."""
+        b, s, w, p = self.backend, self.state, self.workspace, self.params
+        b.build_grid(s, self.grid, w)
+        b.density_pressure(s, p, w)
+        b.forces(s, p, w)
+
+    def host_state(self) -> ParticleState:
+        """A host copy of the state (rows in the backend's current order)."""
+        return self.backend.download(self.state)
+
+    def diagnostics(self) -> dict:
+        """Totals and extremes of the current state, computed on the device; one small transfer."""
+        return diagnostics(self.state, self.params, self.backend)
+
+
+def diagnostics(state: ParticleState, params: Parameters, backend) -> dict:
+    """Total mass (kg), kinetic energy (J), momentum (kg m/s), density extremes (kg/m^3), and the number of
+    particles with a non-finite value or outside the domain box (by more than 1e-6 of its size).
+
+    Written against the array API: the same code reduces NumPy or CuPy arrays, then one transfer brings back
+    nine numbers.
+    """
+    xp = backend.xp
+    x, v, rho = state.position, state.velocity, state.density
+    m = params.particle_mass
+    lower = xp.asarray(params.domain_min, dtype=x.dtype)
+    upper = xp.asarray(params.domain_max, dtype=x.dtype)
+    slack = 1e-6 * (upper - lower)
+    finite = xp.all(xp.isfinite(x), axis=1) & xp.all(xp.isfinite(v), axis=1) & xp.isfinite(rho)
+    outside = xp.any((x < lower - slack) | (x > upper + slack), axis=1) & finite
+    speed2 = xp.sum(v * v, axis=1)
+    values = xp.stack([
+        xp.sum(speed2) * (0.5 * m),
+        *(xp.sum(v[:, a]) * m for a in range(3)),
+        xp.min(rho), xp.max(rho),
+        xp.sqrt(xp.max(speed2)),
+        xp.sum(~finite).astype(x.dtype),
+        xp.sum(outside).astype(x.dtype),
+    ])
+    kinetic, px, py, pz, rho_min, rho_max, vmax, bad, out = (float(v) for v in backend.to_numpy(values))
+    return {
+        "particles": state.count,
+        "total_mass": state.count * m,
+        "kinetic_energy": kinetic,
+        "momentum": [px, py, pz],
+        "min_density": rho_min,
+        "max_density": rho_max,
+        "max_speed": vmax,
+        "non_finite": int(bad),
+        "out_of_domain": int(out),
+    }
