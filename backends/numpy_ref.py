@@ -45,8 +45,8 @@ class Workspace:
     """Per-step data shared by the stages: the cell table and the neighbour pairs it yields."""
 
     table: CellTable | None = None
-    pair_i: np.ndarray | None = None   # (P,) int64, the particle receiving the contribution
-    pair_j: np.ndarray | None = None   # (P,) int64, its neighbour (every i is its own neighbour too)
+    pair_i: np.ndarray | None = None   # (P,) int64, one particle of each unordered neighbour pair
+    pair_j: np.ndarray | None = None   # (P,) int64, the other (i != j; the self term is added apart)
     pair_r: np.ndarray | None = None   # (P,) distances |x_i - x_j| in m
     pair_dx: np.ndarray | None = None  # (P, 3) x_i - x_j in m
 
@@ -74,50 +74,65 @@ def build_cell_table(position: np.ndarray, grid: Grid) -> CellTable:
     return CellTable(order, sorted_hash, cells, first, count)
 
 
-def neighbour_pairs(position: np.ndarray, grid: Grid, table: CellTable, radius: float):
-    """All pairs (i, j) with |x_i - x_j| < radius, i == j included, found through the 27 surrounding cells.
+# Rows of cells searched from a particle's cell, as (dy, dz): its own row, then the four rows whose every
+# cell hashes higher. Each unordered pair of neighbours is then met exactly once (Newton's third law does
+# the other half); in the own row only partners later in the sorted table count.
+HALF_ROWS = np.array([(0, 0), (1, 0), (-1, 1), (0, 1), (1, 1)])
 
-    Returns (i, j, r, dx) with i, j (P,) int64, r (P,) and dx (P, 3) = x_i - x_j, grouped by i in sorted
-    order. ``radius`` must not exceed the cell size.
+
+def half_neighbour_pairs(position: np.ndarray, grid: Grid, table: CellTable, radius: float):
+    """Each unordered pair {i, j}, i != j, with |x_i - x_j| < radius, once, through the 27 surrounding cells.
+
+    Returns (i, j, r, dx): i, j (P,) int64 particle indices, r (P,) distances in m, dx (P, 3) = x_i - x_j.
+    ``radius`` must not exceed the cell size. The three cells ix-1..ix+1 of a row are consecutive hashes,
+    so each row is one run [begin, end) of the sorted table.
     """
     n = len(position)
     nx, ny, nz = grid.dims
-    cells = cell_coordinates(position, grid)[table.order]          # (N, 3), in sorted order
-    offsets = np.array([(dy, dz) for dz in (-1, 0, 1) for dy in (-1, 0, 1)])  # (9, 2)
-    row_y = cells[:, None, 1] + offsets[None, :, 0]                 # (N, 9)
-    row_z = cells[:, None, 2] + offsets[None, :, 1]
-    valid = (row_y >= 0) & (row_y < ny) & (row_z >= 0) & (row_z < nz)
+    rows = len(HALF_ROWS)
+    order = table.order
+    cells = cell_coordinates(position, grid)[order]                  # (N, 3), sorted order
+    row_y = cells[:, None, 1] + HALF_ROWS[None, :, 0]                # (N, rows)
+    row_z = cells[:, None, 2] + HALF_ROWS[None, :, 1]
+    valid = (row_y < ny) & (row_y >= 0) & (row_z < nz)
     x_lo = np.maximum(cells[:, 0] - 1, 0)[:, None]
     x_hi = np.minimum(cells[:, 0] + 1, nx - 1)[:, None]
     row_base = nx * (row_y + ny * row_z)
-    # First and one-past-last sorted entry of the run of cells x_lo..x_hi in each row.
     begin = table.first[np.searchsorted(table.cells, row_base + x_lo, side="left")]
     end = table.first[np.searchsorted(table.cells, row_base + x_hi, side="right")]
-    counts = np.where(valid, end - begin, 0).ravel()
-    begin = begin.ravel()
+    begin[:, 0] = np.maximum(begin[:, 0], np.arange(1, n + 1))      # own row: later partners only
+    counts = np.where(valid, np.maximum(end - begin, 0), 0)
+    per_particle = counts.sum(axis=1)
+    counts, begin = counts.ravel(), begin.ravel()
 
+    sorted_x = [np.ascontiguousarray(position[order, axis]) for axis in range(3)]
     radius2 = radius * radius
     pieces = []
-    per_particle = counts.reshape(n, 9).sum(axis=1)
     start = 0
-    while start < n:
+    while start < n:  # chunks of particles bound the memory of the candidate list
         budget = np.cumsum(per_particle[start:])
         stop = start + max(1, int(np.searchsorted(budget, CANDIDATES_PER_CHUNK, side="right")))
-        rows = slice(9 * start, 9 * stop)
-        c = counts[rows]
+        c = counts[rows * start:rows * stop]
         total = int(c.sum())
-        s_i = np.repeat(np.arange(start, stop).repeat(9), c)
-        run_start = np.cumsum(c) - c
-        s_j = np.repeat(begin[rows] - run_start, c) + np.arange(total)
-        i = table.order[s_i]
-        j = table.order[s_j]
-        dx = position[i] - position[j]
-        r2 = np.einsum("ij,ij->i", dx, dx)
-        keep = r2 < radius2
-        pieces.append((i[keep], j[keep], np.sqrt(r2[keep]), dx[keep]))
+        s_i = np.repeat(np.repeat(np.arange(start, stop), rows), c)
+        s_j = np.repeat(begin[rows * start:rows * stop] - (np.cumsum(c) - c), c) + np.arange(total)
+        d = [sorted_x[axis][s_i] - sorted_x[axis][s_j] for axis in range(3)]
+        r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+        keep = np.flatnonzero(r2 < radius2)
+        pieces.append((order[s_i[keep]], order[s_j[keep]], np.sqrt(r2[keep]),
+                       np.stack([component[keep] for component in d], axis=1)))
         start = stop
     i, j, r, dx = (np.concatenate(parts) for parts in zip(*pieces))
     return i, j, r, dx
+
+
+def neighbour_pairs(position: np.ndarray, grid: Grid, table: CellTable, radius: float):
+    """All ordered pairs (i, j) with |x_i - x_j| < radius, i == j included: the full neighbour lists."""
+    i, j, r, dx = half_neighbour_pairs(position, grid, table, radius)
+    own = np.arange(len(position))
+    return (np.concatenate([i, j, own]), np.concatenate([j, i, own]),
+            np.concatenate([r, r, np.zeros(len(own), r.dtype)]),
+            np.concatenate([dx, -dx, np.zeros((len(own), 3), dx.dtype)]))
 
 
 class NumpyBackend:
@@ -161,23 +176,30 @@ class NumpyBackend:
 
     def build_grid(self, state: ParticleState, grid: Grid, workspace: Workspace) -> None:
         workspace.table = build_cell_table(state.position, grid)
-        workspace.pair_i, workspace.pair_j, workspace.pair_r, workspace.pair_dx = neighbour_pairs(
+        workspace.pair_i, workspace.pair_j, workspace.pair_r, workspace.pair_dx = half_neighbour_pairs(
             state.position, grid, workspace.table, grid.cell_size)
 
     def density_pressure(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
-        """rho_i = m sum_j W(r_ij) over all neighbours, self included (2); P_i = k (rho_i - rho0) (5)."""
+        """rho_i = m sum_j W(r_ij) over all neighbours, self included (2); P_i = k (rho_i - rho0) (5).
+
+        Each unordered pair adds W to both of its particles; the self term is m W(0)."""
         kernel = get_kernel(params.kernel)
-        w = kernel.w(workspace.pair_r, self.dtype.type(params.support_radius))
+        R = self.dtype.type(params.support_radius)
+        w = kernel.w(workspace.pair_r, R)
         n = state.count
-        state.density[:] = params.particle_mass * np.bincount(workspace.pair_i, weights=w, minlength=n)
+        self_term = kernel.w(np.zeros(1, self.dtype), R)[0]
+        sums = np.bincount(workspace.pair_i, weights=w, minlength=n) + np.bincount(workspace.pair_j, weights=w,
+                                                                                    minlength=n)
+        state.density[:] = params.particle_mass * (self_term + sums)
         state.pressure[:] = params.stiffness * (state.density - params.rest_density)
 
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         """a_i = sum_j [ -m (P_i + P_j) / (2 rho_i rho_j) F(r_ij) (x_i - x_j)
                        + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g,
 
-        F = (dW/dr)/r and L the viscosity kernel (sph/kernels.py). Each pair term is antisymmetric in (i, j)
-        for equal masses, so total momentum is conserved to rounding.
+        F = (dW/dr)/r and L the viscosity kernel (sph/kernels.py). For equal masses the pair term T_ij is
+        antisymmetric, T_ji = -T_ij: each unordered pair adds T to i and subtracts it from j, so total
+        momentum is conserved to rounding.
         """
         kernel = get_kernel(params.kernel)
         i, j, r, dx = workspace.pair_i, workspace.pair_j, workspace.pair_r, workspace.pair_dx
@@ -191,7 +213,8 @@ class NumpyBackend:
         n = state.count
         for axis in range(3):
             contribution = pressure_coeff * dx[:, axis] + viscous_coeff * dv[:, axis]
-            state.acceleration[:, axis] = np.bincount(i, weights=contribution, minlength=n) + params.gravity[axis]
+            state.acceleration[:, axis] = (np.bincount(i, weights=contribution, minlength=n)
+                                           - np.bincount(j, weights=contribution, minlength=n) + params.gravity[axis])
 
     def integrate(self, state: ParticleState, params: Parameters) -> None:
         """Semi-implicit Euler (7)-(8): the new velocity moves the particle."""

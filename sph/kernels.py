@@ -102,10 +102,10 @@ SPIKY_NORM = {1: 2.0, 2: 10.0 / math.pi, 3: 15.0 / math.pi}
 
 
 def poly6_w(r, R, dim=3):
-    """W = C / R^(2 dim + 3) (R^2 - r^2)^3 for r < R (Mueller 2003, eq. 20)."""
+    """W = C / R^(dim + 6) (R^2 - r^2)^3 for r < R (Mueller 2003, eq. 20)."""
     xp = _xp(r)
     d = xp.maximum(R * R - r * r, 0.0)
-    return POLY6_NORM[dim] / R ** (2 * dim + 3) * d * d * d
+    return POLY6_NORM[dim] / R ** (dim + 6) * d * d * d
 
 
 def spiky_w(r, R, dim=3):
