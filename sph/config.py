@@ -239,6 +239,9 @@ def _unknown_keys(table: dict, known: typing.Iterable[str], where: str) -> None:
 
 
 def _type_name(annotation) -> str:
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(annotation) if a is not type(None)]
+        return _type_name(options[0])
     return {
         float: "a number", int: "an integer", bool: "true or false", str: "a string", Path: "a file path (string)",
         Vector3: "an array of 3 numbers", Vector2: "an array of 2 numbers", tuple[str, ...]: "an array of strings",
@@ -437,8 +440,23 @@ def with_changes(case: Case, **sections) -> Case:
 
 
 def schema_fields(schema: type):
-    """(name, type text, default, unit, doc, range text) for each field of a schema, for the docs."""
+    """(name, type text, default, unit, doc, allowed values) for each field of a schema, for the docs."""
     hints = typing.get_type_hints(schema)
+    ranges = {positive: "> 0", non_negative: ">= 0", unit_interval: "0 to 1", positive_int: ">= 1"}
     for f in dataclasses.fields(schema):
-        default = "required" if f.default is dataclasses.MISSING else repr(f.default)
-        yield f.name, _type_name(hints[f.name]), default, f.metadata.get("unit", ""), f.metadata.get("doc", "")
+        if f.default is dataclasses.MISSING:
+            default = "required"
+        elif f.default is None:
+            default = "none"
+        elif isinstance(f.default, tuple):
+            default = "[" + ", ".join(repr(v).replace("'", '"') for v in f.default) + "]"
+        elif isinstance(f.default, bool):
+            default = str(f.default).lower()
+        else:
+            default = repr(f.default).replace("'", '"')
+        check = f.metadata.get("check")
+        allowed = ranges.get(check, "")
+        if hasattr(check, "choices"):
+            allowed = ", ".join(f'"{c}"' for c in check.choices)
+        yield (f.name, _type_name(hints[f.name]), default, f.metadata.get("unit", ""), f.metadata.get("doc", ""),
+               allowed)

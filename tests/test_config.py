@@ -120,3 +120,23 @@ def test_terrain_paths_resolve_relative_to_case_and_must_exist(tmp_path):
     document["terrain"] = {"height_map": "maps/height.png", "extent": [0.2, 0.2], "height_range": [0.0, 0.05]}
     with pytest.raises(CaseError, match=r"'terrain.height_map': file not found: .*maps/height.png"):
         case_from_dict(document, base=tmp_path)
+
+
+def test_case_format_doc_is_generated_from_the_schema():
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    result = subprocess.run([sys.executable, str(REPO / "tools" / "case_docs.py"), "--check"],
+                            capture_output=True, text=True, cwd=REPO)
+    assert result.returncode == 0, result.stderr
+
+
+def test_minimal_example_in_docs_loads(tmp_path):
+    from conftest import REPO
+
+    text = (REPO / "docs" / "case-format.md").read_text()
+    example = text.split("```toml\n", 1)[1].split("```", 1)[0]
+    (tmp_path / "c.toml").write_text(example)
+    assert load_case(tmp_path / "c.toml").case.name == "sphere_in_box"
