@@ -1,0 +1,562 @@
+"""Pictures of a run folder: the particles coloured by a field, over the terrain, rendered off screen.
+
+A run folder (written by ``sph run``) holds the particle frames (``particles_00000.vtu``, ... listed with
+their simulated times in ``particles.vtu.series`` and ``particles.pvd``), ``terrain.vts`` where the case
+has a terrain, and ``case.toml``, from which the domain box and the up axis are read. This module reads
+that folder (:class:`RunFolder`, NumPy only), then draws it with pyvista (:class:`Scene`): the terrain as
+a shaded surface, the particles as sphere splats of about one particle spacing, coloured by speed, density
+or pressure with a colour bar, the domain box as an outline, and the simulated time as text. One frame
+becomes a PNG; the series a GIF, or an MP4 where imageio-ffmpeg is installed.
+
+Rendering needs a working OpenGL. With no display (a server, CI) VTK's PyPI wheels (9.4 and later) render
+through EGL or OSMesa, which come from the system, not from pip. A missing one makes VTK crash the
+process rather than raise, so :func:`render_problem` first renders a tiny scene in a child process and,
+where that fails, says which Debian packages to install (:data:`HEADLESS_PACKAGES`).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import re
+import subprocess
+import sys
+import tomllib
+import xml.etree.ElementTree as ElementTree
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import SphError
+from .io.atomic import atomic_path
+
+FRAME_STEM = "particles"  # as sph.run writes it
+TERRAIN_FILE = "terrain.vts"
+
+#: Debian packages that give VTK an OpenGL without a display: EGL (libegl1, which brings Mesa's EGL
+#: vendor library libegl-mesa0) and Mesa's DRI drivers with the llvmpipe software rasteriser that EGL
+#: loads (libgl1-mesa-dri). ``libosmesa6`` (OSMesa) is VTK's fallback when EGL cannot start.
+HEADLESS_PACKAGES = ("libegl1", "libgl1-mesa-dri")
+OSMESA_PACKAGES = ("libosmesa6",)
+#: For a desktop with an X display, and for VTK wheels older than 9.4, which link these directly.
+X11_PACKAGES = ("libgl1", "libglx-mesa0", "libx11-6", "libxrender1")
+
+#: The Debian package of each shared library VTK loads, to turn "libXrender.so.1: cannot open shared
+#: object file" into the package that provides it.
+LIBRARY_PACKAGES = {
+    "libGL.so": "libgl1",
+    "libGLX.so": "libglx0",
+    "libOpenGL.so": "libopengl0",
+    "libEGL.so": "libegl1",
+    "libOSMesa.so": "libosmesa6",
+    "libGLU.so": "libglu1-mesa",
+    "libX11.so": "libx11-6",
+    "libXrender.so": "libxrender1",
+    "libXext.so": "libxext6",
+    "libXcursor.so": "libxcursor1",
+    "libXt.so": "libxt6",
+    "libXfixes.so": "libxfixes3",
+    "libgbm.so": "libgbm1",
+}
+
+INSTALL_RENDER_EXTRA = ("rendering needs the optional packages pyvista and imageio: "
+                        "pip install 'sph-gpu[render]' (in a checkout: pip install -e '.[render]')")
+
+
+class RenderUnavailable(SphError):
+    """pyvista, or an OpenGL that VTK can use off screen, is missing."""
+
+
+@dataclass(frozen=True)
+class ColorField:
+    """A field the particles can be coloured by: its point-data name, the colour bar's title, a colour map."""
+
+    name: str
+    title: str
+    cmap: str
+
+
+COLOR_FIELDS = {
+    "speed": ColorField("speed", "speed (m/s)", "viridis"),
+    "density": ColorField("density", "density (kg/m³)", "coolwarm"),
+    "pressure": ColorField("pressure", "pressure (Pa)", "coolwarm"),
+}
+
+FORMATS = (".png", ".gif", ".mp4")
+
+
+# --------------------------------------------------------------------------------------------------------
+# The run folder (no pyvista needed)
+
+
+@dataclass(frozen=True)
+class FrameEntry:
+    """One frame file of the series and its simulated time in s (NaN where no index gave one)."""
+
+    path: Path
+    time: float
+
+
+@dataclass
+class RunFolder:
+    """What a picture needs from a run folder.
+
+    frames:   the particle frames in order, with their simulated times
+    terrain:  path of terrain.vts, or None for a case without terrain
+    domain:   ((3,), (3,)) the domain box's min and max corners in m, from case.toml, or None
+    up:       index of the up axis (opposite to gravity; 2 = z where case.toml says nothing)
+    name:     the case's name, for the picture's caption
+    """
+
+    directory: Path
+    frames: list[FrameEntry]
+    terrain: Path | None = None
+    domain: tuple[np.ndarray, np.ndarray] | None = None
+    up: int = 2
+    name: str = ""
+
+    @classmethod
+    def open(cls, directory: str | Path) -> "RunFolder":
+        """Read the series index (``.vtu.series``, else ``.pvd``, else the ``particles_*.vtu`` files)."""
+        directory = Path(directory)
+        if not directory.exists():
+            raise SphError(f"no run folder at {directory}")
+        if not directory.is_dir():
+            raise SphError(f"{directory} is a file, not a run folder (give the folder that `sph run` wrote)")
+        frames = _read_series(directory) or _read_pvd(directory) or _glob_frames(directory)
+        if not frames:
+            raise SphError(f"{directory} holds no particle frames ({FRAME_STEM}.vtu.series, {FRAME_STEM}.pvd or "
+                           f"{FRAME_STEM}_*.vtu): is it a folder written by `sph run`?")
+        missing = [entry.path.name for entry in frames if not entry.path.is_file()]
+        if missing:
+            raise SphError(f"the series index in {directory} lists {len(missing)} frame file(s) that are not there, "
+                           f"e.g. {missing[0]}")
+        terrain = directory / TERRAIN_FILE
+        run = cls(directory, frames, terrain if terrain.is_file() else None)
+        run._read_case(directory / "case.toml")
+        return run
+
+    def _read_case(self, path: Path) -> None:
+        """Domain box, up axis and name from the copy of the case; a picture can do without them."""
+        try:
+            document = tomllib.loads(path.read_text(encoding="utf-8"))
+        except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError):
+            return
+        self.name = str(document.get("case", {}).get("name", ""))
+        domain = document.get("domain", {})
+        try:
+            low, high = np.asarray(domain["min"], float), np.asarray(domain["max"], float)
+            if low.shape == high.shape == (3,):
+                self.domain = (low, high)
+        except (KeyError, TypeError, ValueError):
+            pass
+        try:
+            gravity = np.asarray(document["fluid"]["gravity"], float)
+            if gravity.shape == (3,) and np.any(gravity):
+                self.up = int(np.argmax(np.abs(gravity)))
+        except (KeyError, TypeError, ValueError):
+            pass
+
+    def pick(self, frame: int | None = None, time: float | None = None) -> int:
+        """Index of the frame asked for: ``frame`` (negative counts from the end), else the one nearest
+        ``time``, else the last."""
+        count = len(self.frames)
+        if frame is not None:
+            if not -count <= frame < count:
+                raise SphError(f"--frame {frame} is out of range: {self.directory} has {count} frames "
+                               f"(0..{count - 1}, or -1 for the last)")
+            return frame % count
+        if time is not None:
+            times = np.array([entry.time for entry in self.frames])
+            if np.all(np.isnan(times)):
+                raise SphError(f"{self.directory} has no series index with frame times; pick a frame with --frame")
+            return int(np.nanargmin(np.abs(times - time)))
+        return count - 1
+
+
+def _read_series(directory: Path) -> list[FrameEntry]:
+    path = directory / f"{FRAME_STEM}.vtu.series"
+    if not path.is_file():
+        return []
+    try:
+        files = json.loads(path.read_text(encoding="utf-8"))["files"]
+        return [FrameEntry(directory / f["name"], float(f["time"])) for f in files]
+    except (ValueError, KeyError, TypeError) as error:
+        raise SphError(f"cannot read {path}: {error}") from None
+
+
+def _read_pvd(directory: Path) -> list[FrameEntry]:
+    path = directory / f"{FRAME_STEM}.pvd"
+    if not path.is_file():
+        return []
+    try:
+        root = ElementTree.parse(path).getroot()
+        return [FrameEntry(directory / d.attrib["file"], float(d.attrib.get("timestep", "nan")))
+                for d in root.iter("DataSet")]
+    except (ElementTree.ParseError, KeyError, ValueError) as error:
+        raise SphError(f"cannot read {path}: {error}") from None
+
+
+def _glob_frames(directory: Path) -> list[FrameEntry]:
+    return [FrameEntry(path, float("nan")) for path in sorted(directory.glob(f"{FRAME_STEM}_*.vtu"))]
+
+
+@dataclass
+class Particles:
+    """One frame's particles: position (N, 3) m and the point arrays by name ((N,) or (N, 3))."""
+
+    position: np.ndarray
+    point_data: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @classmethod
+    def read(cls, path: Path) -> "Particles":
+        from .io.vtk import read_frame
+
+        try:
+            mesh = read_frame(path)
+        except Exception as error:  # meshio raises several types for a damaged file
+            raise SphError(f"cannot read the frame {path}: {error}") from None
+        return cls(np.asarray(mesh.points, dtype=np.float64),
+                   {name: np.asarray(values) for name, values in mesh.point_data.items()})
+
+    def scalar(self, color: str) -> np.ndarray:
+        """The (N,) field to colour by; speed is |velocity| where the frame has no ``speed`` array."""
+        data = self.point_data
+        if color in data:
+            return np.asarray(data[color], dtype=np.float64).reshape(len(self.position))
+        if color == "speed" and "velocity" in data:
+            return np.linalg.norm(np.asarray(data["velocity"], dtype=np.float64), axis=1)
+        have = ", ".join(sorted(data)) or "none"
+        raise SphError(f"the frames have no '{color}' field to colour by (they have: {have}); "
+                       "add it to the case's [output] fields or pick another --color")
+
+
+def spacing_of(position: np.ndarray) -> float:
+    """Median distance from a particle to its nearest neighbour, m: the size to draw a particle at."""
+    if len(position) < 2:
+        return 0.01
+    from scipy.spatial import cKDTree
+
+    sample = position[:: max(1, len(position) // 2000)]
+    distances, _ = cKDTree(position).query(sample, k=2)
+    spacing = float(np.median(distances[:, 1]))
+    return spacing if spacing > 0 else 0.01
+
+
+def color_limits(values: list[np.ndarray], color: str) -> tuple[float, float]:
+    """One colour range for every frame, so that colours mean the same across a series.
+
+    Speed starts at 0; density and pressure span their extremes. A constant field gets a small range
+    around its value, so that the colour bar still has two distinct ends.
+    """
+    low = min(float(np.min(v)) for v in values)
+    high = max(float(np.max(v)) for v in values)
+    if color == "speed":
+        low = 0.0
+    if not high > low:
+        pad = max(abs(high) * 0.01, 1e-6)
+        low, high = low - pad, high + pad
+    return low, high
+
+
+# --------------------------------------------------------------------------------------------------------
+# Can we render here?
+
+_PROBE = r"""
+import sys
+try:
+    import pyvista
+    plotter = pyvista.Plotter(off_screen=True, window_size=(48, 48))
+    plotter.add_mesh(pyvista.Sphere(), color="red")
+    image = plotter.screenshot()
+    window = plotter.ren_win.GetClassName()
+    plotter.close()
+except (ImportError, OSError) as error:
+    print("render-probe-error:", error)
+    sys.exit(1)
+print("render-probe-ok" if image.std() > 0 else "render-probe-blank", window)
+"""
+
+_probe_result: dict[tuple, str | None] = {}
+
+
+def rendering_environment(environ=None) -> dict[str, str]:
+    """The environment for VTK: with no display, ask for EGL first rather than an X server.
+
+    VTK (9.4+) otherwise tries X, warns "bad X server connection", then falls back to EGL and OSMesa;
+    asking for EGL skips the noise and keeps the OSMesa fallback. A user's own choice is kept.
+    """
+    environ = dict(os.environ if environ is None else environ)
+    if not (environ.get("DISPLAY") or environ.get("WAYLAND_DISPLAY")):
+        environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+    return environ
+
+
+def render_problem(probe: str = _PROBE) -> str | None:
+    """Why rendering cannot work here, or None. Renders a tiny scene in a child process, once per process.
+
+    A child, because VTK without a usable OpenGL library kills its process (a segmentation fault after
+    the warning "libOSMesa not found") instead of raising something Python can catch.
+    """
+    if importlib.util.find_spec("pyvista") is None:
+        return INSTALL_RENDER_EXTRA
+    key = (probe,)
+    if key not in _probe_result:
+        _probe_result[key] = _run_probe(probe)
+    return _probe_result[key]
+
+
+def _run_probe(probe: str) -> str | None:
+    try:
+        result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300,
+                                env=rendering_environment())
+    except subprocess.TimeoutExpired:
+        return "a test render with VTK did not finish in 300 s: " + _opengl_advice()
+    if result.returncode == 0 and "render-probe-ok" in result.stdout:
+        return None
+    error = re.search(r"render-probe-error: (.*)", result.stdout)
+    if error:
+        return opengl_message(error.group(1))
+    if "render-probe-blank" in result.stdout:
+        return "VTK rendered a blank test image: its OpenGL does not draw. " + _opengl_advice()
+    how = (f"died with signal {-result.returncode}" if result.returncode < 0
+           else f"failed with exit code {result.returncode}")
+    detail = _last_vtk_warning(result.stderr)
+    return f"a test render with VTK {how}" + (f" ({detail})" if detail else "") + ": " + _opengl_advice()
+
+
+def _last_vtk_warning(stderr: str) -> str:
+    lines = [re.sub(r"\x1b\[[0-9;]*m", "", line) for line in stderr.splitlines()]
+    messages = [line.split("| ", 1)[1].strip() for line in lines if ("WARN|" in line or "ERR|" in line)]
+    tracebacks = [line.strip() for line in lines if line.strip() and not line.startswith(" ")]
+    return (messages or tracebacks or [""])[-1][:300]
+
+
+def _opengl_advice() -> str:
+    return ("VTK found no OpenGL it can use without a display. On Debian or Ubuntu install Mesa's "
+            f"headless OpenGL: apt-get install {' '.join(HEADLESS_PACKAGES)} "
+            f"(or {' '.join(OSMESA_PACKAGES)} for OSMesa); "
+            f"with an X display, or a VTK older than 9.4: {' '.join(X11_PACKAGES)}")
+
+
+def opengl_message(error: str) -> str:
+    """One message for an ImportError/OSError from VTK, naming the Debian package of a missing library."""
+    match = re.search(r"(lib[A-Za-z0-9_+-]+\.so)(\.[0-9.]+)?", error)
+    if match and "cannot open shared object" in error:
+        package = LIBRARY_PACKAGES.get(match.group(1))
+        if package:
+            return (f"VTK cannot load {match.group(0)}, a system OpenGL/X library: "
+                    f"on Debian or Ubuntu, apt-get install {package} (headless rendering wants "
+                    f"{' '.join(HEADLESS_PACKAGES)})")
+    return f"VTK cannot start ({error}): {_opengl_advice()}"
+
+
+def _import_pyvista():
+    problem = render_problem()
+    if problem is not None:
+        raise RenderUnavailable(problem)
+    os.environ.update({k: v for k, v in rendering_environment().items() if k == "VTK_DEFAULT_OPENGL_WINDOW"})
+    try:
+        import pyvista
+    except (ImportError, OSError) as error:
+        raise RenderUnavailable(opengl_message(str(error))) from None
+    pyvista.OFF_SCREEN = True
+    return pyvista
+
+
+# --------------------------------------------------------------------------------------------------------
+# The scene
+
+
+@dataclass
+class View:
+    """How the picture looks: window size in pixels, colour field and range, camera angles in degrees."""
+
+    size: tuple[int, int] = (1200, 800)
+    color: str = "speed"
+    clim: tuple[float, float] | None = None
+    azimuth: float = -60.0    # around the up axis, from the first horizontal axis
+    elevation: float = 28.0   # above the horizontal plane
+    zoom: float = 1.0
+
+
+class Scene:
+    """One pyvista plotter holding the fixed parts (terrain, box, camera); frames swap the particles in."""
+
+    def __init__(self, pyvista, run: RunFolder, view: View, spacing: float, clim: tuple[float, float]):
+        self.pv = pyvista
+        self.run = run
+        self.view = view
+        self.field = COLOR_FIELDS[view.color]
+        self.spacing = spacing
+        self.clim = clim
+        plotter = pyvista.Plotter(off_screen=True, window_size=list(view.size))
+        plotter.set_background("white", top="#b9cde0")
+        self.plotter = plotter
+        self.bounds = None
+        if run.terrain is not None:
+            self._add_terrain(run.terrain)
+        if run.domain is not None:
+            low, high = run.domain
+            box = pyvista.Box(bounds=(low[0], high[0], low[1], high[1], low[2], high[2]))
+            plotter.add_mesh(box.outline(), color="#7a8799", line_width=1)
+            if run.terrain is None:
+                self._add_floor(low, high)
+                self._extend_bounds(np.array([low, high]))
+
+    def _add_terrain(self, path: Path) -> None:
+        try:
+            terrain = self.pv.read(str(path))
+        except Exception as error:  # VTK's readers raise several types on a damaged file
+            raise SphError(f"cannot read the terrain {path}: {error}") from None
+        surface = terrain.extract_surface() if terrain.n_cells else terrain
+        self.plotter.add_mesh(surface, color="#c9b48f", smooth_shading=True, specular=0.1, ambient=0.15,
+                              show_scalar_bar=False)
+        self._extend_bounds(np.asarray(terrain.points))
+
+    def _add_floor(self, low: np.ndarray, high: np.ndarray) -> None:
+        """Without a terrain, the domain's floor as a pale plane, so that the fluid has something to land on."""
+        up = self.run.up
+        centre = (low + high) / 2
+        centre[up] = low[up]
+        normal = np.zeros(3)
+        normal[up] = 1.0
+        sizes = [high[a] - low[a] for a in range(3) if a != up]
+        floor = self.pv.Plane(center=centre, direction=normal, i_size=sizes[0], j_size=sizes[1])
+        self.plotter.add_mesh(floor, color="#d9d4c7", ambient=0.2)
+
+    def _extend_bounds(self, points: np.ndarray) -> None:
+        low, high = points.min(axis=0), points.max(axis=0)
+        if self.bounds is None:
+            self.bounds = (low, high)
+        else:
+            self.bounds = (np.minimum(self.bounds[0], low), np.maximum(self.bounds[1], high))
+
+    def place_camera(self, particles: Particles) -> None:
+        """Look at the terrain (or the box) and the particles from above one side, the up axis upright."""
+        self._extend_bounds(particles.position)
+        low, high = self.bounds
+        up = np.zeros(3)
+        up[self.run.up] = 1.0
+        horizontal = [a for a in range(3) if a != self.run.up]
+        azimuth, elevation = np.radians(self.view.azimuth), np.radians(self.view.elevation)
+        direction = np.zeros(3)  # from the focal point towards the camera
+        direction[horizontal[0]] = np.cos(elevation) * np.cos(azimuth)
+        direction[horizontal[1]] = np.cos(elevation) * np.sin(azimuth)
+        direction[self.run.up] = np.sin(elevation)
+        focus = (low + high) / 2
+        camera = self.plotter.camera
+        camera.focal_point = focus
+        camera.position = focus + direction * float(np.linalg.norm(high - low))
+        camera.up = up
+        self.plotter.reset_camera(bounds=(low[0], high[0], low[1], high[1], low[2], high[2]))
+        camera.zoom(self.view.zoom)
+
+    def show(self, particles: Particles, time: float) -> np.ndarray:
+        """Draw one frame; returns the image as (height, width, 3) uint8."""
+        pv = self.pv
+        cloud = pv.PolyData(particles.position)
+        cloud[self.field.name] = particles.scalar(self.view.color)
+        actor = self.plotter.add_mesh(
+            cloud, name="particles", scalars=self.field.name, cmap=self.field.cmap, clim=self.clim,
+            style="points_gaussian", render_points_as_spheres=True, emissive=False,
+            scalar_bar_args={"title": self.field.title, "vertical": True, "position_x": 0.86,
+                             "position_y": 0.2, "height": 0.6, "width": 0.06, "color": "black",
+                             "title_font_size": 18, "label_font_size": 15, "fmt": "%.3g", "n_labels": 5})
+        actor.mapper.scale_factor = 0.5 * self.spacing  # a splat of one particle spacing across
+        caption = f"t = {time:.3f} s" if np.isfinite(time) else ""
+        self.plotter.add_text(caption, position="upper_left", font_size=14, color="black", name="time")
+        if self.run.name:
+            self.plotter.add_text(self.run.name, position="lower_left", font_size=9, color="#44505e", name="case")
+        self.plotter.render()
+        return np.asarray(self.plotter.screenshot(return_img=True))[..., :3].copy()
+
+    def close(self) -> None:
+        self.plotter.close()
+
+
+# --------------------------------------------------------------------------------------------------------
+# From a run folder to a file
+
+
+def render_run(run_dir: str | Path, out: str | Path | None = None, frame: int | None = None,
+               time: float | None = None, view: View | None = None, every: int = 1,
+               fps: float = 25.0) -> Path:
+    """Render ``run_dir`` to ``out`` (.png: one frame; .gif or .mp4: the series, every ``every``-th frame).
+
+    Returns the path written. User errors (no such folder, no frames, a format that cannot be written
+    here, missing render libraries) raise :class:`~sph.errors.SphError` before anything is drawn.
+    """
+    view = view or View()
+    if view.color not in COLOR_FIELDS:
+        raise SphError(f"--color must be one of {', '.join(COLOR_FIELDS)}, got '{view.color}'")
+    run = RunFolder.open(run_dir)
+    out = Path(out) if out is not None else run.directory / "render.png"
+    suffix = out.suffix.lower()
+    if suffix not in FORMATS:
+        raise SphError(f"cannot tell the format of {out}: give --out a .png, .gif or .mp4 file name")
+    if not out.parent.is_dir():
+        raise SphError(f"the folder of --out does not exist: {out.parent}")
+    if suffix == ".png":
+        indices = [run.pick(frame, time)]
+    else:
+        if frame is not None or time is not None:
+            raise SphError("--frame and --time pick one frame for a .png; a .gif or .mp4 shows the whole series "
+                           "(thin it with --every)")
+        if every < 1:
+            raise SphError(f"--every must be at least 1, got {every}")
+        indices = list(range(0, len(run.frames), every))
+        if suffix == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
+            raise RenderUnavailable("writing .mp4 needs imageio-ffmpeg: pip install imageio-ffmpeg "
+                                    "(or write a .gif instead)")
+        if importlib.util.find_spec("imageio") is None:
+            raise RenderUnavailable(INSTALL_RENDER_EXTRA)
+
+    first = Particles.read(run.frames[indices[0]].path)
+    clim = view.clim
+    if clim is None:
+        values = [first.scalar(view.color)]
+        values += [Particles.read(run.frames[i].path).scalar(view.color) for i in indices[1:]]
+        clim = color_limits(values, view.color)
+    else:
+        first.scalar(view.color)  # say now if the field is missing
+
+    pyvista = _import_pyvista()
+    scene = Scene(pyvista, run, view, spacing_of(first.position), clim)
+    try:
+        scene.place_camera(first)
+        if suffix == ".png":
+            _write_png(out, scene.show(first, run.frames[indices[0]].time))
+        else:
+            images = (scene.show(first if k == 0 else Particles.read(run.frames[i].path), run.frames[i].time)
+                      for k, i in enumerate(indices))
+            _write_animation(out, images, fps)
+    finally:
+        scene.close()
+    return out
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    from PIL import Image
+
+    with atomic_path(path) as temporary:
+        Image.fromarray(image).save(temporary, format="PNG", optimize=True)
+
+
+def _write_animation(path: Path, images, fps: float) -> None:
+    """A GIF (pillow, looping) or an MP4 (ffmpeg through imageio-ffmpeg, H.264), frame by frame."""
+    import imageio.v2 as imageio
+
+    suffix = path.suffix.lower()
+    with atomic_path(path) as temporary:
+        if suffix == ".gif":
+            writer = imageio.get_writer(temporary, format="GIF", mode="I", duration=1000.0 / fps, loop=0)
+        else:
+            # H.264 wants even sizes; macro_block_size=2 pads to them instead of resizing to 16s.
+            writer = imageio.get_writer(temporary, format="FFMPEG", mode="I", fps=fps, codec="libx264",
+                                        quality=7, macro_block_size=2, pixelformat="yuv420p")
+        with writer:
+            for image in images:
+                writer.append_data(image)
