@@ -352,8 +352,12 @@ def case_from_dict(document: dict, base: Path = Path("."), source: Path | None =
     return case
 
 
-def load_case(path: str | Path) -> Case:
-    """Read and validate a case file. Raises :class:`CaseError` with the key path on any problem."""
+def load_case(path: str | Path, base: str | Path | None = None) -> Case:
+    """Read and validate a case file. Raises :class:`CaseError` with the key path on any problem.
+
+    Relative paths in it resolve against ``base``, by default the case file's folder (a resumed run reads
+    the copy in its run folder against the folder of the original).
+    """
     path = Path(path)
     if not path.is_file():
         raise CaseError(f"case file not found: {path}")
@@ -364,7 +368,8 @@ def load_case(path: str | Path) -> Case:
     except tomllib.TOMLDecodeError as error:
         raise CaseError(f"{path}: malformed TOML: {error}") from None
     try:
-        return case_from_dict(document, base=path.parent.resolve(), source=path.resolve())
+        return case_from_dict(document, base=Path(base).resolve() if base is not None else path.parent.resolve(),
+                              source=path.resolve())
     except CaseError as error:
         raise CaseError(f"{path}: {error}") from None
 

@@ -1,32 +1,58 @@
-"""A whole run: seed, step, write frames and the series index, check health, write the summary.
+"""A whole run: seed (or resume), step, write frames, checkpoints and the series index, check health,
+write the summary.
 
 Frames are copied off the device at output time only, then written by a background thread while the
-device goes on stepping, so writing a frame holds the GPU up no longer than the copy takes.
+device goes on stepping, so writing a frame holds the GPU up no longer than the copy takes. The same thread
+writes the checkpoints, after the frames before them, so a checkpoint never lists a frame that is not on disk.
+
+What a run guarantees (docs/reliability.md):
+
+- every file it writes (frames, index, summary, checkpoint) appears complete or not at all (write, then
+  rename), so a killed process never leaves a half-written one;
+- a checkpoint every ``output.checkpoint_every`` frames and at the end; ``sph run --resume RUN_DIR`` continues
+  from it and writes the same frames, bit for bit, as a run that was never stopped (same backend and machine);
+- SIGINT or SIGTERM stops the run between steps, after a final frame and checkpoint (exit 128 + signal);
+- a blow-up (non-finite values, particles out of the domain) stops it with the step, time and particle
+  count, keeping the last good frame and a checkpoint of the last good state.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import shutil
+import signal
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .config import Case
-from .errors import SimulationDiverged, SphError
+import numpy as np
+
+from .config import Case, load_case
+from .errors import CheckpointError, OutputError, RunInterrupted, SimulationDiverged, SphError
 from .io.atomic import write_json_atomic
+from .io.checkpoint import Checkpoint, case_digest, checkpoint_path, read_checkpoint, write_checkpoint
 from .io.series import SeriesIndex
 from .io.vtk import write_frame
-from .solver import Solver
+from .seeding import seed_particles
+from .solver import Grid, Solver
+from .state import ParticleState
 
 FRAME_STEM = "particles"
+CASE_COPY = "case.toml"
+
+
+def frame_name(number: int) -> str:
+    return f"{FRAME_STEM}_{number:05d}.vtu"
 
 
 @dataclass
 class RunPlan:
-    """How many steps, and how often a frame is written."""
+    """How many steps (counted from the start of the run), and how often a frame is written."""
 
     total_steps: int
     steps_per_frame: int
@@ -35,47 +61,156 @@ class RunPlan:
     def for_case(cls, case: Case, steps: int | None = None, t_end: float | None = None) -> "RunPlan":
         dt = case.time.dt
         if steps is None:
-            steps = max(1, round((t_end if t_end is not None else case.time.end) / dt))
+            end = t_end if t_end is not None else case.time.end
+            if not (math.isfinite(end) and end > 0):
+                raise SphError(f"the end time must be a finite number of seconds > 0, got {end}")
+            steps = max(1, round(end / dt))
         if steps <= 0:
             raise SphError(f"the number of steps must be positive, got {steps}")
         return cls(total_steps=int(steps), steps_per_frame=max(1, round(case.output.interval / dt)))
+
+    def next_frame_step(self, step: int) -> int:
+        """The step of the first regular frame after ``step``: a multiple of steps_per_frame, or the end."""
+        return min((step // self.steps_per_frame + 1) * self.steps_per_frame, self.total_steps)
 
 
 def prepare_output_folder(out_dir: Path) -> Path:
     """Create ``out_dir`` and check that it can be written, with one clear message if not."""
     out_dir = Path(out_dir)
     try:
+        if out_dir.exists() and not out_dir.is_dir():
+            raise OutputError(f"cannot write to the output folder {out_dir}: it is a file, not a folder")
         out_dir.mkdir(parents=True, exist_ok=True)
-        probe = out_dir / ".write-test"
+        probe = out_dir / f".write-test.{os.getpid()}"
         probe.write_text("ok")
         probe.unlink()
     except OSError as error:
-        raise SphError(f"cannot write to the output folder {out_dir}: {error.strerror or error}") from None
+        raise OutputError(f"cannot write to the output folder {out_dir}: {error.strerror or error}") from None
     return out_dir
+
+
+# --------------------------------------------------------------------------------------------------------
+# Stopping on signals.
+
+
+class StopRequest:
+    """Turns SIGINT and SIGTERM into a request that the run loop honours between steps.
+
+    The handler only records the signal: the step in flight finishes, so the state stays consistent and can
+    be written out. A second SIGINT while stopping raises KeyboardInterrupt at once (the impatient Ctrl-C);
+    the files on disk stay valid because every one of them is written atomically.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signal_number: int | None = None
+        self._previous = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.signal_number is not None
+
+    def request(self, signal_number: int = signal.SIGINT) -> None:
+        if self.signal_number is None:
+            self.signal_number = int(signal_number)
+
+    def _handler(self, signal_number, frame):
+        if self.signal_number is not None and signal_number == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.request(signal_number)
+
+    def __enter__(self) -> "StopRequest":
+        if threading.current_thread() is threading.main_thread():  # handlers can only be set there
+            for number in self.SIGNALS:
+                self._previous[number] = signal.signal(number, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for number, previous in self._previous.items():
+            signal.signal(number, previous)
+        self._previous.clear()
+
+    @property
+    def signal_name(self) -> str:
+        return signal.Signals(self.signal_number).name if self.signal_number else "a stop request"
+
+
+class Pacer:
+    """Splits a frame's steps into pieces of about ``seconds`` of stepping, so a stop request is honoured
+    promptly even when a frame interval takes minutes. Piece sizes change only how often the host looks at
+    the stop flag, never the arithmetic of the steps."""
+
+    def __init__(self, seconds: float = 0.25):
+        self.seconds = seconds
+        self.rate: float | None = None  # steps per second, measured
+
+    def piece(self, remaining: int) -> int:
+        if self.rate is None:
+            return 1
+        fit = self.rate * self.seconds
+        if fit >= remaining:
+            return remaining
+        return max(1, 2 ** int(math.log2(max(fit, 1.0))))  # few distinct sizes (a GPU may cache graphs)
+
+    def record(self, steps: int, seconds: float) -> None:
+        self.rate = steps / max(seconds, 1e-9)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Background writing of frames and checkpoints.
 
 
 @dataclass
 class FrameWriter:
-    """Writes frames on a background thread, in order, and keeps the series index up to date."""
+    """Writes frames and checkpoints on one background thread, in submission order, and keeps the series
+    index up to date. After a failed write nothing more is written (a later checkpoint would otherwise list
+    a frame that is missing); the error is raised on the main thread at the next submit or at close."""
 
     directory: Path
     fields: tuple[str, ...]
+    frames: list[tuple[str, float]] = field(default_factory=list)  # submitted frames (main thread's view)
     index: SeriesIndex = field(init=False)
 
     def __post_init__(self):
         self.index = SeriesIndex(self.directory, FRAME_STEM)
+        self.index.frames = list(self.frames)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-writer")
         self._pending = []
+        self._failed = False
 
-    def submit(self, host_state, frame_number: int) -> None:
-        name = f"{FRAME_STEM}_{frame_number:05d}.vtu"
+    def _guarded(self, what: str, work):
+        def run():
+            if self._failed:
+                return
+            try:
+                work()
+            except OSError as error:
+                self._failed = True
+                raise OutputError(f"cannot write {what} in {self.directory}: {error.strerror or error}") from None
+            except BaseException:
+                self._failed = True
+                raise
+
+        self._pending.append(self._pool.submit(run))
+        self._collect(block=False)
+
+    def start(self) -> None:
+        """Write the index as it stands (a resumed run's truncated index) before any new frame."""
+        self._guarded("the series index", self.index.write)
+
+    def submit(self, host_state: ParticleState, number: int) -> None:
+        name = frame_name(number)
+        self.frames.append((name, host_state.time))
 
         def work():
             write_frame(self.directory / name, host_state.sorted_by_id(), self.fields)
             self.index.add(name, host_state.time)
 
-        self._pending.append(self._pool.submit(work))
-        self._collect(block=False)
+        self._guarded(name, work)
+
+    def checkpoint(self, checkpoint: Checkpoint) -> None:
+        self._guarded("the checkpoint", lambda: write_checkpoint(checkpoint_path(self.directory), checkpoint))
 
     def _collect(self, block: bool) -> None:
         still = []
@@ -93,20 +228,67 @@ class FrameWriter:
             self._pool.shutdown(wait=True)
 
 
+# --------------------------------------------------------------------------------------------------------
+# The run.
+
+
+@dataclass
+class _Progress:
+    """Bookkeeping of one invocation: what was last written."""
+
+    frames_counted: int                       # frames a continued run keeps (not an interrupt's extra one)
+    last_good: ParticleState | None = None    # host copy of the last state known to be good
+    last_good_frames: int = 0                 # frames_counted when last_good was taken
+    checkpoint_step: int | None = None        # step of the last checkpoint submitted
+
+
 def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end: float | None = None,
-             progress: bool = True) -> dict:
-    """Run ``case`` on ``backend``, writing into ``out_dir``; returns the summary (also summary.json)."""
+             progress: bool = True, resume: Checkpoint | None = None, stop: StopRequest | None = None) -> dict:
+    """Run ``case`` on ``backend``, writing into ``out_dir``; returns the summary (also summary.json).
+
+    ``resume`` is a checkpoint to continue from (``out_dir`` is then its run folder): the series index is cut
+    back to the checkpoint's frames and continued, and the run ends at the checkpoint's total step count
+    unless ``steps``/``t_end`` (counted from the start of the run) say otherwise. ``stop`` is the stop request
+    the loop watches (by default one wired to SIGINT and SIGTERM).
+
+    Raises :class:`RunInterrupted` after a stop request and :class:`SimulationDiverged` after a blow-up,
+    both once the frames, a checkpoint and summary.json are written.
+    """
     out_dir = prepare_output_folder(out_dir)
-    plan = RunPlan.for_case(case, steps, t_end)
-    if case.source is not None:
-        shutil.copyfile(case.source, out_dir / "case.toml")
-    solver = Solver(case, backend)
+    if resume is None:
+        plan = RunPlan.for_case(case, steps, t_end)
+        _start_fresh_folder(case, out_dir)
+        host = seed_particles(case)
+        digest = case_digest(case.source.read_bytes()) if case.source is not None else ""
+        case_dir = str(case.source.parent) if case.source is not None else ""
+    else:
+        plan = RunPlan(resume.total_steps, resume.steps_per_frame)
+        if steps is not None or t_end is not None:
+            plan = RunPlan(RunPlan.for_case(case, steps, t_end).total_steps, resume.steps_per_frame)
+        if plan.total_steps <= resume.step:
+            raise SphError(f"the run in {out_dir} is already at step {resume.step}; an end of "
+                           f"{plan.total_steps} steps (counted from the start of the run) leaves nothing to do")
+        host = resume.state
+        digest, case_dir = resume.case_sha256, resume.case_dir
+
+    grid = Grid.for_domain(case.domain.min, case.domain.max, case.fluid.support_radius)
+    free = getattr(backend, "free_device_bytes", None)
+    if callable(free):
+        from backends.memory import check_device_memory
+
+        check_device_memory(host.count, grid, free(), backend.dtype, backend.device_name())
+    solver = Solver(case, backend, state=host)
     if solver.host_terrain is not None:
         from .terrain import write_terrain_vts
 
         write_terrain_vts(solver.host_terrain, out_dir / "terrain.vts")
 
-    writer = FrameWriter(out_dir, case.output.fields)
+    writer = FrameWriter(out_dir, case.output.fields, frames=list(resume.frames) if resume else [])
+    record = _Progress(frames_counted=len(writer.frames))
+    if resume is not None:
+        record.last_good, record.last_good_frames = resume.state, len(resume.frames)
+        record.checkpoint_step = resume.step
+    start_step = solver.state.step
     summary = {
         "case": case.case.name,
         "case_file": str(case.source) if case.source else None,
@@ -115,82 +297,257 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
         "device": backend.device_name(),
         "particles": solver.state.count,
         "dt": case.time.dt,
+        "total_steps": plan.total_steps,
+        "resumed_from_step": start_step if resume is not None else None,
         "status": "running",
     }
-    bar = _progress_bar(plan.total_steps, progress)
+    every = case.output.checkpoint_every
+
+    def checkpoint(host_state: ParticleState, frames_counted: int) -> None:
+        writer.checkpoint(Checkpoint(
+            state=host_state, frames=tuple(writer.frames[:frames_counted]), total_steps=plan.total_steps,
+            steps_per_frame=plan.steps_per_frame, backend=backend.name, dtype=str(backend.dtype),
+            case_sha256=digest, case_dir=case_dir))
+        record.checkpoint_step = host_state.step
+
+    def write_regular_frame() -> None:
+        host_state = solver.host_state()
+        number = record.frames_counted
+        writer.submit(host_state, number)
+        record.frames_counted += 1
+        record.last_good, record.last_good_frames = host_state, record.frames_counted
+        if (number > 0 and number % every == 0) or host_state.step >= plan.total_steps:
+            checkpoint(host_state, record.frames_counted)
+
+    def check_health() -> None:
+        kept, since = "the last good frame is kept", None
+        if record.last_good is not None:
+            since = record.last_good.step
+            kept = f"a checkpoint of the state at step {since} (t = {record.last_good.time:.6g} s)"
+            if record.last_good_frames:
+                name, when = writer.frames[record.last_good_frames - 1]
+                kept = f"the last good frame {name} (t = {when:.6g} s) and " + kept
+            kept += f" are kept in {out_dir}"
+        with np.errstate(over="ignore", invalid="ignore"):  # a blown-up state overflows in its squares
+            _check_health(solver.diagnostics(), solver, kept, since)
+
+    stop = stop if stop is not None else StopRequest()
+    bar = _progress_bar(plan.total_steps, start_step, progress)
+    pacer = Pacer()
     stepping_seconds = 0.0
     wall_start = time.perf_counter()
-    frame_number = 0
+    ending_error = False
     try:
-        solver.refresh_fields()
-        writer.submit(solver.host_state(), frame_number)
-        done = 0
-        while done < plan.total_steps:
-            chunk = min(plan.steps_per_frame, plan.total_steps - done)
-            started = time.perf_counter()
-            solver.advance(chunk)
-            backend.synchronize()
-            stepping_seconds += time.perf_counter() - started
-            done += chunk
-            diagnostics = solver.diagnostics()
-            _check_health(diagnostics, solver)
-            frame_number += 1
-            writer.submit(solver.host_state(), frame_number)
-            if bar is not None:
-                bar.update(chunk)
-                bar.set_postfix_str(f"t={solver.state.time:.4f} s, {done / max(stepping_seconds, 1e-12):.1f} it/s")
+        with stop:
+            writer.start()
+            if resume is None:
+                solver.refresh_fields()
+                write_regular_frame()
+            while solver.state.step < plan.total_steps and not stop.requested:
+                target = plan.next_frame_step(solver.state.step)
+                while solver.state.step < target and not stop.requested:
+                    piece = pacer.piece(target - solver.state.step)
+                    started = time.perf_counter()
+                    solver.advance(piece)
+                    backend.synchronize()
+                    seconds = time.perf_counter() - started
+                    pacer.record(piece, seconds)
+                    stepping_seconds += seconds
+                    if bar is not None:
+                        bar.update(piece)
+                        done = solver.state.step - start_step
+                        bar.set_postfix_str(f"t={solver.state.time:.4f} s, "
+                                            f"{done / max(stepping_seconds, 1e-12):.1f} it/s")
+                check_health()
+                if solver.state.step == target:
+                    write_regular_frame()
+            if stop.requested and solver.state.step < plan.total_steps:
+                _stop_with_final_frame(solver, writer, record, checkpoint, stop, out_dir)
         summary["status"] = "completed"
     except SimulationDiverged as error:
-        summary["status"] = "diverged"
-        summary["error"] = str(error)
+        summary.update(status="diverged", error=str(error))
+        ending_error = True
+        _keep_last_good(record, checkpoint)
+        raise
+    except RunInterrupted as error:
+        summary.update(status="interrupted", error=str(error))
+        ending_error = True
+        raise
+    except KeyboardInterrupt:
+        message = (f"stopped at once by a second Ctrl-C at step {solver.state.step}; the frames and the "
+                   f"checkpoint written before it are kept in {out_dir}")
+        summary.update(status="interrupted", error=message)
+        ending_error = True
+        raise RunInterrupted(message, signal.SIGINT) from None
+    except BaseException as error:
+        summary["error"] = f"{type(error).__name__}: {error}"
+        ending_error = True
+        if not isinstance(error, SphError):
+            _keep_last_good(record, checkpoint)  # a device fault must not lose the last good state
         raise
     finally:
         if bar is not None:
             bar.close()
         try:
             writer.close()
-        finally:
-            steps_done = solver.state.step
-            summary.update({
-                "steps": steps_done,
-                "simulated_time": solver.state.time,
-                "frames": len(writer.index.frames),
-                "wall_time_s": time.perf_counter() - wall_start,
-                "stepping_time_s": stepping_seconds,
-                "iterations_per_second": steps_done / stepping_seconds if stepping_seconds > 0 else None,
-            })
-            if summary["status"] == "running":
-                summary["status"] = "failed"
-            try:
-                summary["diagnostics"] = solver.diagnostics()
-            except Exception:  # a broken device must not hide the original error
-                summary["diagnostics"] = None
-            write_json_atomic(out_dir / "summary.json", summary)
+        except Exception:
+            if not ending_error:  # otherwise the error that ended the run is the one to report
+                _write_summary(out_dir, summary, solver, writer, record, start_step, stepping_seconds,
+                               wall_start, status="failed")
+                raise
+        _write_summary(out_dir, summary, solver, writer, record, start_step, stepping_seconds, wall_start)
     return summary
 
 
-def _check_health(diagnostics: dict, solver: Solver) -> None:
-    """Stop with a diagnosis when values became non-finite or particles left the domain box."""
-    bad, out = diagnostics["non_finite"], diagnostics["out_of_domain"]
-    if bad or out:
-        what = []
-        if bad:
-            what.append(f"{bad} particle(s) with non-finite position, velocity or density")
-        if out:
-            what.append(f"{out} particle(s) outside the domain box")
-        raise SimulationDiverged(
-            f"the simulation blew up by step {solver.state.step} (t = {solver.state.time:.6g} s): "
-            + " and ".join(what)
-            + f"; the last good frame is kept. Max speed {diagnostics['max_speed']:.3g} m/s: "
-            "a smaller time step or a larger stiffness usually helps")
+def _start_fresh_folder(case: Case, out_dir: Path) -> None:
+    """Copy the case into the run folder and drop a checkpoint left by an earlier run there, so that a
+    later --resume can never continue another run's state."""
+    try:
+        stale = checkpoint_path(out_dir)
+        if stale.exists():
+            stale.unlink()
+        if case.source is not None and case.source.resolve() != (out_dir / CASE_COPY).resolve():
+            shutil.copyfile(case.source, out_dir / CASE_COPY)
+    except OSError as error:
+        raise OutputError(f"cannot prepare the run folder {out_dir}: {error.strerror or error}") from None
 
 
-def _progress_bar(total: int, enabled: bool):
+def _write_summary(out_dir, summary, solver, writer, record, start_step, stepping_seconds, wall_start,
+                   status: str | None = None) -> None:
+    steps_done = solver.state.step - start_step
+    summary.update({
+        "steps": solver.state.step,
+        "steps_this_run": steps_done,
+        "simulated_time": solver.state.time,
+        "frames": len(writer.index.frames),
+        "checkpoint_step": record.checkpoint_step,
+        "wall_time_s": time.perf_counter() - wall_start,
+        "stepping_time_s": stepping_seconds,
+        "iterations_per_second": steps_done / stepping_seconds if stepping_seconds > 0 else None,
+    })
+    if status is not None:
+        summary["status"] = status
+    if summary["status"] == "running":
+        summary["status"] = "failed"
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            summary["diagnostics"] = solver.diagnostics()
+    except Exception:  # a broken device must not hide the original error
+        summary["diagnostics"] = None
+    try:
+        write_json_atomic(out_dir / "summary.json", summary)
+    except OSError:
+        pass  # a disk refusing the summary must not hide the error that ended the run
+
+
+def _keep_last_good(record: _Progress, checkpoint) -> None:
+    """Checkpoint the last good state unless the last checkpoint already is that state."""
+    if record.last_good is not None and record.checkpoint_step != record.last_good.step:
+        try:
+            checkpoint(record.last_good, record.last_good_frames)
+        except SphError:
+            pass  # the writer already failed; its error is reported at close
+
+
+def _stop_with_final_frame(solver, writer, record: _Progress, checkpoint, stop: StopRequest, out_dir) -> None:
+    """After a stop request: a final frame of the current state (unless it was just written) and a
+    checkpoint, then :class:`RunInterrupted`.
+
+    A final frame between two regular frames is an extra frame: the checkpoint does not count it, so a
+    resumed run cuts it from the index and overwrites its file with the next regular frame, and the
+    resumed series equals the uninterrupted one.
+    """
+    state = solver.state
+    if record.last_good is None or record.last_good.step != state.step:
+        host_state = solver.host_state()
+        writer.submit(host_state, record.frames_counted)  # the extra frame
+        checkpoint(host_state, record.frames_counted)
+    elif record.checkpoint_step != state.step:
+        checkpoint(record.last_good, record.last_good_frames)
+    raise RunInterrupted(
+        f"stopped by {stop.signal_name} at step {state.step} (t = {state.time:.6g} s); wrote the last frame "
+        f"and a checkpoint in {out_dir}; continue with: sph run --resume {out_dir}", stop.signal_number)
+
+
+def _check_health(diagnostics: dict, solver: Solver, kept: str = "the last good frame is kept",
+                  since_step: int | None = None) -> None:
+    """Stop with a diagnosis when the state is no longer a simulation of a fluid.
+
+    Three signs, any one enough: a non-finite position, velocity or density; a particle outside the domain
+    box; a particle that moves farther than the support radius R in one step (|v| dt > R), which the method
+    cannot represent (it would skip its own neighbourhood) and which, with the walls clamping positions, is
+    how an explosion shows while the numbers are still finite. ``kept`` says what stays on disk;
+    ``since_step`` is the step of the last state known to be good.
+    """
+    params = solver.params
+    limit = params.support_radius / params.dt  # m/s
+    bad, out, vmax = diagnostics["non_finite"], diagnostics["out_of_domain"], diagnostics["max_speed"]
+    too_fast = 0
+    if not (math.isfinite(vmax) and vmax <= limit):
+        xp, v = solver.backend.xp, solver.state.velocity
+        speed2 = xp.sum(v * v, axis=1)
+        too_fast = int(solver.backend.to_numpy(xp.sum(~(speed2 <= limit * limit) & xp.all(xp.isfinite(v), axis=1))))
+    if not (bad or out or too_fast):
+        return
+    count = solver.state.count
+    what = []
+    if bad:
+        what.append(f"{bad} of {count} particles with non-finite position, velocity or density")
+    if out:
+        what.append(f"{out} of {count} particles outside the domain box")
+    if too_fast:
+        what.append(f"{too_fast} of {count} particles faster than support_radius / dt = {limit:.3g} m/s "
+                    f"(max speed {vmax:.3g} m/s)")
+    when = (f"between step {since_step} and step {solver.state.step}" if since_step is not None
+            else f"by step {solver.state.step}")
+    raise SimulationDiverged(
+        f"the simulation blew up {when} (t = {solver.state.time:.6g} s): " + " and ".join(what)
+        + f"; {kept}. A smaller time step or a larger stiffness usually helps")
+
+
+def _progress_bar(total: int, initial: int, enabled: bool):
     if not enabled:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="step", dynamic_ncols=True, mininterval=0.5)
+    return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, mininterval=0.5)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Resuming.
+
+
+def load_resume(run_dir: str | Path) -> tuple[Case, Checkpoint]:
+    """The case and checkpoint of a run folder, checked against each other.
+
+    The case is the run folder's copy (``case.toml``); relative paths in it (terrain images) resolve against
+    the folder of the original case file, recorded in the checkpoint.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise CheckpointError(f"cannot resume {run_dir}: no such run folder")
+    path = checkpoint_path(run_dir)
+    if not path.is_file():
+        raise CheckpointError(
+            f"cannot resume {run_dir}: it holds no checkpoint ({path.name}); a run writes one every "
+            "output.checkpoint_every frames, on Ctrl-C/SIGTERM and at the end. Start the case again instead")
+    checkpoint = read_checkpoint(path)
+    copy = run_dir / CASE_COPY
+    if not copy.is_file():
+        raise CheckpointError(f"cannot resume {run_dir}: its copy of the case ({CASE_COPY}) is missing")
+    if case_digest(copy.read_bytes()) != checkpoint.case_sha256:
+        raise CheckpointError(
+            f"cannot resume {run_dir}: {CASE_COPY} differs from the case the run was started with "
+            "(the checkpoint records its SHA-256); restore it, or start a new run with the changed case")
+    base = Path(checkpoint.case_dir) if checkpoint.case_dir else run_dir
+    case = load_case(copy, base=base)
+    if checkpoint.state.count == 0 or checkpoint.steps_per_frame != RunPlan.for_case(case).steps_per_frame:
+        raise CheckpointError(f"cannot resume {run_dir}: the checkpoint does not belong to its {CASE_COPY}")
+    return case, checkpoint
+
+
+# --------------------------------------------------------------------------------------------------------
+# Text for the terminal.
 
 
 def summary_text(summary: dict) -> str:
@@ -202,6 +559,8 @@ def summary_text(summary: dict) -> str:
         f"  {rate:.1f} iterations/s; wall time {summary['wall_time_s']:.2f} s; {summary['frames']} frames"
         if rate else f"  wall time {summary['wall_time_s']:.2f} s",
     ]
+    if summary.get("resumed_from_step") is not None:
+        lines.append(f"  resumed from step {summary['resumed_from_step']}")
     if d:
         lines.append(f"  density {d['min_density']:.1f}..{d['max_density']:.1f} kg/m^3, kinetic energy "
                      f"{d['kinetic_energy']:.4g} J, out of domain {d['out_of_domain']}")
@@ -212,5 +571,13 @@ def dump(summary: dict) -> str:
     return json.dumps(summary, indent=2)
 
 
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+
+
 def default_out_dir(case: Case) -> Path:
-    return Path(os.environ.get("SPH_RUNS", "runs")) / case.case.name
+    """runs/<case name> (or $SPH_RUNS/<case name>); the name must be a plain folder name."""
+    name = case.case.name
+    if not SAFE_NAME.fullmatch(name):
+        raise SphError(f"'case.name' = {name!r} cannot name an output folder (use letters, digits, '.', '-', "
+                       "'_'); rename the case or give --out")
+    return Path(os.environ.get("SPH_RUNS", "runs")) / name

@@ -1,4 +1,5 @@
-"""``sph run CASE.toml``: run a case and write its VTK series, summary and (later) checkpoints."""
+"""``sph run CASE.toml`` runs a case and writes its VTK series, summary and checkpoints;
+``sph run --resume RUN_DIR`` continues a stopped run from its last checkpoint."""
 
 from __future__ import annotations
 
@@ -7,16 +8,21 @@ from pathlib import Path
 
 from backends import get_backend
 
-from ..config import load_case
-from ..run import default_out_dir, run_case, summary_text
+from ..errors import SphError
+from ..run import default_out_dir, load_resume, run_case, summary_text
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("case", type=Path, help="the case file (TOML)")
-    parser.add_argument("--backend", choices=("auto", "numpy", "cupy"), default="auto",
-                        help="where to run (default: auto, the GPU where CuPy and a GPU work, else NumPy)")
+    parser.add_argument("case", type=Path, nargs="?", help="the case file (TOML)")
+    parser.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR",
+                        help="continue the run in RUN_DIR from its last checkpoint, to the end it was given "
+                             "(or to --steps/--t-end, counted from the start of the run)")
+    parser.add_argument("--backend", choices=("auto", "numpy", "cupy"), default=None,
+                        help="where to run (default: auto, the GPU where CuPy and a GPU work, else NumPy; "
+                             "with --resume, the backend the run was started on)")
     parser.add_argument("--dtype", choices=("float32", "float64"), default=None,
-                        help="floating type (default: float32 on the GPU, float64 on NumPy)")
+                        help="floating type (default: float32 on the GPU, float64 on NumPy; with --resume, "
+                             "the run's)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: runs/<case name>)")
     length = parser.add_mutually_exclusive_group()
     length.add_argument("--steps", type=int, default=None, help="number of steps (instead of the case's end time)")
@@ -25,11 +31,48 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
+    if args.resume is not None:
+        return _resume(args)
+    if args.case is None:
+        raise SphError("give a case file (sph run CASE.toml) or a run folder to continue (sph run --resume RUN_DIR)")
+    from ..config import load_case
+
     case = load_case(args.case)
-    backend = get_backend(args.backend, args.dtype)
     out_dir = args.out if args.out is not None else default_out_dir(case)
-    summary = run_case(case, backend, out_dir, steps=args.steps, t_end=args.t_end,
-                       progress=not args.no_progress and sys.stderr.isatty())
+    backend = get_backend(args.backend or "auto", args.dtype)
+    summary = run_case(case, backend, out_dir, steps=args.steps, t_end=args.t_end, progress=_progress(args))
+    _report(summary, out_dir)
+    return 0
+
+
+def _resume(args) -> int:
+    if args.case is not None:
+        raise SphError("--resume continues the case copied into the run folder: give no case file with it")
+    if args.out is not None:
+        raise SphError("--resume writes into the run folder it continues: give no --out with it")
+    run_dir = args.resume
+    case, checkpoint = load_resume(run_dir)
+    if args.steps is None and args.t_end is None and checkpoint.step >= checkpoint.total_steps:
+        print(f"the run in {run_dir} is complete (step {checkpoint.step} of {checkpoint.total_steps}); "
+              "give --steps or --t-end to run it further")
+        return 0
+    name, dtype = args.backend or checkpoint.backend, args.dtype or checkpoint.dtype
+    backend = get_backend(name, dtype)
+    if (backend.name, str(backend.dtype)) != (checkpoint.backend, checkpoint.dtype):
+        print(f"note: the run was started on {checkpoint.backend} ({checkpoint.dtype}) and continues on "
+              f"{backend.name} ({backend.dtype}): its frames will not equal an uninterrupted run's bit for bit",
+              file=sys.stderr)
+    print(f"resuming {run_dir} at step {checkpoint.step} (t = {checkpoint.time:.6g} s)", file=sys.stderr)
+    summary = run_case(case, backend, run_dir, steps=args.steps, t_end=args.t_end, progress=_progress(args),
+                       resume=checkpoint)
+    _report(summary, run_dir)
+    return 0
+
+
+def _progress(args) -> bool:
+    return not args.no_progress and sys.stderr.isatty()
+
+
+def _report(summary: dict, out_dir: Path) -> None:
     print(summary_text(summary))
     print(f"wrote {out_dir}/particles.pvd (open it in ParaView)")
-    return 0

@@ -1,0 +1,63 @@
+"""How much device memory a run needs, estimated before anything is allocated.
+
+A GPU backend calls :func:`check_device_memory` with the free memory the driver reports (for CuPy,
+``cupy.cuda.runtime.memGetInfo()[0]``), or exposes ``free_device_bytes()`` so that ``sph run`` makes the check
+before uploading the particles. Either way a case too large for the GPU stops with one message saying how much
+it needs and how much is free, instead of a CUDA out-of-memory error halfway through allocation.
+
+The estimate is deliberately generous (an upper bound for the layout the backends use), since running out of
+memory late costs more than refusing a case that would just have fitted:
+
+per particle  2 x (11 floats + int32 id)   the state (position 3, velocity 3, density, pressure,
+                                           acceleration 3) and a second buffer to reorder it by cell
+              + 3 x int64                  cell hash, sort order, sorted hashes
+              + 16 B                       radix-sort scratch (keys and values, double-buffered)
+              + 4 B                        health flags
+per cell      2 x int64                    first particle and count of each cell of the neighbour grid
+fixed         64 MiB                       kernels, CUDA graphs, memory-pool granularity
+all times     1.25                         fragmentation of the memory pool
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sph.errors import DeviceMemoryError
+
+FIXED_BYTES = 64 * 2**20
+MARGIN = 1.25
+CELL_BYTES = 2 * 8
+
+
+def bytes_per_particle(dtype="float32") -> int:
+    """Device bytes per particle (before the margin) for float type ``dtype``."""
+    size = np.dtype(dtype).itemsize
+    return 2 * (11 * size + 4) + 3 * 8 + 16 + 4
+
+
+def estimate_device_bytes(count: int, grid, dtype="float32") -> int:
+    """Device bytes needed for ``count`` particles on ``grid`` (a :class:`sph.solver.Grid`) in ``dtype``."""
+    cells = math.prod(grid.dims)
+    return int(MARGIN * (count * bytes_per_particle(dtype) + cells * CELL_BYTES + FIXED_BYTES))
+
+
+def _gib(value: float) -> str:
+    return f"{value / 2**30:.2f} GiB"
+
+
+def check_device_memory(count: int, grid, free_bytes: int, dtype="float32", device: str = "the GPU") -> int:
+    """Raise :class:`DeviceMemoryError` when ``count`` particles on ``grid`` would not fit in ``free_bytes``.
+
+    Returns the estimate in bytes when they fit.
+    """
+    need = estimate_device_bytes(count, grid, dtype)
+    if need > free_bytes:
+        cells = math.prod(grid.dims)
+        raise DeviceMemoryError(
+            f"{count:,} particles on a grid of {cells:,} cells need about {_gib(need)} on {device} "
+            f"(estimate: {bytes_per_particle(dtype)} B per particle in {np.dtype(dtype).name}, {CELL_BYTES} B per "
+            f"cell, {FIXED_BYTES // 2**20} MiB fixed, x{MARGIN}), but only {_gib(free_bytes)} is free; use fewer "
+            "particles (a larger fluid.spacing or fluid.particle_mass), a smaller domain, or the NumPy backend")
+    return need

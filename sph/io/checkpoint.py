@@ -1,0 +1,188 @@
+"""Checkpoints: the exact state of a run, to continue it later as if it had never stopped.
+
+A checkpoint is one ``.npz`` file (a zip of ``.npy`` arrays; never a pickle, and loaded with
+``allow_pickle=False``, so reading one executes nothing). It holds
+
+- the particle arrays exactly as the backend held them: rows in the backend's current order (a GPU backend
+  may sort particles by cell) and in its dtype, so that the next step sums neighbours in the same order and
+  rounds the same way as an uninterrupted run;
+- where the run stood: step, simulated time, and the frames of the series index that the continued run keeps
+  (their file names and times);
+- what the run was asked: the total number of steps, the steps per frame, the backend name and dtype, and a
+  SHA-256 of the case text, so that a changed case copy is noticed instead of silently mixed in.
+
+It is written to a sibling file, flushed to disk and renamed over the previous one, so at every moment the
+run folder holds one complete checkpoint (the previous or the new one), whatever kills the process.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CheckpointError
+from ..state import ParticleState
+from .atomic import atomic_path
+
+CHECKPOINT_NAME = "checkpoint.npz"
+FORMAT_VERSION = 1
+FLOAT_ARRAYS = ("position", "velocity", "density", "pressure", "acceleration")
+SHAPES = {"position": 3, "velocity": 3, "acceleration": 3, "density": None, "pressure": None, "id": None}
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A run's state and bookkeeping at one step.
+
+    state:           host ParticleState, rows in the backend's order, float arrays in ``dtype``, id int32
+    frames:          ((file name, simulated time in s), ...) of the index entries the continued run keeps
+    total_steps:     the step at which the run ends (counted from the start of the run)
+    steps_per_frame: steps between regular output frames
+    backend, dtype:  where the state was computed ('numpy', 'cupy'; 'float32', 'float64')
+    case_sha256:     hex digest of the case text the run was started with
+    case_dir:        folder of the original case file (relative paths in the case resolve against it)
+    """
+
+    state: ParticleState
+    frames: tuple[tuple[str, float], ...]
+    total_steps: int
+    steps_per_frame: int
+    backend: str
+    dtype: str
+    case_sha256: str
+    case_dir: str
+
+    @property
+    def step(self) -> int:
+        return self.state.step
+
+    @property
+    def time(self) -> float:
+        return self.state.time
+
+
+def case_digest(text: bytes) -> str:
+    return hashlib.sha256(text).hexdigest()
+
+
+def checkpoint_path(run_dir: str | Path) -> Path:
+    return Path(run_dir) / CHECKPOINT_NAME
+
+
+def write_checkpoint(path: str | Path, checkpoint: Checkpoint) -> None:
+    """Write ``checkpoint`` to ``path`` atomically (temporary sibling, fsync, rename, fsync of the folder)."""
+    path = Path(path)
+    state = checkpoint.state
+    names = [name for name, _ in checkpoint.frames]
+    arrays = {name: np.asarray(state.arrays()[name]) for name in ParticleState.ARRAYS}
+    arrays.update(
+        format_version=np.int64(FORMAT_VERSION),
+        step=np.int64(state.step),
+        time=np.float64(state.time),
+        total_steps=np.int64(checkpoint.total_steps),
+        steps_per_frame=np.int64(checkpoint.steps_per_frame),
+        frame_names=np.array(names, dtype=str) if names else np.zeros(0, dtype="U1"),
+        frame_times=np.array([t for _, t in checkpoint.frames], dtype=np.float64),
+        backend=np.str_(checkpoint.backend),
+        dtype=np.str_(checkpoint.dtype),
+        case_sha256=np.str_(checkpoint.case_sha256),
+        case_dir=np.str_(checkpoint.case_dir),
+    )
+    with atomic_path(path) as temporary:
+        with open(temporary, "wb") as stream:
+            np.savez(stream, **arrays)  # a file object: np.savez would append ".npz" to a temporary's name
+            stream.flush()
+            os.fsync(stream.fileno())
+    _fsync_directory(path.parent)
+
+
+def _fsync_directory(directory: Path) -> None:
+    """Make the rename itself durable (matters after a power cut, not after a killed process)."""
+    try:
+        descriptor = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(descriptor)
+    except OSError:
+        pass
+    finally:
+        os.close(descriptor)
+
+
+def read_checkpoint(path: str | Path) -> Checkpoint:
+    """Load and check a checkpoint; any problem is a :class:`CheckpointError` naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint in {path.parent} (expected {path.name})")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            contents = {name: data[name] for name in data.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
+        # ValueError includes "Object arrays cannot be loaded when allow_pickle=False".
+        raise CheckpointError(f"{path} is not a readable checkpoint: {error}") from None
+    try:
+        return _from_arrays(contents)
+    except (KeyError, ValueError, TypeError) as error:
+        raise CheckpointError(f"{path} is not a valid checkpoint: {error}") from None
+
+
+def _scalar(contents: dict, name: str, kind: type):
+    value = contents[name]
+    if value.shape != ():
+        raise ValueError(f"'{name}' must be a scalar, has shape {value.shape}")
+    if kind is str:
+        if value.dtype.kind != "U":
+            raise ValueError(f"'{name}' must be text, has dtype {value.dtype}")
+        return str(value)
+    if kind is int and value.dtype.kind not in "iu":
+        raise ValueError(f"'{name}' must be an integer, has dtype {value.dtype}")
+    return kind(value)
+
+
+def _from_arrays(contents: dict) -> Checkpoint:
+    missing = [name for name in (*ParticleState.ARRAYS, "format_version", "step", "time", "total_steps",
+                                 "steps_per_frame", "frame_names", "frame_times", "backend", "dtype",
+                                 "case_sha256", "case_dir") if name not in contents]
+    if missing:
+        raise KeyError("missing " + ", ".join(missing))
+    version = _scalar(contents, "format_version", int)
+    if version != FORMAT_VERSION:
+        raise ValueError(f"format version {version}; this program reads version {FORMAT_VERSION}")
+    dtype = _scalar(contents, "dtype", str)
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"unknown dtype '{dtype}'")
+    count = len(contents["id"])
+    for name, width in SHAPES.items():
+        array = contents[name]
+        shape = (count, width) if width else (count,)
+        if array.shape != shape:
+            raise ValueError(f"'{name}' has shape {array.shape}, expected {shape}")
+        expected = np.int32 if name == "id" else np.dtype(dtype)
+        if array.dtype != expected:
+            raise ValueError(f"'{name}' has dtype {array.dtype}, expected {np.dtype(expected)}")
+    if count == 0:
+        raise ValueError("it holds no particle")
+    names, times = contents["frame_names"], contents["frame_times"]
+    if names.ndim != 1 or names.shape != times.shape or (len(names) and names.dtype.kind != "U"):
+        raise ValueError("the frame list is malformed")
+    state = ParticleState(**{name: contents[name] for name in ParticleState.ARRAYS},
+                          time=_scalar(contents, "time", float), step=_scalar(contents, "step", int))
+    checkpoint = Checkpoint(
+        state=state,
+        frames=tuple((str(n), float(t)) for n, t in zip(names, times)),
+        total_steps=_scalar(contents, "total_steps", int),
+        steps_per_frame=_scalar(contents, "steps_per_frame", int),
+        backend=_scalar(contents, "backend", str),
+        dtype=dtype,
+        case_sha256=_scalar(contents, "case_sha256", str),
+        case_dir=_scalar(contents, "case_dir", str),
+    )
+    if checkpoint.step < 0 or checkpoint.total_steps <= 0 or checkpoint.steps_per_frame <= 0:
+        raise ValueError("negative or zero step counts")
+    return checkpoint
