@@ -411,7 +411,11 @@ class Scene:
             terrain = self.pv.read(str(path))
         except Exception as error:  # VTK's readers raise several types on a damaged file
             raise SphError(f"cannot read the terrain {path}: {error}") from None
-        surface = terrain.extract_surface() if terrain.n_cells else terrain
+        # Smooth shading wants a surface (pyvista's own conversion of a structured grid draws nothing).
+        try:
+            surface = terrain.extract_surface(algorithm="dataset_surface")
+        except TypeError:  # pyvista before the `algorithm` keyword
+            surface = terrain.extract_surface()
         self.plotter.add_mesh(surface, color="#c9b48f", smooth_shading=True, specular=0.1, ambient=0.15,
                               show_scalar_bar=False)
         self._extend_bounds(np.asarray(terrain.points))
@@ -425,7 +429,7 @@ class Scene:
         normal[up] = 1.0
         sizes = [high[a] - low[a] for a in range(3) if a != up]
         floor = self.pv.Plane(center=centre, direction=normal, i_size=sizes[0], j_size=sizes[1])
-        self.plotter.add_mesh(floor, color="#d9d4c7", ambient=0.2)
+        self.plotter.add_mesh(floor, color="#d2d4d8", ambient=0.2)
 
     def _extend_bounds(self, points: np.ndarray) -> None:
         low, high = points.min(axis=0), points.max(axis=0)
@@ -459,17 +463,19 @@ class Scene:
         pv = self.pv
         cloud = pv.PolyData(particles.position)
         cloud[self.field.name] = particles.scalar(self.view.color)
+        font = self.view.size[1] / 800  # text scales with the picture's height
         actor = self.plotter.add_mesh(
             cloud, name="particles", scalars=self.field.name, cmap=self.field.cmap, clim=self.clim,
             style="points_gaussian", render_points_as_spheres=True, emissive=False,
             scalar_bar_args={"title": self.field.title, "vertical": True, "position_x": 0.86,
-                             "position_y": 0.2, "height": 0.6, "width": 0.06, "color": "black",
-                             "title_font_size": 18, "label_font_size": 15, "fmt": "%.3g", "n_labels": 5})
+                             "position_y": 0.2, "height": 0.6, "width": 0.05, "color": "black",
+                             "title_font_size": max(8, round(18 * font)), "label_font_size": max(7, round(15 * font)),
+                             "fmt": "%.3g", "n_labels": 5})
         actor.mapper.scale_factor = 0.5 * self.spacing  # a splat of one particle spacing across
         caption = f"t = {time:.3f} s" if np.isfinite(time) else ""
-        self.plotter.add_text(caption, position="upper_left", font_size=14, color="black", name="time")
+        self.plotter.add_text(caption, position="upper_left", font_size=max(6, round(14 * font)), color="black", name="time")
         if self.run.name:
-            self.plotter.add_text(self.run.name, position="lower_left", font_size=9, color="#44505e", name="case")
+            self.plotter.add_text(self.run.name, position="lower_left", font_size=max(5, round(9 * font)), color="#44505e", name="case")
         self.plotter.render()
         return np.asarray(self.plotter.screenshot(return_img=True))[..., :3].copy()
 
