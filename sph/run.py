@@ -141,8 +141,10 @@ class Pacer:
     promptly even when a frame interval takes minutes. Piece sizes change only how often the host looks at
     the stop flag, never the arithmetic of the steps."""
 
-    def __init__(self, seconds: float = 0.25):
-        self.seconds = seconds
+    SECONDS = 0.25  # target wall time of one piece
+
+    def __init__(self, seconds: float | None = None):
+        self.seconds = self.SECONDS if seconds is None else seconds
         self.rate: float | None = None  # steps per second, measured
 
     def piece(self, remaining: int) -> int:

@@ -1,0 +1,400 @@
+"""Nothing lost under faults and interrupts: checkpoints, --resume bit for bit, SIGINT/SIGTERM, blow-ups.
+
+The reference of each resume test is an uninterrupted run of the same case on the same backend: a resumed
+run must write the same frames, array for array, bit for bit, and end in the same checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import xml.etree.ElementTree as ElementTree
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+
+from backends import get_backend
+from backends.memory import bytes_per_particle, check_device_memory, estimate_device_bytes
+from backends.numpy_ref import NumpyBackend, build_cell_table
+from sph import cli
+from sph.errors import CheckpointError, DeviceMemoryError, RunInterrupted, SimulationDiverged
+from sph.io.checkpoint import Checkpoint, read_checkpoint, write_checkpoint
+from sph.run import Pacer, StopRequest, load_resume, run_case
+from sph.solver import Grid
+from sph.state import ParticleState
+
+REPO = Path(__file__).resolve().parent.parent
+
+# A block of 5 x 5 x 5 particles sliding into a wall: 125 particles, about a millisecond a step.
+TINY = {
+    "case": {"name": "tiny"},
+    "fluid": {"rest_density": 1000.0, "spacing": 0.01, "stiffness": 16.0, "viscosity": 1.0,
+              "support_radius": 0.02},
+    "body": [{"shape": "box", "min": [0.0, 0.0, 0.0], "max": [0.05, 0.05, 0.05], "velocity": [0.3, 0.0, 0.0]}],
+    "domain": {"min": [0.0, 0.0, 0.0], "max": [0.1, 0.1, 0.1]},
+    "time": {"dt": 0.0005, "end": 0.02},          # 40 steps
+    "output": {"interval": 0.0025, "checkpoint_every": 3},  # a frame every 5 steps
+}
+
+
+def toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    return "[" + ", ".join(toml_value(v) for v in value) + "]"
+
+
+def case_text(document: dict) -> str:
+    """TOML text of a case document (tables of scalars and arrays; 'body' as an array of tables)."""
+    lines = []
+    for section, table in document.items():
+        for entry in (table if section == "body" else [table]):
+            lines.append(f"[[{section}]]" if section == "body" else f"[{section}]")
+            lines += [f"{key} = {toml_value(value)}" for key, value in entry.items()]
+            lines.append("")
+    return "\n".join(lines)
+
+
+def write_case(path: Path, changes: dict | None = None) -> Path:
+    """TINY with ``changes`` merged section by section, written to ``path``."""
+    document = {section: (list(table) if section == "body" else dict(table)) for section, table in TINY.items()}
+    for section, values in (changes or {}).items():
+        if section == "body":
+            document["body"] = values
+        else:
+            document.setdefault(section, {}).update(values)
+    path.write_text(case_text(document))
+    return path
+
+
+class ReorderingBackend(NumpyBackend):
+    """The reference with the state's rows sorted by cell at every grid build, as a GPU backend may do.
+
+    Summation order then depends on the row order, so a resume that does not restore the rows exactly as
+    they were would not round the same way as the uninterrupted run."""
+
+    name = "numpy"
+
+    def build_grid(self, state, grid, workspace):
+        order = build_cell_table(state.position, grid).order
+        for name in ParticleState.ARRAYS:
+            array = getattr(state, name)
+            array[...] = array[order]
+        super().build_grid(state, grid, workspace)
+
+
+class StopAtStep:
+    """Wraps a backend; once ``step`` steps have run, it signals this process (or just requests a stop)."""
+
+    def __init__(self, backend, step: int, signal_number: int | None):
+        self._backend, self.step, self.signal_number = backend, step, signal_number
+        self.stop = StopRequest()
+        self.taken = 0
+
+    def __getattr__(self, name):
+        return getattr(self._backend, name)
+
+    def repeat(self, stages, steps):
+        for _ in range(steps):
+            stages()
+            self.taken += 1
+            if self.taken == self.step:
+                if self.signal_number is None:
+                    self.stop.request()
+                else:
+                    os.kill(os.getpid(), self.signal_number)  # caught by run_case's handler
+
+
+def read_series(run: Path) -> list[tuple[str, float]]:
+    """The .series entries, after checking the .pvd lists the same files and times and all exist."""
+    series = json.loads((run / "particles.vtu.series").read_text())
+    entries = [(f["name"], f["time"]) for f in series["files"]]
+    datasets = ElementTree.parse(run / "particles.pvd").getroot().findall("./Collection/DataSet")
+    assert [(d.get("file"), float(d.get("timestep"))) for d in datasets] == entries
+    for name, _ in entries:
+        assert (run / name).is_file(), name
+    assert not list(run.glob(".*.tmp")), "a temporary file was left behind"
+    return entries
+
+
+def assert_same_runs(a: Path, b: Path) -> None:
+    """Same index, same frames (every array bit for bit), same final checkpoint."""
+    entries = read_series(a)
+    assert read_series(b) == entries
+    for name, _ in entries:
+        frame_a, frame_b = meshio.read(a / name), meshio.read(b / name)
+        np.testing.assert_array_equal(frame_a.points, frame_b.points, err_msg=name)
+        assert set(frame_a.point_data) == set(frame_b.point_data)
+        for key, values in frame_a.point_data.items():
+            assert values.dtype == frame_b.point_data[key].dtype
+            np.testing.assert_array_equal(values, frame_b.point_data[key], err_msg=f"{name}: {key}")
+    with np.load(a / "checkpoint.npz") as ca, np.load(b / "checkpoint.npz") as cb:
+        assert set(ca.files) == set(cb.files)
+        for key in ca.files:
+            if key != "case_dir":
+                assert ca[key].dtype == cb[key].dtype, key
+                np.testing.assert_array_equal(ca[key], cb[key], err_msg=key)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Checkpoint files.
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_checkpoint_round_trip_is_exact(tmp_path, dtype):
+    rng = np.random.default_rng(1)
+    n = 50
+    state = ParticleState(
+        position=rng.random((n, 3)).astype(dtype), velocity=rng.normal(size=(n, 3)).astype(dtype),
+        density=rng.random(n).astype(dtype), pressure=rng.normal(size=n).astype(dtype),
+        acceleration=rng.normal(size=(n, 3)).astype(dtype), id=rng.permutation(n).astype(np.int32),
+        time=0.0125, step=25)
+    written = Checkpoint(state=state, frames=(("particles_00000.vtu", 0.0), ("particles_00001.vtu", 0.0125)),
+                         total_steps=100, steps_per_frame=25, backend="numpy", dtype=dtype,
+                         case_sha256="ab" * 32, case_dir="/somewhere")
+    path = tmp_path / "checkpoint.npz"
+    write_checkpoint(path, written)
+    read = read_checkpoint(path)
+    for name in ParticleState.ARRAYS:
+        assert getattr(read.state, name).dtype == getattr(state, name).dtype
+        np.testing.assert_array_equal(getattr(read.state, name), getattr(state, name))  # row order kept
+    assert (read.step, read.time, read.frames) == (25, 0.0125, written.frames)
+    assert (read.total_steps, read.steps_per_frame, read.backend, read.dtype) == (100, 25, "numpy", dtype)
+    assert (read.case_sha256, read.case_dir) == (written.case_sha256, written.case_dir)
+    with np.load(path, allow_pickle=False) as data:  # nothing in it needs a pickle
+        assert all(data[name].dtype != object for name in data.files)
+    assert list(tmp_path.iterdir()) == [path]  # the temporary sibling is gone
+
+
+def test_damaged_checkpoints_are_refused_with_a_message(tmp_path):
+    path = tmp_path / "checkpoint.npz"
+    np.savez(path, position=np.array([{"a": 1}], dtype=object))  # a pickled object: never loaded
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        read_checkpoint(path)
+    path.write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        read_checkpoint(path)
+    np.savez(path, position=np.zeros((3, 3)))
+    with pytest.raises(CheckpointError, match="missing"):
+        read_checkpoint(path)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Resume equals an uninterrupted run.
+
+
+@pytest.mark.parametrize("backend_class, dtype, stop_step, signal_number", [
+    (NumpyBackend, "float64", 17, signal.SIGINT),    # mid-frame: an extra frame, cut on resume
+    (ReorderingBackend, "float32", 17, signal.SIGTERM),
+    (ReorderingBackend, "float64", 30, None),        # on a frame and a checkpoint boundary
+])
+def test_resume_after_a_stop_writes_the_same_frames_bit_for_bit(tmp_path, monkeypatch, backend_class, dtype,
+                                                                stop_step, signal_number):
+    monkeypatch.setattr(Pacer, "SECONDS", 0.0)  # one step per piece: the stop lands exactly on stop_step
+    case_file = write_case(tmp_path / "tiny.toml")
+    from sph.config import load_case
+
+    case = load_case(case_file)
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    run_case(case, backend_class(dtype), straight, progress=False)
+
+    backend = StopAtStep(backend_class(dtype), stop_step, signal_number)
+    with pytest.raises(RunInterrupted) as caught:
+        run_case(case, backend, stopped, progress=False, stop=backend.stop)
+    assert caught.value.exit_code == 128 + (signal_number or signal.SIGINT)
+    assert f"at step {stop_step}" in str(caught.value) and "--resume" in str(caught.value)
+    # The interrupted folder is valid on its own: index complete up to the final frame, a checkpoint of it.
+    entries = read_series(stopped)
+    assert entries[-1][1] == pytest.approx(stop_step * 0.0005)
+    summary = json.loads((stopped / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["steps"] == stop_step
+    checkpoint = read_checkpoint(stopped / "checkpoint.npz")
+    assert checkpoint.step == stop_step and checkpoint.total_steps == 40
+    assert len(checkpoint.frames) == stop_step // 5 + 1  # the regular frames only
+    assert checkpoint.state.position.dtype == np.dtype(dtype)
+
+    resumed_case, resumed_from = load_resume(stopped)
+    summary = run_case(resumed_case, backend_class(dtype), stopped, progress=False, resume=resumed_from)
+    assert summary["status"] == "completed" and summary["resumed_from_step"] == stop_step
+    assert_same_runs(straight, stopped)
+
+
+def test_resume_from_rows_in_another_order_would_differ(tmp_path, monkeypatch):
+    """The control of the test above: the same state with its rows in another order (what a checkpoint
+    that did not keep the backend's order would restore) sums neighbours in another order and rounds
+    differently, so the bit-for-bit comparison can fail."""
+    monkeypatch.setattr(Pacer, "SECONDS", 0.0)
+    from sph.config import load_case
+
+    case = load_case(write_case(tmp_path / "tiny.toml"))
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    run_case(case, ReorderingBackend("float64"), straight, progress=False)
+    backend = StopAtStep(ReorderingBackend("float64"), 17, None)
+    with pytest.raises(RunInterrupted):
+        run_case(case, backend, stopped, progress=False, stop=backend.stop)
+    resumed_case, checkpoint = load_resume(stopped)
+    rows = np.random.default_rng(0).permutation(checkpoint.state.count)
+    shuffled = Checkpoint(**{**checkpoint.__dict__, "state": checkpoint.state.map_arrays(lambda a: a[rows])})
+    run_case(resumed_case, ReorderingBackend("float64"), stopped, progress=False, resume=shuffled)
+    with pytest.raises(AssertionError):
+        assert_same_runs(straight, stopped)
+
+
+def test_resume_through_the_command_line_reaches_the_original_end(tmp_path, capsys):
+    case_file = write_case(tmp_path / "tiny.toml")
+    run = tmp_path / "run"
+    assert cli.main(["run", str(case_file), "--out", str(run), "--backend", "numpy", "--steps", "12",
+                     "--no-progress"]) == 0
+    assert cli.main(["run", "--resume", str(run)]) == 0
+    assert "is complete" in capsys.readouterr().out
+    assert cli.main(["run", "--resume", str(run), "--t-end", "0.01", "--no-progress"]) == 0  # 20 steps in all
+    summary = json.loads((run / "summary.json").read_text())
+    assert (summary["steps"], summary["resumed_from_step"]) == (20, 12)
+    times = [t for _, t in read_series(run)]
+    np.testing.assert_allclose(times, [0.0, 0.0025, 0.005, 0.006, 0.0075, 0.01])  # the first run's end stays
+
+
+def test_second_ctrl_c_stops_at_once_and_leaves_valid_files(tmp_path):
+    from sph.config import load_case
+
+    case = load_case(write_case(tmp_path / "tiny.toml"))
+
+    class TwoSignals(StopAtStep):
+        def repeat(self, stages, steps):
+            for _ in range(steps):
+                stages()
+                self.taken += 1
+                if self.taken in (self.step, self.step + 1):
+                    os.kill(os.getpid(), signal.SIGINT)
+
+    backend = TwoSignals(NumpyBackend(), 12, signal.SIGINT)
+    with pytest.raises(RunInterrupted, match="at once"):
+        run_case(case, backend, tmp_path / "run", progress=False, stop=backend.stop)
+    entries = read_series(tmp_path / "run")
+    assert len(entries) >= 1
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["status"] == "interrupted"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Real signals from outside, to the command line.
+
+
+def _wait_for_frames(run: Path, count: int, process: subprocess.Popen, timeout: float = 60.0) -> None:
+    series = run / "particles.vtu.series"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            pytest.fail(f"the run ended before it was signalled: {process.communicate()}")
+        try:
+            if len(json.loads(series.read_text())["files"]) >= count:
+                return
+        except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            pass  # not written yet (it is replaced atomically, so never half-written)
+        time.sleep(0.02)
+    pytest.fail("no frames appeared")
+
+
+@pytest.mark.parametrize("signal_number", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_to_sph_run_writes_final_frame_and_checkpoint(tmp_path, signal_number):
+    case_file = write_case(tmp_path / "tiny.toml", {"output": {"interval": 0.005, "checkpoint_every": 1000}})
+    run = tmp_path / "run"
+    steps = "1200"  # about a second of stepping: long enough to be signalled after its third frame
+    command = [sys.executable, "-m", "sph", "run", str(case_file), "--backend", "numpy", "--out", str(run),
+               "--steps", steps, "--no-progress"]
+    process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for_frames(run, 3, process)
+    process.send_signal(signal_number)
+    out, err = process.communicate(timeout=60)
+    assert process.returncode == 128 + signal_number, err
+    name = signal.Signals(signal_number).name
+    assert f"sph run: error: stopped by {name} at step" in err and "Traceback" not in err
+    assert f"sph run --resume {run}" in err
+    entries = read_series(run)
+    checkpoint = read_checkpoint(run / "checkpoint.npz")  # written although checkpoint_every was not reached
+    assert entries[-1][1] == pytest.approx(checkpoint.time)
+    assert json.loads((run / "summary.json").read_text())["status"] == "interrupted"
+    if signal_number == signal.SIGINT:
+        return
+    # The resumed run reaches the original end and equals a run that was never stopped.
+    resumed = subprocess.run([sys.executable, "-m", "sph", "run", "--resume", str(run), "--no-progress"],
+                             cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert resumed.returncode == 0, resumed.stderr
+    straight = tmp_path / "straight"
+    assert cli.main(["run", str(case_file), "--backend", "numpy", "--out", str(straight), "--steps", steps,
+                     "--no-progress"]) == 0
+    assert_same_runs(straight, run)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Blow-ups.
+
+
+def test_blow_up_names_step_time_and_particles_and_keeps_the_last_good_state(tmp_path, capsys):
+    """dt ten times the Courant limit (allowed explicitly): the block explodes within a few steps."""
+    case_file = write_case(tmp_path / "blow.toml", {"time": {"dt": 0.005, "end": 0.5,
+                                                             "ignore_stability_limits": True},
+                                                    "output": {"interval": 0.005}})
+    run = tmp_path / "run"
+    code = cli.main(["run", str(case_file), "--backend", "numpy", "--out", str(run), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == SimulationDiverged.exit_code == 3
+    assert err.count("\n") == 1 and err.startswith("sph run: error: the simulation blew up between step ")
+    assert "(t = " in err and " of 125 particles " in err
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "diverged" and "blew up" in summary["error"]
+    entries = read_series(run)
+    last_name, last_time = entries[-1]
+    assert f"the last good frame {last_name} (t = {last_time:.6g} s)" in err
+    checkpoint = read_checkpoint(run / "checkpoint.npz")
+    assert checkpoint.time == pytest.approx(last_time) and len(checkpoint.frames) == len(entries)
+    assert np.all(np.isfinite(checkpoint.state.position)) and np.all(np.isfinite(checkpoint.state.velocity))
+    frame = meshio.read(run / last_name)
+    assert np.all(np.isfinite(frame.points))
+    assert summary["steps"] > checkpoint.step  # it went on past the good state, and stopped
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Device memory, estimated before allocating.
+
+
+def test_device_memory_estimate_and_check():
+    grid = Grid.for_domain((0, 0, 0), (1, 1, 1), 0.01)  # 10^6 cells
+    one = estimate_device_bytes(10**6, grid)
+    two = estimate_device_bytes(2 * 10**6, grid)
+    assert two - one == pytest.approx(1.25 * 10**6 * bytes_per_particle("float32"), rel=1e-9)
+    assert estimate_device_bytes(10**6, grid, "float64") > one
+    # At least the state twice over (11 floats and an int32 id per particle, and a reordering copy).
+    assert bytes_per_particle("float32") >= 2 * (11 * 4 + 4)
+    assert check_device_memory(10**6, grid, free_bytes=80 * 2**30) == one
+    with pytest.raises(DeviceMemoryError, match=r"1,000,000 particles .* need about 0\.\d\d GiB .* only 0\.10 GiB"):
+        check_device_memory(10**6, grid, free_bytes=int(0.1 * 2**30))
+
+
+def test_run_refuses_a_case_too_large_for_the_device_before_allocating(tmp_path, monkeypatch, capsys):
+    class SmallGpu(NumpyBackend):
+        def free_device_bytes(self):
+            return 2**20  # 1 MiB free
+
+        def allocate(self, *args):
+            raise AssertionError("allocated although the particles cannot fit")
+
+    import sph.commands.run as command
+
+    monkeypatch.setattr(command, "get_backend", lambda name, dtype: SmallGpu())
+    code = cli.main(["run", str(write_case(tmp_path / "tiny.toml")), "--out", str(tmp_path / "run"),
+                     "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("sph run: error: 125 particles on a grid of 125 cells need about ")
+    assert "only 0.00 GiB is free" in err and "Traceback" not in err
+    assert not list((tmp_path / "run").glob("*.vtu"))
