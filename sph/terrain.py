@@ -104,6 +104,7 @@ class Terrain:
     normals:     (ny, nx, 3) unit normals in world axes (x, y, z), pointing away from the ground
     origin:      (2,) m, world position of pixel [0, 0] along the two horizontal axes (increasing axis order)
     spacing:     (2,) m, distance between pixel centres along those axes (i, the column, runs along the first)
+                 (origin and spacing are host NumPy arrays even when the maps live on a device)
     up:          index of the vertical world axis (0, 1 or 2)
     restitution: e, fraction of the normal velocity kept (reversed) on impact
     friction:    f, fraction of the tangential velocity removed at each step in contact
@@ -139,12 +140,17 @@ class Terrain:
     def astype(self, dtype) -> "Terrain":
         """A copy whose float arrays (heights, normals, origin, spacing) are NumPy arrays of ``dtype``."""
         dtype = np.dtype(dtype)
-        return self.with_arrays(lambda a: np.array(np.asarray(a), dtype=dtype, copy=True))
+        convert = lambda a: np.array(np.asarray(a), dtype=dtype, copy=True)  # noqa: E731
+        return dataclasses.replace(self.with_arrays(convert), origin=convert(self.origin),
+                                   spacing=convert(self.spacing))
 
     def with_arrays(self, convert: Callable[[Any], Any]) -> "Terrain":
-        """A copy with ``convert`` applied to heights, normals, origin and spacing (e.g. ``cupy.asarray``)."""
-        return dataclasses.replace(self, heights=convert(self.heights), normals=convert(self.normals),
-                                   origin=convert(self.origin), spacing=convert(self.spacing))
+        """A copy with ``convert`` applied to the maps, heights and normals (e.g. ``cupy.asarray``).
+
+        origin and spacing stay host NumPy arrays: sampling reads them as scalars, and reading a device
+        array as a scalar would be a device-to-host copy, which CUDA-graph capture forbids.
+        """
+        return dataclasses.replace(self, heights=convert(self.heights), normals=convert(self.normals))
 
     def world_points(self) -> np.ndarray:
         """(ny, nx, 3) world positions of the pixel centres on the surface, on the host."""

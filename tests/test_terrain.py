@@ -298,6 +298,42 @@ def test_float32_terrain_collides_in_float32():
     assert not np.any(below_surface(np, position, terrain))
 
 
+@pytest.mark.parametrize("up", [0, 1, 2])
+def test_any_up_axis(up):
+    """The same plane with each world axis as up: heights along ``up``, slopes along the others in order."""
+    uu, vv, spacing, origin, _ = grid()
+    terrain = terrain_from_heights(0.1 + 0.3 * uu - 0.2 * vv, origin, spacing, up=up, restitution=0.0, friction=0.0)
+    a, b = terrain.horizontal_axes
+    position = np.zeros((1, 3))
+    position[0, a], position[0, b], position[0, up] = 0.5, 0.1, -1.0
+    velocity = np.zeros((1, 3))
+    velocity[0, up] = -1.0
+    collide_with_terrain(np, position, velocity, terrain)
+    assert position[0, up] == pytest.approx(0.1 + 0.3 * 0.5 - 0.2 * 0.1, abs=1e-13)
+    normal = np.zeros(3)
+    normal[a], normal[b], normal[up] = -0.3, 0.2, 1.0
+    assert velocity[0] @ unit(normal) == pytest.approx(0.0, abs=1e-13)  # e = 0: normal velocity removed
+
+
+def test_gpu_collisions_match_the_reference(gpu):
+    """The same array code on CuPy arrays (the maps uploaded with ``with_arrays``) agrees with NumPy."""
+    import cupy as cp
+
+    uu, vv, spacing, origin, extent = grid()
+    h, n = bumpy(uu, vv)
+    for dtype, tolerance in ((np.float64, 1e-12), (np.float32, 1e-5)):
+        host = terrain_from_heights(h, origin, spacing, normals=n, restitution=0.3, friction=0.1).astype(dtype)
+        device = host.with_arrays(cp.asarray)
+        rng = np.random.default_rng(5)
+        position = rng.uniform([0.0, -0.3, 0.0], [1.0, 0.5, 0.12], (5000, 3)).astype(dtype)
+        velocity = rng.normal(size=(5000, 3)).astype(dtype)
+        p_gpu, v_gpu = cp.asarray(position), cp.asarray(velocity)
+        collide_with_terrain(np, position, velocity, host)
+        collide_with_terrain(cp, p_gpu, v_gpu, device)
+        np.testing.assert_allclose(cp.asnumpy(p_gpu), position, atol=tolerance)
+        np.testing.assert_allclose(cp.asnumpy(v_gpu), velocity, atol=tolerance * 10)
+
+
 # --------------------------------------------------------------------------------------------------------
 # terrain.vts
 
