@@ -62,6 +62,12 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"sph {args.command}: error: {error}", file=sys.stderr)
         return error.exit_code
+    except MemoryError:
+        if args.debug:
+            raise
+        print(f"sph {args.command}: error: out of memory; use fewer particles (a larger fluid.spacing) "
+              "or a smaller domain", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         if args.debug:
             raise

@@ -217,6 +217,7 @@ SECTIONS = {  # top-level table name -> (Case attribute, schema)
     "terrain": ("terrain", TerrainConfig),
 }
 REQUIRED_SECTIONS = ("fluid", "body", "domain", "time", "output")
+MAX_PARTICLES = 2**31 - 1  # particle ids are int32
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -397,6 +398,7 @@ def _check_consistency(case: Case) -> None:
                         "at most 2^31 are supported: shrink the domain")
     if case.output.interval < case.time.dt:
         raise CaseError(f"'output.interval' ({case.output.interval} s) must be at least 'time.dt' ({case.time.dt} s)")
+    total = 0.0
     for i, body in enumerate(case.bodies):
         where = f"body[{i}]"
         if isinstance(body, BoxBody):
@@ -407,6 +409,15 @@ def _check_consistency(case: Case) -> None:
             points = (tuple(c - body.radius for c in body.center), tuple(c + body.radius for c in body.center))
         if any(points[0][a] < lo[a] or points[1][a] > hi[a] for a in range(3)):
             raise CaseError(f"'{where}' is not inside the domain box {lo} .. {hi}")
+        # Bound the count before the lattice is built: particle ids are int32, and a body too fine to seed
+        # would otherwise end in an out-of-memory error (or the OOM killer) instead of this message.
+        volume = (math.prod(body.max[a] - body.min[a] for a in range(3)) if isinstance(body, BoxBody)
+                  else 4.0 / 3.0 * math.pi * body.radius**3)
+        total += volume / case.spacing**3
+        if total > MAX_PARTICLES:
+            raise CaseError(f"the bodies up to '{where}' hold about {total:.3g} particles at spacing "
+                            f"{case.spacing:.4g} m; at most {MAX_PARTICLES:,} are supported (int32 ids): use a "
+                            "larger fluid.spacing (or fluid.particle_mass) or smaller bodies")
         if body_particle_count(body, case.spacing) == 0:
             raise CaseError(f"'{where}' holds no particle at spacing {case.spacing:.4g} m: make it larger")
 

@@ -44,6 +44,7 @@ from .state import ParticleState
 
 FRAME_STEM = "particles"
 CASE_COPY = "case.toml"
+MAX_STEPS = 2**53
 
 
 def frame_name(number: int) -> str:
@@ -67,6 +68,8 @@ class RunPlan:
             steps = max(1, round(end / dt))
         if steps <= 0:
             raise SphError(f"the number of steps must be positive, got {steps}")
+        if steps > MAX_STEPS:  # beyond 2^53, step * dt no longer tells consecutive steps apart
+            raise SphError(f"{steps:.3g} steps is more than this program counts (at most 2^53 = {MAX_STEPS:.3g})")
         return cls(total_steps=int(steps), steps_per_frame=max(1, round(case.output.interval / dt)))
 
     def next_frame_step(self, step: int) -> int:
@@ -256,10 +259,9 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
     Raises :class:`RunInterrupted` after a stop request and :class:`SimulationDiverged` after a blow-up,
     both once the frames, a checkpoint and summary.json are written.
     """
-    out_dir = prepare_output_folder(out_dir)
+    # Everything that can be refused is checked before the output folder is touched.
     if resume is None:
         plan = RunPlan.for_case(case, steps, t_end)
-        _start_fresh_folder(case, out_dir)
         host = seed_particles(case)
         digest = case_digest(case.source.read_bytes()) if case.source is not None else ""
         case_dir = str(case.source.parent) if case.source is not None else ""
@@ -272,18 +274,29 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
                            f"{plan.total_steps} steps (counted from the start of the run) leaves nothing to do")
         host = resume.state
         digest, case_dir = resume.case_sha256, resume.case_dir
+    terrain = None
+    if case.terrain is not None:
+        from .terrain import load_terrain
 
+        terrain = load_terrain(case.terrain)
     grid = Grid.for_domain(case.domain.min, case.domain.max, case.fluid.support_radius)
     free = getattr(backend, "free_device_bytes", None)
     if callable(free):
         from backends.memory import check_device_memory
 
         check_device_memory(host.count, grid, free(), backend.dtype, backend.device_name())
-    solver = Solver(case, backend, state=host)
-    if solver.host_terrain is not None:
+
+    out_dir = prepare_output_folder(out_dir)
+    if resume is None:
+        _start_fresh_folder(case, out_dir)
+    solver = Solver(case, backend, state=host, terrain=terrain)
+    if terrain is not None:
         from .terrain import write_terrain_vts
 
-        write_terrain_vts(solver.host_terrain, out_dir / "terrain.vts")
+        try:
+            write_terrain_vts(terrain, out_dir / "terrain.vts")
+        except OSError as error:
+            raise OutputError(f"cannot write {out_dir / 'terrain.vts'}: {error.strerror or error}") from None
 
     writer = FrameWriter(out_dir, case.output.fields, frames=list(resume.frames) if resume else [])
     record = _Progress(frames_counted=len(writer.frames))

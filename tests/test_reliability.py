@@ -6,6 +6,7 @@ run must write the same frames, array for array, bit for bit, and end in the sam
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -398,3 +399,33 @@ def test_run_refuses_a_case_too_large_for_the_device_before_allocating(tmp_path,
     assert err.startswith("sph run: error: 125 particles on a grid of 125 cells need about ")
     assert "only 0.00 GiB is free" in err and "Traceback" not in err
     assert not list((tmp_path / "run").glob("*.vtu"))
+
+
+def test_resume_of_a_terrain_case_finds_its_images_and_matches(tmp_path, monkeypatch):
+    """The run folder's case copy names its height map relative to the original case's folder."""
+    from PIL import Image
+
+    monkeypatch.setattr(Pacer, "SECONDS", 0.0)
+    (tmp_path / "cases" / "maps").mkdir(parents=True)
+    ramp = np.linspace(0.0, 0.3 * 65535, 16)[None, :] * np.ones((16, 1))
+    Image.fromarray(ramp.astype(np.uint16)).save(tmp_path / "cases" / "maps" / "ramp.png")
+    case_file = write_case(tmp_path / "cases" / "ramp.toml", {
+        "body": [{"shape": "box", "min": [0.02, 0.02, 0.0], "max": [0.07, 0.07, 0.05]}],  # partly in the ramp
+        "terrain": {"height_map": "maps/ramp.png", "extent": [0.1, 0.1], "height_range": [0.0, 0.05]}})
+    from sph.config import load_case
+
+    case = load_case(case_file)
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    run_case(case, NumpyBackend(), straight, steps=30, progress=False)
+    no_terrain = tmp_path / "no_terrain"  # the terrain takes part: without it the run differs
+    run_case(dataclasses.replace(case, terrain=None), NumpyBackend(), no_terrain, steps=30, progress=False)
+    with pytest.raises(AssertionError):
+        assert_same_runs(straight, no_terrain)
+    backend = StopAtStep(NumpyBackend(), 13, None)
+    with pytest.raises(RunInterrupted):
+        run_case(case, backend, stopped, steps=30, progress=False, stop=backend.stop)
+    resumed_case, checkpoint = load_resume(stopped)
+    assert resumed_case.terrain.height_map == (tmp_path / "cases" / "maps" / "ramp.png").resolve()
+    run_case(resumed_case, NumpyBackend(), stopped, progress=False, resume=checkpoint)
+    assert (stopped / "terrain.vts").is_file()
+    assert_same_runs(straight, stopped)

@@ -9,7 +9,7 @@ from pathlib import Path
 from backends import get_backend
 
 from ..errors import SphError
-from ..run import default_out_dir, load_resume, run_case, summary_text
+from ..run import RunPlan, default_out_dir, load_resume, run_case, summary_text
 
 
 def add_arguments(parser) -> None:
@@ -56,6 +56,12 @@ def _resume(args) -> int:
         print(f"the run in {run_dir} is complete (step {checkpoint.step} of {checkpoint.total_steps}); "
               "give --steps or --t-end to run it further")
         return 0
+    total = checkpoint.total_steps
+    if args.steps is not None or args.t_end is not None:
+        total = RunPlan.for_case(case, args.steps, args.t_end).total_steps
+    if total <= checkpoint.step:
+        raise SphError(f"the run in {run_dir} is already at step {checkpoint.step}; an end of {total} steps "
+                       "(counted from the start of the run) leaves nothing to do")
     name, dtype = args.backend or checkpoint.backend, args.dtype or checkpoint.dtype
     backend = get_backend(name, dtype)
     if (backend.name, str(backend.dtype)) != (checkpoint.backend, checkpoint.dtype):
