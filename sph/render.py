@@ -86,6 +86,22 @@ COLOR_FIELDS = {
 
 FORMATS = (".png", ".gif", ".mp4")
 
+#: Each particle is a screen-facing disc shaded as a sphere lit from the upper left of the view:
+#: ``offsetVCVSOutput.xy`` runs over the unit disc, the sphere's normal there is (x, y, sqrt(1 - x² - y²)).
+#: A floor of 0.45 keeps the rims from turning black, so that a dense fluid reads as one body.
+SPHERE_SPLAT = """//VTK::Color::Impl
+float r2 = dot(offsetVCVSOutput.xy, offsetVCVSOutput.xy);
+if (r2 > 1.0) { discard; }
+vec3 sphereNormal = vec3(offsetVCVSOutput.xy, sqrt(1.0 - r2));
+float light = 0.45 + 0.55 * max(dot(sphereNormal, normalize(vec3(-0.4, 0.5, 0.77))), 0.0);
+ambientColor *= light;
+diffuseColor *= light;
+"""
+#: The terrain's colours from its lowest to its highest point.
+TERRAIN_COLORS = ("#9c8462", "#c9b48f", "#ece1c6")
+#: Splat radius as a fraction of the particle spacing: a little over one half, so neighbours overlap.
+SPLAT_RADIUS = 0.6
+
 
 # --------------------------------------------------------------------------------------------------------
 # The run folder (no pyvista needed)
@@ -248,8 +264,8 @@ def spacing_of(position: np.ndarray) -> float:
 def color_limits(values: list[np.ndarray], color: str) -> tuple[float, float]:
     """One colour range for every frame, so that colours mean the same across a series.
 
-    Speed starts at 0; density and pressure span their extremes. A constant field gets a small range
-    around its value, so that the colour bar still has two distinct ends.
+    Speed starts at 0; density and pressure span their extremes, widened by :func:`round_limits` so that
+    the colour bar's labels are round numbers. A constant field gets a small range around its value.
     """
     low = min(float(np.min(v)) for v in values)
     high = max(float(np.max(v)) for v in values)
@@ -258,7 +274,31 @@ def color_limits(values: list[np.ndarray], color: str) -> tuple[float, float]:
     if not high > low:
         pad = max(abs(high) * 0.01, 1e-6)
         low, high = low - pad, high + pad
-    return low, high
+    return round_limits(low, high)[:2]
+
+
+MAX_INTERVALS = 6
+
+
+def round_limits(low: float, high: float, max_intervals: int = MAX_INTERVALS) -> tuple[float, float, int]:
+    """(a, b, n): the range [a, b] containing [low, high] whose ends are multiples of a round step
+    (1, 2, 2.5 or 5 times a power of ten), the smallest such step that needs n <= max_intervals steps."""
+    raw = (high - low) / max_intervals
+    power = 10.0 ** np.floor(np.log10(raw))
+    for mantissa in (1.0, 2.0, 2.5, 5.0, 10.0, 20.0):
+        step = mantissa * power
+        a, b = np.floor(low / step + 1e-9) * step, np.ceil(high / step - 1e-9) * step
+        intervals = round((b - a) / step)
+        if intervals <= max_intervals:
+            return float(a), float(b), intervals
+    raise AssertionError("not reached: a step of 20 x 10^k always fits")
+
+
+def label_intervals(low: float, high: float) -> int:
+    """How many intervals the colour bar's labels cut [low, high] into: round steps where the ends are
+    round (as :func:`round_limits` makes them), else 4."""
+    a, b, intervals = round_limits(low, high)
+    return intervals if np.isclose(a, low) and np.isclose(b, high) else 4
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -392,6 +432,7 @@ class Scene:
         self.field = COLOR_FIELDS[view.color]
         self.spacing = spacing
         self.clim = clim
+        self.intervals = label_intervals(*clim)
         plotter = pyvista.Plotter(off_screen=True, window_size=list(view.size))
         plotter.set_background("white", top="#b9cde0")
         self.plotter = plotter
@@ -416,8 +457,14 @@ class Scene:
             surface = terrain.extract_surface(algorithm="dataset_surface")
         except TypeError:  # pyvista before the `algorithm` keyword
             surface = terrain.extract_surface()
-        self.plotter.add_mesh(surface, color="#c9b48f", smooth_shading=True, specular=0.1, ambient=0.15,
-                              show_scalar_bar=False)
+        # Sand, darker in the valleys: the relief reads even where the light falls flat on it.
+        height = np.asarray(surface.points)[:, self.run.up]
+        surface["terrain height"] = height
+        from matplotlib.colors import LinearSegmentedColormap
+
+        sand = LinearSegmentedColormap.from_list("sand", TERRAIN_COLORS)
+        self.plotter.add_mesh(surface, scalars="terrain height", cmap=sand, smooth_shading=True, specular=0.1,
+                              ambient=0.15, show_scalar_bar=False)
         self._extend_bounds(np.asarray(terrain.points))
 
     def _add_floor(self, low: np.ndarray, high: np.ndarray) -> None:
@@ -458,20 +505,34 @@ class Scene:
         self.plotter.reset_camera(bounds=(low[0], high[0], low[1], high[1], low[2], high[2]))
         camera.zoom(self.view.zoom)
 
+    def _towards_camera(self, position: np.ndarray) -> np.ndarray:
+        """Each particle moved one splat radius towards the camera, onto the front of its sphere.
+
+        A splat is a flat disc through the particle's centre facing the camera; one resting on the terrain
+        would be cut in half by it. Drawn at the sphere's front point it is cut only where the sphere
+        itself would be.
+        """
+        eye = np.asarray(self.plotter.camera.position, dtype=np.float64)
+        towards = eye - position
+        towards /= np.linalg.norm(towards, axis=1, keepdims=True)
+        return position + SPLAT_RADIUS * self.spacing * towards
+
     def show(self, particles: Particles, time: float) -> np.ndarray:
         """Draw one frame; returns the image as (height, width, 3) uint8."""
         pv = self.pv
-        cloud = pv.PolyData(particles.position)
+        cloud = pv.PolyData(self._towards_camera(particles.position))
         cloud[self.field.name] = particles.scalar(self.view.color)
         font = self.view.size[1] / 800  # text scales with the picture's height
         actor = self.plotter.add_mesh(
             cloud, name="particles", scalars=self.field.name, cmap=self.field.cmap, clim=self.clim,
             style="points_gaussian", render_points_as_spheres=True, emissive=False,
-            scalar_bar_args={"title": self.field.title, "vertical": True, "position_x": 0.86,
+            # The title's trailing newline lifts it off the top label.
+            scalar_bar_args={"title": self.field.title + "\n", "vertical": True, "position_x": 0.86,
                              "position_y": 0.2, "height": 0.6, "width": 0.05, "color": "black",
                              "title_font_size": max(8, round(18 * font)), "label_font_size": max(7, round(15 * font)),
-                             "fmt": "%.3g", "n_labels": 5})
-        actor.mapper.scale_factor = 0.5 * self.spacing  # a splat of one particle spacing across
+                             "fmt": "%.4g", "n_labels": self.intervals + 1})
+        actor.mapper.SetSplatShaderCode(SPHERE_SPLAT)
+        actor.mapper.scale_factor = SPLAT_RADIUS * self.spacing
         caption = f"t = {time:.3f} s" if np.isfinite(time) else ""
         self.plotter.add_text(caption, position="upper_left", font_size=max(6, round(14 * font)), color="black", name="time")
         if self.run.name:

@@ -243,3 +243,15 @@ def test_missing_library_maps_to_its_package():
     message = render.opengl_message("libXrender.so.1: cannot open shared object file: No such file or directory")
     assert "apt-get install libxrender1" in message
     assert "libegl1" in render.opengl_message("undefined symbol: foo")
+
+
+@pytest.mark.parametrize("low, high, expected", [
+    (0.0, 2.97, (0.0, 3.0, 6)),
+    (843.6, 1145.7, (800.0, 1200.0, 4)),
+    (-120.0, 3400.0, (-1000.0, 4000.0, 5)),
+    (999.0, 1001.0, (999.0, 1001.0, 4)),
+])
+def test_colour_range_rounds_out_to_round_labels(low, high, expected):
+    a, b, n = render.round_limits(low, high)
+    assert (a, b, n) == pytest.approx(expected)
+    assert a <= low and b >= high and n <= render.MAX_INTERVALS
