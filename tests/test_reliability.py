@@ -429,3 +429,30 @@ def test_resume_of_a_terrain_case_finds_its_images_and_matches(tmp_path, monkeyp
     run_case(resumed_case, NumpyBackend(), stopped, progress=False, resume=checkpoint)
     assert (stopped / "terrain.vts").is_file()
     assert_same_runs(straight, stopped)
+
+
+def test_a_disk_that_fills_up_mid_run_gives_one_message_and_a_consistent_folder(tmp_path, monkeypatch, capsys):
+    """Frame 4 cannot be written (ENOSPC): the run stops with one message; the index lists frames 0-3 only,
+    and no checkpoint lists a frame that is missing."""
+    import errno
+
+    import sph.run as run_module
+
+    real_write_frame = run_module.write_frame
+
+    def failing_write_frame(path, state, fields):
+        if path.name == "particles_00004.vtu":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_write_frame(path, state, fields)
+
+    monkeypatch.setattr(run_module, "write_frame", failing_write_frame)
+    run = tmp_path / "run"
+    code = cli.main(["run", str(write_case(tmp_path / "tiny.toml")), "--backend", "numpy", "--out", str(run),
+                     "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert err.startswith(f"sph run: error: cannot write particles_00004.vtu in {run}: No space left on device")
+    assert [name for name, _ in read_series(run)] == [f"particles_{i:05d}.vtu" for i in range(4)]
+    checkpoint = read_checkpoint(run / "checkpoint.npz")  # the one after frame 3 (checkpoint_every = 3)
+    assert checkpoint.step == 15 and len(checkpoint.frames) == 4
+    assert json.loads((run / "summary.json").read_text())["status"] == "failed"
