@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import shutil
 import signal
 import threading
@@ -586,13 +585,11 @@ def dump(summary: dict) -> str:
     return json.dumps(summary, indent=2)
 
 
-SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
-
-
 def default_out_dir(case: Case) -> Path:
-    """runs/<case name> (or $SPH_RUNS/<case name>); the name must be a plain folder name."""
+    """runs/<case name> (or $SPH_RUNS/<case name>); the name must be one plain folder name, so that a case
+    file cannot direct its output elsewhere (``../..``, ``/etc``)."""
     name = case.case.name
-    if not SAFE_NAME.fullmatch(name):
-        raise SphError(f"'case.name' = {name!r} cannot name an output folder (use letters, digits, '.', '-', "
-                       "'_'); rename the case or give --out")
+    if name in ("", ".", "..") or any(c in name for c in "/\\\0") or name != name.strip():
+        raise SphError(f"'case.name' = {name!r} cannot name an output folder (it must be one plain folder "
+                       "name); rename the case or give --out")
     return Path(os.environ.get("SPH_RUNS", "runs")) / name

@@ -20,7 +20,6 @@ import meshio
 import numpy as np
 import pytest
 
-from backends import get_backend
 from backends.memory import bytes_per_particle, check_device_memory, estimate_device_bytes
 from backends.numpy_ref import NumpyBackend, build_cell_table
 from sph import cli
