@@ -617,7 +617,9 @@ def _write_animation(path: Path, images, fps: float) -> None:
     import imageio.v2 as imageio
 
     suffix = path.suffix.lower()
-    with atomic_path(path) as temporary:
+    # ffmpeg picks the container from the file name, so the temporary file keeps the suffix.
+    temporary = path.with_name(f".{path.stem}.{os.getpid()}.partial{path.suffix}")
+    try:
         if suffix == ".gif":
             writer = imageio.get_writer(temporary, format="GIF", mode="I", duration=1000.0 / fps, loop=0)
         else:
@@ -627,3 +629,7 @@ def _write_animation(path: Path, images, fps: float) -> None:
         with writer:
             for image in images:
                 writer.append_data(image)
+        os.replace(temporary, path)
+    finally:
+        if temporary.exists():
+            temporary.unlink()

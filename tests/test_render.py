@@ -146,6 +146,17 @@ def test_frames_differ_and_gif_has_one_image_per_frame(tmp_path, can_draw):
     assert frames.reshape(3, -1).std(axis=1).min() > 10
 
 
+def test_mp4_where_imageio_ffmpeg_is_installed(tmp_path, can_draw):
+    pytest.importorskip("imageio_ffmpeg", reason="MP4 needs the optional imageio-ffmpeg")
+    import imageio.v3 as iio
+
+    run = write_run(tmp_path / "run", frames=3, terrain=False)
+    movie = tmp_path / "series.mp4"
+    assert sph_main(["render", str(run), "--out", str(movie), "--size", "x".join(map(str, SIZE))]) == 0
+    frames = iio.imread(movie, index=None)
+    assert frames.shape[:3] == (3, SIZE[1], SIZE[0]) and frames.std() > 10
+
+
 def test_color_by_density_and_a_real_run(tmp_path, can_draw):
     """A short run of the reference backend renders by density (the colour bar spans its range)."""
     from backends import get_backend
@@ -227,6 +238,14 @@ def test_missing_pyvista_says_install_the_render_extra(tmp_path, capsys, monkeyp
     run = write_run(tmp_path / "run", frames=1, terrain=False)
     code, err = run_cli(capsys, run, "--out", tmp_path / "a.png")
     assert code == 2 and "pip install" in err and "[render]" in err
+
+
+def test_mp4_without_imageio_ffmpeg_says_so(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)
+    run = write_run(tmp_path / "run", frames=2, terrain=False)
+    code, err = run_cli(capsys, run, "--out", tmp_path / "a.mp4")
+    assert code == 2 and "pip install imageio-ffmpeg" in err
+    assert not (tmp_path / "a.mp4").exists()
 
 
 def test_crashing_opengl_names_the_debian_packages(monkeypatch):
