@@ -1,0 +1,136 @@
+"""``sph validate dam-break RUN_DIR`` and ``sph validate hydrostatic RUN_DIR``: compare a finished run with
+solutions no one here wrote (sph/validate.py says which, and how).
+
+Each reads the frames and the case.toml of a run folder written by ``sph run`` on any backend, writes CSV
+tables and a JSON summary into ``RUN_DIR/validation`` (or ``--out``) and a PNG plot unless ``--no-plot``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import SphError
+
+
+def add_arguments(parser) -> None:
+    sub = parser.add_subparsers(dest="validation", metavar="CASE", required=True)
+
+    dam = sub.add_parser("dam-break", help="surge front Z = x/a against T = t sqrt(2g/a), beside Ritter's bound",
+                         description="Surge front of a dam-break run against Ritter's shallow-water front.")
+    _common(dam)
+    dam.add_argument("--band", type=float, default=None,
+                     help="particles less than this above the floor count for the front, m (default: 2 spacings)")
+    dam.add_argument("--quantile", type=float, default=0.99,
+                     help="the front is this quantile of the near-floor particles' x (default 0.99)")
+    dam.add_argument("--reference", nargs=2, action="append", default=[], metavar=("LABEL", "CSV"),
+                     help="overlay published data: a CSV with columns T and Z (may repeat)")
+    dam.set_defaults(validation_main=_dam_break)
+
+    tank = sub.add_parser("hydrostatic", help="pressure and density against depth in a tank at rest",
+                          description="Hydrostatic tank: pressure and density against depth, surface drift, "
+                                      "kinetic energy, wall layers.")
+    _common(tank)
+    tank.add_argument("--settled-from", type=float, default=None,
+                      help="average the profiles over frames from this time on, s (default: the last quarter)")
+    tank.set_defaults(validation_main=_hydrostatic)
+
+    variant = sub.add_parser(
+        "variant", help="run a case with a proposed solver change, to measure it (docs/validation.md)",
+        description="Run a case like 'sph run', with a proposed change wrapped around the backend's stages; "
+                    "the run folder can then be validated like any other.")
+    variant.add_argument("case", type=Path, help="the case file (TOML)")
+    variant.add_argument("--variant", choices=("pressure-clamp", "boundary-particles", "full-gradient"),
+                         required=True, action="append",
+                         help="pressure-clamp: P = max(0, k (rho - rho0)); boundary-particles: the box walls as "
+                         "fixed particles (NumPy only); full-gradient: Monaghan's pressure force, without the "
+                         "1/2 of (P_i + P_j)/2; may repeat")
+    variant.add_argument("--backend", choices=("auto", "numpy", "cupy"), default="auto")
+    variant.add_argument("--dtype", choices=("float32", "float64"), default=None)
+    variant.add_argument("--out", type=Path, required=True, help="output folder")
+    variant.add_argument("--t-end", type=float, default=None, help="simulated end time in s")
+    variant.set_defaults(validation_main=_variant)
+
+
+def _common(parser) -> None:
+    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="output folder of 'sph run'")
+    parser.add_argument("--case", type=Path, default=None, help="case file (default: RUN_DIR/case.toml)")
+    parser.add_argument("--out", type=Path, default=None, help="where to write (default: RUN_DIR/validation)")
+    parser.add_argument("--no-plot", action="store_true", help="write the tables only (no matplotlib needed)")
+
+
+def main(args) -> int:
+    return args.validation_main(args)
+
+
+def _out_dir(args) -> Path:
+    return args.out if args.out is not None else args.run_dir / "validation"
+
+
+def _variant(args) -> int:
+    import sys
+
+    from backends import get_backend
+
+    from ..config import load_case
+    from ..run import run_case, summary_text
+    from ..validate import with_variants
+
+    case = load_case(args.case)
+    backend = with_variants(get_backend(args.backend, args.dtype), args.variant, case)
+    summary = run_case(case, backend, args.out, t_end=args.t_end, progress=sys.stderr.isatty())
+    print(summary_text(summary))
+    return 0
+
+
+def _dam_break(args) -> int:
+    from ..validate import open_run, validate_dam_break, write_dam_break
+
+    run = open_run(args.run_dir, args.case)
+    result = validate_dam_break(run, band=args.band, quantile=args.quantile)
+    references = [(label, Path(path)) for label, path in args.reference]
+    for _, path in references:
+        if not path.is_file():
+            raise SphError(f"reference file not found: {path}")
+    written = write_dam_break(result, _out_dir(args), plot=not args.no_plot, references=references)
+    s = result.summary
+    print(f"dam break: a = {s['column_width_a_m'] * 1e3:.2f} mm, a/s = {s['a_over_spacing']:.1f}, "
+          f"{s['frames']} frames, front free of the far wall up to T = {s['T_last_free']:.2f}")
+    print("  Z at T: " + ", ".join(f"T={k}: {'-' if v is None else f'{v:.3f}'}" for k, v in s["Z_at_T"].items()))
+    if "front_speed_dZ_dT_for_T_ge_1" in s:
+        print(f"  front speed dZ/dT = {s['front_speed_dZ_dT_for_T_ge_1']:.3f} for T >= 1 "
+              f"({s['front_speed_m_s']:.3f} m/s); Ritter {s['ritter_speed_dZ_dT']:.3f}")
+    print(f"  below the Ritter bound at every frame: {s['below_ritter_bound']} "
+          f"(max Z - Z_Ritter = {s['max_Z_minus_ritter']:.3f})")
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+def _hydrostatic(args) -> int:
+    from ..validate import open_run, validate_hydrostatic, write_hydrostatic
+
+    run = open_run(args.run_dir, args.case)
+    result = validate_hydrostatic(run, settled_from=args.settled_from)
+    written = write_hydrostatic(result, _out_dir(args), plot=not args.no_plot)
+    s = result.summary
+    print(f"hydrostatic: {s['particles']} particles, s = {s['spacing_m'] * 1e3:.2f} mm, "
+          f"water depth {s['water_depth_m'] * 1e3:.1f} mm, settled window from t = {s['settled_from_s']:.3g} s "
+          f"({s['settled_frames']} frames)")
+    if "pressure_slope_over_rho0_g" in s:
+        print(f"  pressure slope / (rho0 g) = {s['pressure_slope_over_rho0_g']:.4f} (bulk, 2R below the surface "
+              f"and 2R above the floor); mean error {100 * s['pressure_error_mean_over_rho0gH']:+.2f} %, "
+              f"worst bin {100 * s['pressure_error_max_bin_over_rho0gH']:.2f} % of rho0 g H")
+        print(f"  density - EOS profile: mean {100 * s['density_error_mean_over_rho0']:+.3f} %, "
+              f"rms {100 * s['density_error_rms_over_rho0']:.3f} % of rho0")
+    if "floor_layer_density_over_exact" in s:
+        print(f"  floor layer (within R): density / exact {s['floor_layer_density_over_exact']:.4f}, "
+              f"pressure / exact {s['floor_layer_pressure_over_exact']:.3f}")
+    print(f"  surface: {s['surface_initial_m'] * 1e3:.2f} mm at t=0, {s['surface_settled_mean_m'] * 1e3:.2f} mm "
+          f"settled (range {s['surface_settled_range_m'] * 1e3:.3f} mm); expected sink "
+          f"{s['surface_sink_expected_m'] * 1e3:.3f} mm")
+    if "kinetic_energy_peak_J" in s:
+        print(f"  kinetic energy: peak {s['kinetic_energy_peak_J']:.3g} J at t = {s['kinetic_energy_peak_t_s']:.3g} s,"
+              f" final {s['kinetic_energy_final_J']:.3g} J ({s['kinetic_energy_final_over_peak']:.3g} of the peak)")
+    for path in written:
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,907 @@
+"""Validation against solutions no one here wrote: the dam break and the hydrostatic tank.
+
+Everything here post-processes a run folder written by ``sph run`` (any backend, any resolution): the frame
+series ``particles.vtu.series`` and the case file copied beside it as ``case.toml``. Nothing is re-run.
+``sph validate dam-break RUN_DIR`` and ``sph validate hydrostatic RUN_DIR`` (sph/commands/validate.py) write
+the tables, a summary and a plot; docs/validation.md shows the numbers measured with them.
+
+Dam break (Martin & Moyce 1952 geometry; shallow-water solution of Ritter 1892)
+-------------------------------------------------------------------------------
+A water column of width a and height H0 = 2a stands against the back wall x = x_w of a tank with a dry floor
+and is released at t = 0. The surge front x_f(t) is written dimensionless as
+
+    Z = (x_f - x_w) / a,      T = t sqrt(2 g / a).
+
+Ritter's shallow-water solution for the dry-bed dam break of depth H0 moves its front at 2 sqrt(g H0) from
+the start, so x_f = x_w + a + 2 sqrt(g H0) t. With H0 = 2a, 2 sqrt(2 g a) t / a = 2 t sqrt(2 g / a) = 2 T:
+
+    Z_Ritter(T) = 1 + 2 T        (equivalently 1 + 2 sqrt(2) t sqrt(g/a) in the time unit sqrt(a/g)).
+
+It is an upper bound, not a prediction: it neglects the vertical acceleration that the column needs to get
+moving (real fronts start slower) and the bed friction and turbulence that slow the tip (measured fronts move
+at about 1.3-1.5 a sqrt(2g/a), below 2).
+
+Hydrostatic tank
+----------------
+Water at rest under gravity g in a tank with a free surface at z_s. With the EOS P = k (rho - rho0) of the
+paper (5) and dP/dz = -rho g, the exact equilibrium at depth d = z_s - z is
+
+    rho(d) = rho0 exp(g d / k),     P(d) = k rho0 (exp(g d / k) - 1) = rho0 g d (1 + g d / (2k) + ...),
+
+whose first-order form is P = rho0 g d, rho = rho0 + rho0 g d / k. Both are reported; they differ by
+g d / (2k) relative (0.5 % at d = 0.1 m for k = 100 m^2/s^2).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from .config import BoxBody, Case, load_case
+from .errors import SphError
+from .io.series import SeriesIndex
+
+FRAME_STEM = "particles"
+
+
+class ValidationError(SphError):
+    """A run folder that cannot be validated (missing frames, a case of the wrong shape, ...)."""
+
+
+# --------------------------------------------------------------------------------------------------------
+# Reading a run folder.
+
+
+@dataclass
+class Frame:
+    """One output frame on the host, rows in particle-id order.
+
+    time:      s
+    position:  (N, 3) m
+    velocity:  (N, 3) m/s, or None if the run did not write it
+    density:   (N,) kg/m^3, or None
+    pressure:  (N,) Pa, or None
+    """
+
+    time: float
+    position: np.ndarray
+    velocity: np.ndarray | None = None
+    density: np.ndarray | None = None
+    pressure: np.ndarray | None = None
+
+
+@dataclass
+class RunFolder:
+    """A run folder: its case and the (file, time) of each frame, read lazily."""
+
+    directory: Path
+    case: Case
+    frames: list[tuple[str, float]]
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.array([t for _, t in self.frames])
+
+    def frame(self, index: int) -> Frame:
+        from .io.vtk import read_frame
+
+        name, time = self.frames[index]
+        try:
+            mesh = read_frame(self.directory / name)
+        except Exception as error:  # meshio raises many kinds on a damaged file
+            raise ValidationError(f"cannot read frame {self.directory / name}: {error}") from None
+        data = mesh.point_data
+
+        def get(key):
+            return np.asarray(data[key], dtype=np.float64) if key in data else None
+
+        return Frame(time=time, position=np.asarray(mesh.points, dtype=np.float64), velocity=get("velocity"),
+                     density=get("density"), pressure=get("pressure"))
+
+    def iter_frames(self, indices=None) -> Iterator[Frame]:
+        for index in range(len(self.frames)) if indices is None else indices:
+            yield self.frame(index)
+
+
+def open_run(directory: str | Path, case_path: str | Path | None = None) -> RunFolder:
+    """The run folder ``directory``; its case is ``case.toml`` inside it unless ``case_path`` is given."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ValidationError(f"run folder not found: {directory}")
+    index = SeriesIndex.read(directory, FRAME_STEM)
+    if not index.frames:
+        raise ValidationError(f"{directory} holds no frame series ({index.series_path.name}): "
+                              "is it the output folder of 'sph run'?")
+    case_file = Path(case_path) if case_path is not None else directory / "case.toml"
+    if not case_file.is_file():
+        raise ValidationError(f"no case file {case_file}: pass the case with --case")
+    return RunFolder(directory, load_case(case_file), index.frames)
+
+
+def gravity_magnitude(case: Case) -> float:
+    """|g| in m/s^2; the validations need gravity along -z (the floor is domain.min[2])."""
+    g = case.fluid.gravity
+    if not (abs(g[0]) < 1e-12 and abs(g[1]) < 1e-12 and g[2] < 0):
+        raise ValidationError(f"the validation cases need gravity along -z, the case has {g}")
+    return -g[2]
+
+
+def single_box(case: Case, what: str) -> BoxBody:
+    if len(case.bodies) != 1 or not isinstance(case.bodies[0], BoxBody):
+        raise ValidationError(f"a {what} case has exactly one [[body]] of shape 'box'")
+    return case.bodies[0]
+
+
+# --------------------------------------------------------------------------------------------------------
+# Dam break.
+
+
+@dataclass(frozen=True)
+class DamBreakGeometry:
+    """What the dimensionless front needs from the case.
+
+    width:      a, the column's initial width along x, m
+    height:     H0, its initial height, m (2a in the classic experiment)
+    back_wall:  x_w, the wall the column leans on, m
+    floor:      z of the dry floor, m
+    gravity:    |g|, m/s^2
+    spacing:    initial particle spacing s, m
+    """
+
+    width: float
+    height: float
+    back_wall: float
+    floor: float
+    gravity: float
+    spacing: float
+
+    @classmethod
+    def from_case(cls, case: Case) -> "DamBreakGeometry":
+        body = single_box(case, "dam-break")
+        s = case.spacing
+        if abs(body.min[0] - case.domain.min[0]) > s or abs(body.min[2] - case.domain.min[2]) > s:
+            raise ValidationError("the dam-break column must stand on the floor against the back wall "
+                                  "(body.min = domain.min along x and z)")
+        return cls(width=body.max[0] - body.min[0], height=body.max[2] - body.min[2],
+                   back_wall=case.domain.min[0], floor=case.domain.min[2], gravity=gravity_magnitude(case),
+                   spacing=s)
+
+    @property
+    def time_unit(self) -> float:
+        """sqrt(a / (2g)) in s: T = t / time_unit."""
+        return math.sqrt(self.width / (2.0 * self.gravity))
+
+    def ritter_front(self, T):
+        """Z of Ritter's dry-bed front, 1 + (2 sqrt(g H0) t) / a; for H0 = 2a this is 1 + 2T."""
+        speed = 2.0 * math.sqrt(self.gravity * self.height)   # m/s
+        return 1.0 + speed * np.asarray(T) * self.time_unit / self.width
+
+
+def surge_front(position: np.ndarray, floor: float, band: float, quantile: float) -> tuple[float, float, int]:
+    """The surge front of a frame: (x_front, x_max, n) over the n particles within ``band`` of the floor.
+
+    x_front is the ``quantile`` (e.g. 0.99) of their x, so that a few particles thrown ahead of the tongue
+    do not move it; x_max is their largest x. The quantile sits behind the true tip by about
+    (1 - quantile) times the wetted length (one particle spacing at Z = 5 for a/20 and 0.99).
+    position: (N, 3) m. Returns NaNs and 0 when no particle is near the floor.
+    """
+    near = position[:, 2] < floor + band
+    x = position[near, 0]
+    if x.size == 0:
+        return math.nan, math.nan, 0
+    return float(np.quantile(x, quantile)), float(x.max()), int(x.size)
+
+
+@dataclass
+class DamBreakResult:
+    """The front history and what it says. Arrays have one row per frame."""
+
+    geometry: DamBreakGeometry
+    band: float                 # m, particles below floor + band count as "near the floor"
+    quantile: float
+    time: np.ndarray            # t, s
+    T: np.ndarray               # t sqrt(2g/a)
+    x_front: np.ndarray         # m, the quantile front
+    Z: np.ndarray               # (x_front - x_w) / a
+    Z_max: np.ndarray           # from the largest x near the floor
+    Z_ritter: np.ndarray        # 1 + 2T for H0 = 2a
+    near_floor: np.ndarray      # particles counted
+    summary: dict = field(default_factory=dict)
+
+    def rows(self):
+        for k in range(len(self.time)):
+            yield {"t_s": self.time[k], "T": self.T[k], "x_front_m": self.x_front[k], "Z": self.Z[k],
+                   "Z_max": self.Z_max[k], "Z_ritter": self.Z_ritter[k], "near_floor": int(self.near_floor[k])}
+
+
+def interpolate_at(T: np.ndarray, Z: np.ndarray, where: float) -> float | None:
+    """Z at T = where by linear interpolation, None outside the sampled range."""
+    ok = np.isfinite(Z)
+    if not ok.any() or where < T[ok][0] or where > T[ok][-1]:
+        return None
+    return float(np.interp(where, T[ok], Z[ok]))
+
+
+def validate_dam_break(run: RunFolder, band: float | None = None, quantile: float = 0.99,
+                       tank_end_margin: float | None = None) -> DamBreakResult:
+    """Front history of a dam-break run folder.
+
+    The front is the ``quantile`` of the near-floor particles' x (:func:`surge_front`) plus half a particle
+    spacing, where the continuum edge of the particles lies. ``band`` defaults to two particle spacings. Frames after the front comes within ``tank_end_margin``
+    (default two spacings) of the far wall are kept in the table but left out of the summary fits, since
+    the wall stops the front there.
+    """
+    geometry = DamBreakGeometry.from_case(run.case)
+    s = geometry.spacing
+    band = 2.0 * s if band is None else band
+    if not 0.5 <= quantile <= 1.0:
+        raise ValidationError(f"the front quantile must be in [0.5, 1], got {quantile}")
+    far_wall = run.case.domain.max[0]
+    margin = 2.0 * s if tank_end_margin is None else tank_end_margin
+    times, fronts, maxima, counts = [], [], [], []
+    for frame in run.iter_frames():
+        x_front, x_max, n = surge_front(frame.position, geometry.floor, band, quantile)
+        times.append(frame.time)
+        # The fluid ends half a spacing beyond its last particle centres (a lattice of spacing s fills the
+        # column 0..a with centres s/2 .. a - s/2), so Z = 1 at T = 0.
+        fronts.append(x_front + 0.5 * s)
+        maxima.append(x_max + 0.5 * s)
+        counts.append(n)
+    time = np.array(times)
+    T = time / geometry.time_unit
+    x_front = np.array(fronts)
+    Z = (x_front - geometry.back_wall) / geometry.width
+    Z_max = (np.array(maxima) - geometry.back_wall) / geometry.width
+    result = DamBreakResult(geometry=geometry, band=band, quantile=quantile, time=time, T=T, x_front=x_front,
+                            Z=Z, Z_max=Z_max, Z_ritter=geometry.ritter_front(T), near_floor=np.array(counts))
+    free = np.isfinite(x_front) & (np.array(maxima) < far_wall - margin)
+    result.summary = dam_break_summary(result, free, run)
+    return result
+
+
+def dam_break_summary(result: DamBreakResult, free: np.ndarray, run: RunFolder) -> dict:
+    """Numbers for the report: Z at T = 0.5 .. 3, the front speed dZ/dT, and the Ritter bound check."""
+    g = result.geometry
+    T, Z = result.T[free], result.Z[free]
+    summary = {
+        "case": run.case.case.name,
+        "run": str(run.directory),
+        "column_width_a_m": g.width,
+        "column_height_m": g.height,
+        "height_over_width": g.height / g.width,
+        "spacing_m": g.spacing,
+        "a_over_spacing": g.width / g.spacing,
+        "support_radius_m": run.case.fluid.support_radius,
+        "stiffness_m2_s2": run.case.fluid.stiffness,
+        "viscosity_Pa_s": run.case.fluid.viscosity,
+        "dt_s": run.case.time.dt,
+        "time_unit_s": g.time_unit,
+        "front_band_m": result.band,
+        "front_quantile": result.quantile,
+        "frames": int(len(result.time)),
+        "frames_before_far_wall": int(free.sum()),
+        "T_last_free": float(T[-1]) if T.size else None,
+        "ritter": "Z = 1 + 2 sqrt(g H0) t / a (= 1 + 2T for H0 = 2a)",
+    }
+    summary["Z_at_T"] = {f"{w:g}": interpolate_at(T, Z, w) for w in (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)}
+    late = T >= 1.0
+    if late.sum() >= 3:
+        slope, intercept = np.polyfit(T[late], Z[late], 1)
+        summary["front_speed_dZ_dT_for_T_ge_1"] = float(slope)
+        summary["front_speed_m_s"] = float(slope * g.width / g.time_unit)
+        summary["ritter_speed_dZ_dT"] = float(2.0 * math.sqrt(g.gravity * g.height) * g.time_unit / g.width)
+    summary["max_Z_minus_ritter"] = float(np.max(Z - result.Z_ritter[free])) if T.size else None
+    summary["below_ritter_bound"] = bool(np.all(Z <= result.Z_ritter[free] + 1e-9)) if T.size else None
+    return summary
+
+
+# --------------------------------------------------------------------------------------------------------
+# Hydrostatic tank.
+
+
+@dataclass(frozen=True)
+class TankGeometry:
+    """The tank (the domain box) and the water in it. Lengths in m."""
+
+    lower: tuple[float, float, float]
+    upper: tuple[float, float, float]
+    water_height: float     # initial height of the water column H0
+    spacing: float
+    support_radius: float
+    rest_density: float
+    stiffness: float
+    gravity: float
+    particle_mass: float
+
+    @classmethod
+    def from_case(cls, case: Case) -> "TankGeometry":
+        body = single_box(case, "hydrostatic")
+        lo, hi = case.domain.min, case.domain.max
+        s = case.spacing
+        if any(abs(body.min[a] - lo[a]) > s for a in range(3)) or any(abs(body.max[a] - hi[a]) > s
+                                                                      for a in (0, 1)):
+            raise ValidationError("the hydrostatic water body must fill the tank's floor from wall to wall "
+                                  "(body.min = domain.min, body.max = domain.max along x and y)")
+        f = case.fluid
+        return cls(lower=lo, upper=hi, water_height=body.max[2] - lo[2], spacing=s,
+                   support_radius=f.support_radius, rest_density=f.rest_density, stiffness=f.stiffness,
+                   gravity=gravity_magnitude(case), particle_mass=case.particle_mass)
+
+    @property
+    def floor(self) -> float:
+        return self.lower[2]
+
+    def pressure_exact(self, depth):
+        """P(d) = k rho0 (exp(g d / k) - 1), Pa: the equilibrium of this EOS under gravity."""
+        return self.stiffness * self.rest_density * np.expm1(self.gravity * np.asarray(depth) / self.stiffness)
+
+    def pressure_linear(self, depth):
+        """rho0 g d, Pa."""
+        return self.rest_density * self.gravity * np.asarray(depth)
+
+    def density_exact(self, depth):
+        """rho(d) = rho0 exp(g d / k), kg/m^3 (first order: rho0 + rho0 g d / k)."""
+        return self.rest_density * np.exp(self.gravity * np.asarray(depth) / self.stiffness)
+
+    def side_wall_distance(self, position: np.ndarray) -> np.ndarray:
+        """(N,) distance in m from each particle to the nearest of the four side walls."""
+        x, y = position[:, 0], position[:, 1]
+        return np.minimum.reduce([x - self.lower[0], self.upper[0] - x, y - self.lower[1], self.upper[1] - y])
+
+
+def free_surface(position: np.ndarray, layers: int, spacing: float) -> float:
+    """Height z_s of the free surface, m: the median z of the top layer's worth of particles (the N / layers
+    highest, ``layers`` the column's initial number of particle layers) plus half a spacing, the continuum
+    surface of a lattice lying s/2 above its last row of particles. A median over a whole layer ignores strays."""
+    n_top = max(1, len(position) // max(1, layers))
+    top = np.partition(position[:, 2], len(position) - n_top)[-n_top:]
+    return float(np.median(top) + 0.5 * spacing)
+
+
+def nearest_neighbour_distance(position: np.ndarray) -> np.ndarray:
+    """(N,) distance in m from each particle to its nearest other particle (k-d tree)."""
+    from scipy.spatial import cKDTree
+
+    distance, _ = cKDTree(position).query(position, k=2)
+    return distance[:, 1]
+
+
+@dataclass
+class HydrostaticResult:
+    geometry: TankGeometry
+    history: list[dict]     # per frame: t, kinetic energy, surface height, max speed
+    profile: list[dict]     # per depth bin, averaged over the settled frames, bulk particles
+    floor_layers: list[dict]   # per height-above-floor bin: density deficit, pressure, clumping
+    side_layers: list[dict]    # per distance-from-side-wall bin (mid depths)
+    summary: dict
+
+
+def _binned(values: dict[str, np.ndarray], key: np.ndarray, edges: np.ndarray) -> list[dict]:
+    """Mean of each array in ``values`` over the samples whose ``key`` falls in each bin; bins left empty
+    are dropped. Also the sample count."""
+    which = np.digitize(key, edges) - 1
+    rows = []
+    for b in range(len(edges) - 1):
+        mask = which == b
+        if not mask.any():
+            continue
+        row = {"lo": float(edges[b]), "hi": float(edges[b + 1]), "samples": int(mask.sum())}
+        for name, array in values.items():
+            row[name] = float(array[mask].mean())
+        rows.append(row)
+    return rows
+
+
+def validate_hydrostatic(run: RunFolder, settled_from: float | None = None) -> HydrostaticResult:
+    """Pressure and density against depth, surface drift, kinetic energy and the wall layers of a tank run.
+
+    ``settled_from`` (s) starts the window of frames over which profiles are averaged (default: the last
+    quarter of the run). Depth is measured from the free surface of each frame (:func:`free_surface`).
+    """
+    geometry = TankGeometry.from_case(run.case)
+    s, R, m = geometry.spacing, geometry.support_radius, geometry.particle_mass
+    layers = max(1, round(geometry.water_height / s))
+    times = run.times
+    if settled_from is None:
+        settled_from = times[0] + 0.75 * (times[-1] - times[0])
+    settled = [k for k, t in enumerate(times) if t >= settled_from - 1e-12]
+    if not settled:
+        raise ValidationError(f"no frame at or after t = {settled_from} s (last frame t = {times[-1]:.4g} s)")
+
+    history = []
+    samples = {"depth": [], "pressure": [], "density": [], "side": [], "height": [], "nn": []}
+    for k, frame in enumerate(run.iter_frames()):
+        x = frame.position
+        z_s = free_surface(x, layers, s)
+        speed2 = (frame.velocity ** 2).sum(axis=1) if frame.velocity is not None else None
+        history.append({
+            "t_s": frame.time,
+            "kinetic_energy_J": float(0.5 * m * speed2.sum()) if speed2 is not None else math.nan,
+            "max_speed_m_s": float(np.sqrt(speed2.max())) if speed2 is not None else math.nan,
+            "surface_m": z_s,
+        })
+        if k in settled:
+            if frame.pressure is None or frame.density is None:
+                raise ValidationError("the hydrostatic validation needs 'pressure' and 'density' in "
+                                      "output.fields")
+            samples["depth"].append(z_s - x[:, 2])
+            samples["height"].append(x[:, 2] - geometry.floor)
+            samples["side"].append(geometry.side_wall_distance(x))
+            samples["pressure"].append(frame.pressure)
+            samples["density"].append(frame.density)
+            samples["nn"].append(nearest_neighbour_distance(x))
+    d, p, rho, side, height, nn = (np.concatenate(samples[key]) for key in
+                                   ("depth", "pressure", "density", "side", "height", "nn"))
+    p_exact, rho_exact = geometry.pressure_exact(d), geometry.density_exact(d)
+    water = float(np.mean([h["surface_m"] for h in history if h["t_s"] >= settled_from - 1e-12])) - geometry.floor
+
+    # Bulk: at least one support radius from every side wall, so the profile sees no side-wall deficit.
+    bulk = side >= R
+    edges = np.arange(0.0, water + s, s)
+    profile = _binned({"depth_m": d[bulk], "pressure_Pa": p[bulk], "pressure_exact_Pa": p_exact[bulk],
+                       "pressure_linear_Pa": geometry.pressure_linear(d[bulk]), "density": rho[bulk],
+                       "density_exact": rho_exact[bulk]}, d[bulk], edges)
+
+    # Walls, measured in half spacings from the wall plane.
+    half = 0.5 * s
+    wall_edges = np.arange(0.0, 3.0 * R + half, half)
+    ratio = {"density_over_exact": rho / rho_exact, "pressure_Pa": p, "pressure_exact_Pa": p_exact,
+             "nn_over_spacing": nn / s}
+    floor_rows = _binned({k: v[bulk] for k, v in ratio.items()}, height[bulk], wall_edges)
+    mid = (d >= 2.0 * R) & (height >= 2.0 * R)
+    side_rows = _binned({k: v[mid] for k, v in ratio.items()}, side[mid], wall_edges)
+    for rows in (floor_rows, side_rows):
+        per_frame = len(settled)
+        for row in rows:
+            row["particles_per_frame"] = row["samples"] / per_frame
+
+    summary = hydrostatic_summary(run, geometry, history, settled_from, water, d, p, rho, p_exact, rho_exact,
+                                  bulk, height, side, nn)
+    return HydrostaticResult(geometry, history, profile, floor_rows, side_rows, summary)
+
+
+def hydrostatic_summary(run, geometry, history, settled_from, water, d, p, rho, p_exact, rho_exact, bulk,
+                        height, side, nn) -> dict:
+    """The figures of merit: the pressure slope and error below two support radii from the surface, the
+    density against the EOS profile, surface drift, kinetic-energy decay, and the wall layers."""
+    s, R = geometry.spacing, geometry.support_radius
+    rho0, g = geometry.rest_density, geometry.gravity
+    scale = rho0 * g * water   # the floor pressure, Pa: errors are quoted relative to it
+    summary = {
+        "case": run.case.case.name,
+        "run": str(run.directory),
+        "particles": int(round(len(d) / max(1, sum(1 for h in history if h["t_s"] >= settled_from - 1e-12)))),
+        "spacing_m": s,
+        "support_radius_m": R,
+        "stiffness_m2_s2": geometry.stiffness,
+        "viscosity_Pa_s": run.case.fluid.viscosity,
+        "dt_s": run.case.time.dt,
+        "settled_from_s": settled_from,
+        "settled_frames": int(sum(1 for h in history if h["t_s"] >= settled_from - 1e-12)),
+        "water_depth_m": water,
+        "floor_pressure_rho0_g_H_Pa": scale,
+    }
+    # Pressure: bulk particles more than 2R below the surface and more than 2R above the floor (the floor
+    # layers are reported separately, since the box clamp has no boundary particles to complete them).
+    deep = bulk & (d >= 2.0 * R) & (height >= 2.0 * R)
+    if deep.sum() >= 10:
+        slope, intercept = np.polyfit(d[deep], p[deep], 1)
+        summary["pressure_slope_Pa_m"] = float(slope)
+        summary["pressure_slope_over_rho0_g"] = float(slope / (rho0 * g))
+        summary["pressure_intercept_Pa"] = float(intercept)
+        err = p[deep] - p_exact[deep]
+        summary["pressure_error_mean_over_rho0gH"] = float(err.mean() / scale)
+        summary["pressure_error_rms_over_rho0gH"] = float(np.sqrt((err ** 2).mean()) / scale)
+        # Means over depth bins of one spacing: the profile error once particle noise averages out.
+        edges = np.arange(2.0 * R, d[deep].max() + s, s)
+        which = np.digitize(d[deep], edges) - 1
+        bins = [err[which == b].mean() for b in range(len(edges) - 1) if (which == b).any()]
+        summary["pressure_error_max_bin_over_rho0gH"] = float(np.max(np.abs(bins)) / scale) if bins else None
+        summary["density_error_mean_over_rho0"] = float((rho[deep] - rho_exact[deep]).mean() / rho0)
+        summary["density_error_rms_over_rho0"] = float(np.sqrt(((rho[deep] - rho_exact[deep]) ** 2).mean()) / rho0)
+        summary["density_slope_kg_m4"] = float(np.polyfit(d[deep], rho[deep], 1)[0])
+        summary["density_slope_exact_kg_m4"] = float(rho0 * g / geometry.stiffness)
+    # The floor: particles within R of the floor against the exact profile at their depth.
+    near_floor = bulk & (height < R)
+    if near_floor.any():
+        summary["floor_layer_density_over_exact"] = float((rho[near_floor] / rho_exact[near_floor]).mean())
+        summary["floor_layer_pressure_over_exact"] = float(p[near_floor].mean() / p_exact[near_floor].mean())
+        summary["floor_layer_nn_min_over_spacing"] = float(nn[near_floor].min() / s)
+        summary["on_floor_fraction"] = float((height[bulk] < 1e-3 * s).mean())
+    mid = (d >= 2.0 * R) & (height >= 2.0 * R)
+    near_side = mid & (side < R)
+    if near_side.any():
+        summary["side_layer_density_over_exact"] = float((rho[near_side] / rho_exact[near_side]).mean())
+        summary["side_layer_nn_min_over_spacing"] = float(nn[near_side].min() / s)
+    summary["nn_min_over_spacing"] = float(nn.min() / s)
+    summary["nn_median_over_spacing"] = float(np.median(nn) / s)
+
+    t = np.array([h["t_s"] for h in history])
+    z_s = np.array([h["surface_m"] for h in history])
+    ke = np.array([h["kinetic_energy_J"] for h in history])
+    late = t >= settled_from - 1e-12
+    summary["surface_initial_m"] = float(z_s[0])
+    summary["surface_settled_mean_m"] = float(z_s[late].mean())
+    summary["surface_settled_range_m"] = float(np.ptp(z_s[late]))
+    summary["surface_settled_range_over_spacing"] = float(np.ptp(z_s[late]) / s)
+    if late.sum() >= 2 and np.ptp(t[late]) > 0:
+        summary["surface_drift_m_s"] = float(np.polyfit(t[late], z_s[late], 1)[0])
+    # EOS compression of the column: the surface should sink by about H0 (g H0 / 2k).
+    summary["surface_sink_expected_m"] = float(geometry.water_height * g * geometry.water_height
+                                               / (2.0 * geometry.stiffness))
+    if np.isfinite(ke).all():
+        peak = int(np.argmax(ke))
+        summary["kinetic_energy_peak_J"] = float(ke[peak])
+        summary["kinetic_energy_peak_t_s"] = float(t[peak])
+        summary["kinetic_energy_final_J"] = float(ke[-1])
+        summary["kinetic_energy_final_over_peak"] = float(ke[-1] / ke[peak]) if ke[peak] > 0 else 0.0
+        summary["kinetic_energy_settled_mean_J"] = float(ke[late].mean())
+        # The scale to compare with: the potential energy the EOS compression releases, M g (sink) / 2.
+        mass = geometry.particle_mass * summary["particles"]
+        summary["potential_energy_of_compression_J"] = float(0.5 * mass * g * summary["surface_sink_expected_m"])
+    return summary
+
+
+# --------------------------------------------------------------------------------------------------------
+# Proposed solver changes, as backend wrappers, so that their effect can be measured before anyone changes
+# the solver (``sph validate variant``; docs/validation.md reports what they do). Not used by ``sph run``.
+
+
+class PressureClampBackend:
+    """Any backend with the EOS clamped at zero: P_i = max(0, k (rho_i - rho0)).
+
+    Why: a particle at a free surface or a wall of the box lacks part of its neighbourhood, so the summed
+    density (2) there is low (0.85 rho0 in the first layer of a lattice with R = 2 s) and (5) gives it a
+    tension of -0.15 k rho0 (-60 kPa at k = 400), pulling the layer into the bulk. The internal energy that
+    this EOS stores in such a particle, e(rho) - e(rho0) = k (ln(rho/rho0) + rho0/rho - 1) per kg, is ten times
+    the dam-break column's potential energy g H0 / 2 per kg at k = 400, and it is released as the layers
+    collapse. With the clamp, e is flat below rho0 and the surface carries no tension. Every other stage is
+    the wrapped backend's; the clamp is one element-wise operation of ``xp`` after its density stage, so it
+    runs unchanged inside a captured CUDA graph.
+    """
+
+    variant = "pressure-clamp"
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def device_name(self) -> str:
+        return f"{self.inner.device_name()} + variant {self.variant} (P = max(0, k (rho - rho0)))"
+
+    def density_pressure(self, state, params, workspace) -> None:
+        self.inner.density_pressure(state, params, workspace)
+        self.inner.xp.maximum(state.pressure, 0.0, out=state.pressure)
+
+
+def boundary_lattice(lower, upper, spacing: float, thickness: float) -> np.ndarray:
+    """(B, 3) positions of fixed boundary particles filling the shell of ``thickness`` outside the box.
+
+    Along each axis the points continue the fluid's lattice (s/2 inside each wall, spacing s) past the wall:
+    at wall - s/2 - n s and wall + s/2 + n s. A point is kept when it lies outside the box and closer than
+    ``thickness`` to it, so a fluid particle next to a wall sees the lattice that it would see in the bulk.
+    """
+    axes = []
+    for a in range(3):
+        layers = int(math.ceil(thickness / spacing))
+        inside = np.arange(lower[a] + 0.5 * spacing, upper[a], spacing)
+        below = lower[a] - 0.5 * spacing - spacing * np.arange(layers)
+        above = upper[a] + 0.5 * spacing + spacing * np.arange(layers)
+        axes.append(np.concatenate([below[::-1], inside, above]))
+    grid = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
+    lo, hi = np.asarray(lower), np.asarray(upper)
+    outside_by = np.maximum(lo - grid, 0.0) + np.maximum(grid - hi, 0.0)   # per-axis distance outside
+    distance = np.linalg.norm(outside_by, axis=1)
+    return grid[(distance > 0.0) & (distance < thickness)]
+
+
+class BoundaryParticleBackend:
+    """The NumPy backend with the box walls sampled by fixed boundary particles (after Akinci et al. 2012).
+
+    The walls become a shell of particles one support radius thick (:func:`boundary_lattice`), each with
+    the volume V_b = s^3 of the fluid lattice it continues, so its "mass" is Psi_b = rho0 V_b. Each fluid
+    particle i gains, over the boundary particles b within R,
+
+        rho_i += sum_b Psi_b W(r_ib)                          (the missing part of the density sum (2)),
+        a_i   += -sum_b Psi_b f (P_i + P_b) / (2 rho_i^2) grad W_ib,   P_b = P_i + rho_i g . (x_b - x_i),
+
+    the fluid's own pair term with the boundary particle at the fluid particle's density, f = 1 for the
+    solver's (P_i + P_j)/2 force and f = 2 with ``full_gradient``. Akinci et al. mirror P_b = P_i and
+    normalise V_b by the boundary's own density sum, so that one layer can stand for the wall; here a shell of
+    full lattice layers makes the density at a wall exactly the bulk lattice's (0.99997 rho0 for R = 2 s,
+    against 0.85 without), and P_b adds the hydrostatic step from x_i to x_b (as Adami et al. 2012 do), so a
+    column at rest needs no extra compression in its first layer. The walls stay frictionless (no viscous
+    term), like the clamp, and the clamp/reflect collision still runs after the step. NumPy only (k-d tree).
+    """
+
+    variant = "boundary-particles"
+
+    def __init__(self, inner, case: Case, full_gradient: bool = False):
+        from scipy.spatial import cKDTree
+
+        if inner.name != "numpy":
+            raise ValidationError("the boundary-particles variant runs on the NumPy backend only")
+        self.inner = inner
+        self.points = boundary_lattice(case.domain.min, case.domain.max, case.spacing,
+                                       case.fluid.support_radius)
+        self.psi = case.fluid.rest_density * case.spacing ** 3    # Psi_b, kg
+        self.factor = 2.0 if full_gradient else 1.0
+        self.tree = cKDTree(self.points)
+        self._pairs = None
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def device_name(self) -> str:
+        return (f"{self.inner.device_name()} + variant {self.variant} "
+                f"({len(self.points)} fixed wall particles)")
+
+    def _boundary_pairs(self, position, radius):
+        from scipy.spatial import cKDTree
+
+        matrix = cKDTree(position).sparse_distance_matrix(self.tree, radius, output_type="coo_matrix")
+        i, b = matrix.row.astype(np.int64), matrix.col.astype(np.int64)
+        dx = position[i] - self.points[b]
+        return i, np.sqrt(np.einsum("ij,ij->i", dx, dx)), dx
+
+    def density_pressure(self, state, params, workspace) -> None:
+        from .kernels import get_kernel
+
+        self.inner.density_pressure(state, params, workspace)
+        kernel = get_kernel(params.kernel)
+        i, r, dx = self._pairs = self._boundary_pairs(state.position, params.support_radius)
+        state.density += self.psi * np.bincount(i, weights=kernel.w(r, params.support_radius),
+                                                minlength=state.count)
+        state.pressure[:] = params.stiffness * (state.density - params.rest_density)
+
+    def forces(self, state, params, workspace) -> None:
+        from .kernels import get_kernel
+
+        self.inner.forces(state, params, workspace)
+        i, r, dx = self._pairs
+        kernel = get_kernel(params.kernel)
+        rho, p = state.density[i], state.pressure[i]
+        p_b = p - rho * (dx @ np.asarray(params.gravity))          # P_i + rho_i g . (x_b - x_i)
+        coeff = (-self.psi * self.factor * (p + p_b) / (2.0 * rho * rho)
+                 * kernel.grad_factor(r, params.support_radius))
+        for axis in range(3):
+            state.acceleration[:, axis] += np.bincount(i, weights=coeff * dx[:, axis], minlength=state.count)
+
+
+class FullGradientBackend:
+    """Any backend with the pressure force of Monaghan (1992), a_i = -sum_j m (P_i/rho_i^2 + P_j/rho_j^2) grad W_ij.
+
+    Why: the solver's force -sum_j m (P_i + P_j) / (2 rho_i rho_j) grad W_ij (Mueller et al. 2003) is half of
+    the SPH pressure gradient. With P linear in z on a lattice, sum_j V_j P_i grad W_ij vanishes and
+    sum_j V_j P_j grad W_ij = grad P, so the force is grad P / (2 rho) (0.51 grad P / rho measured on the R = 2 s
+    lattice): a column at rest then needs P = 2 rho0 g d, and the stiffness acts as k/2 (c = sqrt(k/2)).
+    For rho_i = rho_j the Monaghan form is the same pair term without the 1/2, so this wrapper doubles P for
+    the force stage and restores it after; it is one element-wise operation each way, for any backend.
+    """
+
+    variant = "full-gradient"
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def device_name(self) -> str:
+        return f"{self.inner.device_name()} + variant {self.variant} (Monaghan pressure force)"
+
+    def forces(self, state, params, workspace) -> None:
+        xp = self.inner.xp
+        xp.multiply(state.pressure, 2.0, out=state.pressure)
+        self.inner.forces(state, params, workspace)
+        xp.multiply(state.pressure, 0.5, out=state.pressure)
+
+
+VARIANTS = {"pressure-clamp": PressureClampBackend, "boundary-particles": BoundaryParticleBackend,
+            "full-gradient": FullGradientBackend}
+
+
+def with_variants(backend, names, case: Case):
+    """``backend`` wrapped in the named variants: the full gradient innermost (so that it doubles the
+    fluid's pair term only; the boundary term takes its factor itself), then boundary particles, then the
+    clamp outermost (so that it sees the completed density)."""
+    names = set(names)
+    unknown = names - set(VARIANTS)
+    if unknown:
+        raise ValidationError(f"unknown variant(s) {sorted(unknown)}; expected: {', '.join(VARIANTS)}")
+    if "full-gradient" in names:
+        backend = FullGradientBackend(backend)
+    if "boundary-particles" in names:
+        backend = BoundaryParticleBackend(backend, case, full_gradient="full-gradient" in names)
+    if "pressure-clamp" in names:
+        backend = PressureClampBackend(backend)
+    return backend
+
+
+# --------------------------------------------------------------------------------------------------------
+# Writing tables, summaries and plots.
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    rows = list(rows)
+    with open(path, "w", newline="", encoding="utf-8") as stream:
+        if not rows:
+            return
+        writer = csv.DictWriter(stream, fieldnames=list(rows[0]))
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def write_json(path: Path, document: dict) -> None:
+    path.write_text(json.dumps(document, indent=2, default=float) + "\n", encoding="utf-8")
+
+
+def _pyplot():
+    try:
+        import matplotlib
+    except ImportError:
+        raise ValidationError("the plot needs matplotlib, which is in the 'render' extra: "
+                              "pip install -e \".[render]\" (or pass --no-plot; the tables were written)") from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def read_reference_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(T, Z) columns of a reference file: a CSV with header columns 'T' and 'Z' (other columns ignored)."""
+    try:
+        with open(path, newline="", encoding="utf-8") as stream:
+            rows = list(csv.DictReader(stream))
+        return np.array([float(r["T"]) for r in rows]), np.array([float(r["Z"]) for r in rows])
+    except (OSError, KeyError, ValueError) as error:
+        raise ValidationError(f"cannot read the reference {path}: need a CSV with columns T and Z ({error})") \
+            from None
+
+
+def plot_dam_break(result: DamBreakResult, path: Path, references=(), others=()) -> None:
+    """Z(T) of ``result`` beside Ritter's line, with optional published data (label, CSV of T, Z) and other
+    results (label, DamBreakResult) drawn on the same axes."""
+    plt = _pyplot()
+    g = result.geometry
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    T_line = np.linspace(0.0, max(float(np.nanmax(result.T)), 0.1), 50)
+    ax.plot(T_line, g.ritter_front(T_line), "k--", lw=1.2, label="Ritter (shallow water), Z = 1 + 2T")
+    ax.plot(result.T, result.Z_max, color="0.65", lw=0.8, label="largest x near the floor")
+    ax.plot(result.T, result.Z, "o-", ms=3, color="tab:blue",
+            label=f"SPH front ({result.quantile:g} quantile, z < {result.band * 1e3:.1f} mm)")
+    colours = iter(["tab:green", "tab:purple", "tab:brown", "tab:olive"])
+    for label, other in others:
+        ax.plot(other.T, other.Z, "s-", ms=3, color=next(colours, "k"), label=label)
+    markers = iter("s^vDP")
+    for label, reference in references:
+        T_ref, Z_ref = read_reference_csv(reference)
+        ax.plot(T_ref, Z_ref, next(markers, "x"), mfc="none", color="tab:red", label=label)
+    ax.set_xlabel(r"$T = t\,\sqrt{2g/a}$")
+    ax.set_ylabel(r"$Z = x_{front}/a$")
+    ax.set_title(f"Dam break, a = {g.width * 1e3:.2f} mm, a/s = {g.width / g.spacing:.0f}")
+    ax.set_xlim(0.0, T_line[-1])
+    top = min(float(np.nanmax(g.ritter_front(T_line))), float(np.nanmax(result.Z_max)) + 1.0)
+    ax.set_ylim(0.8, max(top, 2.0))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_hydrostatic(result: HydrostaticResult, path: Path) -> None:
+    plt = _pyplot()
+    g = result.geometry
+    s, R = g.spacing, g.support_radius
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7.5))
+    depth = np.array([r["depth_m"] for r in result.profile])
+    d_line = np.linspace(0.0, max(depth.max(), s), 50)
+
+    ax = axes[0, 0]
+    ax.plot(g.pressure_exact(d_line), d_line * 1e3, "k-", lw=1, label=r"exact, $k\rho_0(e^{gd/k}-1)$")
+    ax.plot(g.pressure_linear(d_line), d_line * 1e3, "k:", lw=1, label=r"$\rho_0 g d$")
+    ax.plot([r["pressure_Pa"] for r in result.profile], depth * 1e3, "o", ms=4, label="SPH (bin means)")
+    ax.axhline(2 * R * 1e3, color="tab:orange", lw=0.8, label="2 support radii below the surface")
+    ax.invert_yaxis()
+    ax.set_xlabel("pressure (Pa)")
+    ax.set_ylabel("depth below the free surface (mm)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+
+    ax = axes[0, 1]
+    ax.plot(g.density_exact(d_line), d_line * 1e3, "k-", lw=1, label=r"EOS, $\rho_0 e^{gd/k}$")
+    ax.plot([r["density"] for r in result.profile], depth * 1e3, "o", ms=4, label="SPH (bin means)")
+    ax.axhline(2 * R * 1e3, color="tab:orange", lw=0.8)
+    ax.invert_yaxis()
+    ax.set_xlabel(r"density (kg/m$^3$)")
+    ax.set_ylabel("depth (mm)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+
+    t = np.array([h["t_s"] for h in result.history])
+    ax = axes[1, 0]
+    ke = np.array([h["kinetic_energy_J"] for h in result.history])
+    ax.semilogy(t[1:], np.maximum(ke[1:], 1e-30), "-", color="tab:purple")   # frame 0 is at rest
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("kinetic energy (J)")
+    ax.grid(alpha=0.3, which="both")
+    ax.axvline(result.summary["settled_from_s"], color="0.5", lw=0.8, ls="--", label="settled window")
+    ax.legend(fontsize=8)
+
+    ax = axes[1, 1]
+    z_s = np.array([h["surface_m"] for h in result.history])
+    ax.plot(t, (z_s - g.floor) * 1e3, "-", color="tab:green", label="free surface (top layer + s/2)")
+    ax.axhline(g.water_height * 1e3, color="k", lw=0.8, ls=":", label="initial water height")
+    ax.axhline((g.water_height - result.summary["surface_sink_expected_m"]) * 1e3, color="k", lw=0.8,
+               label="expected after EOS compression")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("surface height above the floor (mm)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.suptitle(f"Hydrostatic tank: s = {s * 1e3:.2f} mm, R = {R * 1e3:.2f} mm, k = {g.stiffness:g} m²/s²")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_walls(result: HydrostaticResult, path: Path) -> None:
+    """Density / exact and nearest-neighbour distance against distance from the floor and side walls."""
+    plt = _pyplot()
+    g = result.geometry
+    s = g.spacing
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for rows, label, marker in ((result.floor_layers, "floor", "o"), (result.side_layers, "side walls", "s")):
+        x = np.array([0.5 * (r["lo"] + r["hi"]) for r in rows]) / s
+        axes[0].plot(x, [r["density_over_exact"] for r in rows], marker + "-", label=label)
+        axes[1].plot(x, [r["nn_over_spacing"] for r in rows], marker + "-", label=label)
+    axes[0].axhline(1.0, color="k", lw=0.8)
+    axes[0].set_ylabel(r"$\rho / \rho_{exact}(d)$")
+    axes[1].axhline(1.0, color="k", lw=0.8)
+    axes[1].set_ylabel("mean nearest-neighbour distance / s")
+    for ax in axes:
+        ax.axvline(g.support_radius / s, color="tab:orange", lw=0.8, label="one support radius")
+        ax.set_xlabel("distance from the wall / s")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Box walls without boundary particles (hydrostatic tank, settled)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_dam_break(result: DamBreakResult, out_dir: Path, plot: bool = True, references=()) -> list[Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = [out_dir / "dam_break_front.csv", out_dir / "dam_break_summary.json"]
+    write_csv(written[0], result.rows())
+    write_json(written[1], result.summary)
+    if plot:
+        written.append(out_dir / "dam_break_front.png")
+        plot_dam_break(result, written[-1], references)
+    return written
+
+
+def write_hydrostatic(result: HydrostaticResult, out_dir: Path, plot: bool = True) -> list[Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = [out_dir / "hydrostatic_profile.csv", out_dir / "hydrostatic_history.csv",
+               out_dir / "hydrostatic_floor_layers.csv", out_dir / "hydrostatic_side_layers.csv",
+               out_dir / "hydrostatic_summary.json"]
+    write_csv(written[0], result.profile)
+    write_csv(written[1], result.history)
+    write_csv(written[2], result.floor_layers)
+    write_csv(written[3], result.side_layers)
+    write_json(written[4], result.summary)
+    if plot:
+        written += [out_dir / "hydrostatic.png", out_dir / "hydrostatic_walls.png"]
+        plot_hydrostatic(result, written[-2])
+        plot_walls(result, written[-1])
+    return written
