@@ -212,12 +212,16 @@ class DamBreakResult:
     Z_max: np.ndarray           # from the largest x near the floor
     Z_ritter: np.ndarray        # 1 + 2T for H0 = 2a
     near_floor: np.ndarray      # particles counted
+    kinetic: np.ndarray         # J, kinetic energy of the frame
+    released: np.ndarray        # J, potential energy released since frame 0, M g (z_mean(0) - z_mean(t))
+    column_potential: float     # J, potential energy of frame 0 above the floor (M g H0 / 2)
     summary: dict = field(default_factory=dict)
 
     def rows(self):
         for k in range(len(self.time)):
             yield {"t_s": self.time[k], "T": self.T[k], "x_front_m": self.x_front[k], "Z": self.Z[k],
-                   "Z_max": self.Z_max[k], "Z_ritter": self.Z_ritter[k], "near_floor": int(self.near_floor[k])}
+                   "Z_max": self.Z_max[k], "Z_ritter": self.Z_ritter[k], "near_floor": int(self.near_floor[k]),
+                   "kinetic_J": self.kinetic[k], "potential_released_J": self.released[k]}
 
 
 def interpolate_at(T: np.ndarray, Z: np.ndarray, where: float) -> float | None:
@@ -244,8 +248,11 @@ def validate_dam_break(run: RunFolder, band: float | None = None, quantile: floa
         raise ValidationError(f"the front quantile must be in [0.5, 1], got {quantile}")
     far_wall = run.case.domain.max[0]
     margin = 2.0 * s if tank_end_margin is None else tank_end_margin
-    times, fronts, maxima, counts = [], [], [], []
+    times, fronts, maxima, counts, kinetic, potential = [], [], [], [], [], []
+    m = run.case.particle_mass
     for frame in run.iter_frames():
+        kinetic.append(0.5 * m * float((frame.velocity ** 2).sum()) if frame.velocity is not None else math.nan)
+        potential.append(m * geometry.gravity * float((frame.position[:, 2] - geometry.floor).sum()))
         x_front, x_max, n = surge_front(frame.position, geometry.floor, band, quantile)
         times.append(frame.time)
         # The fluid ends half a spacing beyond its last particle centres (a lattice of spacing s fills the
@@ -259,7 +266,9 @@ def validate_dam_break(run: RunFolder, band: float | None = None, quantile: floa
     Z = (x_front - geometry.back_wall) / geometry.width
     Z_max = (np.array(maxima) - geometry.back_wall) / geometry.width
     result = DamBreakResult(geometry=geometry, band=band, quantile=quantile, time=time, T=T, x_front=x_front,
-                            Z=Z, Z_max=Z_max, Z_ritter=geometry.ritter_front(T), near_floor=np.array(counts))
+                            Z=Z, Z_max=Z_max, Z_ritter=geometry.ritter_front(T), near_floor=np.array(counts),
+                            kinetic=np.array(kinetic), released=potential[0] - np.array(potential),
+                            column_potential=potential[0])
     free = np.isfinite(x_front) & (np.array(maxima) < far_wall - margin)
     result.summary = dam_break_summary(result, free, run)
     return result
@@ -296,8 +305,19 @@ def dam_break_summary(result: DamBreakResult, free: np.ndarray, run: RunFolder) 
         summary["front_speed_dZ_dT_for_T_ge_1"] = float(slope)
         summary["front_speed_m_s"] = float(slope * g.width / g.time_unit)
         summary["ritter_speed_dZ_dT"] = float(2.0 * math.sqrt(g.gravity * g.height) * g.time_unit / g.width)
-    summary["max_Z_minus_ritter"] = float(np.max(Z - result.Z_ritter[free])) if T.size else None
+    moving = T > 0
+    summary["max_Z_minus_ritter"] = float(np.max((Z - result.Z_ritter[free])[moving])) if moving.any() else None
     summary["below_ritter_bound"] = bool(np.all(Z <= result.Z_ritter[free] + 1e-9)) if T.size else None
+    # Energy: walls and viscosity only remove energy, so the kinetic energy can never exceed the potential
+    # energy released. The excess is quoted relative to the column's initial potential energy over the floor.
+    if np.isfinite(result.kinetic).all():
+        column = result.column_potential
+        excess = result.kinetic - result.released
+        summary["kinetic_energy_max_J"] = float(result.kinetic.max())
+        summary["potential_energy_released_final_J"] = float(result.released[-1])
+        summary["column_potential_energy_J"] = column
+        summary["energy_excess_max_over_column_PE"] = float(excess.max() / column) if column > 0 else None
+        summary["energy_excess_max_T"] = float(result.T[int(np.argmax(excess))])
     return summary
 
 
@@ -398,11 +418,14 @@ def _binned(values: dict[str, np.ndarray], key: np.ndarray, edges: np.ndarray) -
     return rows
 
 
-def validate_hydrostatic(run: RunFolder, settled_from: float | None = None) -> HydrostaticResult:
+def validate_hydrostatic(run: RunFolder, settled_from: float | None = None,
+                         side_margin: float | None = None) -> HydrostaticResult:
     """Pressure and density against depth, surface drift, kinetic energy and the wall layers of a tank run.
 
     ``settled_from`` (s) starts the window of frames over which profiles are averaged (default: the last
     quarter of the run). Depth is measured from the free surface of each frame (:func:`free_surface`).
+    The bulk profile and the fits use particles at least ``side_margin`` (default: one support radius, so
+    that the side walls' missing neighbours do not enter) from the side walls.
     """
     geometry = TankGeometry.from_case(run.case)
     s, R, m = geometry.spacing, geometry.support_radius, geometry.particle_mass
@@ -442,7 +465,8 @@ def validate_hydrostatic(run: RunFolder, settled_from: float | None = None) -> H
     water = float(np.mean([h["surface_m"] for h in history if h["t_s"] >= settled_from - 1e-12])) - geometry.floor
 
     # Bulk: at least one support radius from every side wall, so the profile sees no side-wall deficit.
-    bulk = side >= R
+    side_margin = R if side_margin is None else side_margin
+    bulk = side >= side_margin
     edges = np.arange(0.0, water + s, s)
     profile = _binned({"depth_m": d[bulk], "pressure_Pa": p[bulk], "pressure_exact_Pa": p_exact[bulk],
                        "pressure_linear_Pa": geometry.pressure_linear(d[bulk]), "density": rho[bulk],
@@ -463,6 +487,7 @@ def validate_hydrostatic(run: RunFolder, settled_from: float | None = None) -> H
 
     summary = hydrostatic_summary(run, geometry, history, settled_from, water, d, p, rho, p_exact, rho_exact,
                                   bulk, height, side, nn)
+    summary["side_margin_m"] = side_margin
     return HydrostaticResult(geometry, history, profile, floor_rows, side_rows, summary)
 
 

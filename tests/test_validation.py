@@ -212,3 +212,152 @@ def test_full_gradient_variant_doubles_the_pressure_force_only():
         ratios.append(float(np.mean(st.acceleration[bulk, 2] * st.density[bulk] / G)))
     assert ratios[0] == pytest.approx(0.51, abs=0.005)
     assert ratios[1] == pytest.approx(2 * ratios[0], rel=1e-12)
+
+
+def test_plots_are_written_and_a_missing_matplotlib_is_one_clear_error(tmp_path, monkeypatch, capsys):
+    case_file = REPO / "cases" / "hydrostatic.toml"
+    x, rho, p = exact_column(load_case(case_file))
+    frames = [(t, x, np.zeros_like(x), rho, p) for t in (0.0, 0.5, 1.0)]
+    run_dir = write_run(tmp_path / "run", case_file, frames)
+    monkeypatch.setitem(__import__("sys").modules, "matplotlib", None)   # as if not installed
+    assert cli_main(["validate", "hydrostatic", str(run_dir)]) != 0
+    assert "matplotlib" in capsys.readouterr().err
+    assert (run_dir / "validation" / "hydrostatic_profile.csv").is_file()   # the tables came first
+    monkeypatch.undo()
+    pytest.importorskip("matplotlib")
+    assert cli_main(["validate", "hydrostatic", str(run_dir)]) == 0
+    assert (run_dir / "validation" / "hydrostatic.png").stat().st_size > 10_000
+    assert (run_dir / "validation" / "hydrostatic_walls.png").is_file()
+
+
+def test_validate_reports_a_folder_that_is_not_a_run(tmp_path, capsys):
+    assert cli_main(["validate", "dam-break", str(tmp_path)]) != 0
+    assert "no frame series" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Small versions of the shipped cases, run on the NumPy backend.
+#
+# The shipped solver has no boundary particles, a pressure force that is half the SPH gradient and no
+# pressure clamp (docs/validation.md measures each). Where it misses a physical bound, the test says so
+# with a strict xfail: it turns into a failure, to be removed, once the solver is fixed. The same bounds are
+# checked on the proposed variants (sph/validate.py), which meet them.
+
+PROPOSED = ["boundary-particles", "full-gradient", "pressure-clamp"]
+
+
+def small_case_file(folder: Path, shipped: str, values: dict[str, str]) -> Path:
+    """The shipped case file with some `key = value` lines changed (each key must occur exactly once)."""
+    import re
+
+    text = (REPO / "cases" / shipped).read_text()
+    for key, value in values.items():
+        pattern = re.compile(rf"^{re.escape(key)} = .*$", re.MULTILINE)
+        assert len(pattern.findall(text)) == 1, f"{shipped}: expected one '{key} = ...' line"
+        text = pattern.sub(f"{key} = {value}", text)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / shipped
+    path.write_text(text)
+    return path
+
+
+def run_small(folder: Path, case_file: Path, variants=()) -> Path:
+    case = load_case(case_file)
+    backend = with_variants(get_backend("numpy", "float64"), variants, case)
+    out = folder / ("run_" + ("_".join(variants) or "shipped"))
+    run_case(case, backend, out, progress=False)
+    return out
+
+
+# a/8: 8 x 4 x 16 = 512 particles; Courant limit 0.25 (a/8) / 20 m/s = 8.9e-5 s; T = 2.2 at t = 0.119 s.
+DAM_SMALL = {"spacing": "0.00714375", "support_radius": "0.0142875", "dt": "8.5e-5", "end": "0.119",
+             "interval": "0.0054"}
+
+
+@pytest.fixture(scope="module")
+def dam_small(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("dam")
+    case_file = small_case_file(folder, "dam_break.toml", DAM_SMALL)
+    return {name: validate_dam_break(open_run(run_small(folder, case_file, variants))).summary
+            for name, variants in (("shipped", ()), ("proposed", PROPOSED))}
+
+
+def test_small_dam_break_front_is_below_ritter_and_moving(dam_small):
+    """The shipped solver at a/8: the front stays below Ritter's shallow-water front Z = 1 + 2T (a solver that
+    creates energy crosses it) and has passed Z = 2 by T = 2 (too weak a pressure force, 0.1 x, gives 1.9;
+    mu = 5 Pa s gives 1.75; measured for this test)."""
+    s = dam_small["shipped"]
+    assert s["max_Z_minus_ritter"] <= 0.05
+    assert 2.0 <= s["Z_at_T"]["2"] <= 5.0
+
+
+@pytest.mark.xfail(strict=True, reason="no pressure clamp: the tension of the free-surface layers (P = -0.15 k "
+                   "rho0) releases several times the column's potential energy (docs/validation.md)")
+def test_small_dam_break_kinetic_energy_stays_below_the_released_potential_energy(dam_small):
+    assert dam_small["shipped"]["energy_excess_max_over_column_PE"] <= 0.15
+
+
+def test_small_dam_break_with_the_proposed_changes(dam_small):
+    """Boundary particles, the full pressure gradient and the clamp: kinetic energy within 15 % of the
+    column's potential energy of the bound KE <= released PE (0.08 measured), below Ritter, and
+    Z(T = 2) = 2.53 measured at this resolution (2.27 at a/20 with the clamp alone)."""
+    s = dam_small["proposed"]
+    assert s["energy_excess_max_over_column_PE"] <= 0.15
+    assert s["max_Z_minus_ritter"] <= 0.05
+    assert 2.2 <= s["Z_at_T"]["2"] <= 2.9
+
+
+# 30 x 30 mm tank, 80 mm of water at s = 5 mm: 6 x 6 x 16 = 576 particles, settled over 0.3 s.
+
+
+
+@pytest.fixture(scope="module")
+def tank_small(tmp_path_factory):
+    import re
+
+    folder = tmp_path_factory.mktemp("tank")
+    text = (REPO / "cases" / "hydrostatic.toml").read_text()
+    text, n_body = re.subn(r"^max = \[0\.05, 0\.05, 0\.1\].*$", "max = [0.03, 0.03, 0.08]", text, flags=re.M)
+    text, n_domain = re.subn(r"^max = \[0\.05, 0\.05, 0\.12\].*$", "max = [0.03, 0.03, 0.095]", text, flags=re.M)
+    text, n_end = re.subn(r"^end = .*$", "end = 0.3", text, flags=re.M)
+    assert (n_body, n_domain, n_end) == (1, 1, 1), "cases/hydrostatic.toml changed: update this test"
+    case_file = folder / "hydrostatic.toml"
+    case_file.write_text(text)
+    results = {}
+    for name, variants, margin in (("shipped", (), None), ("proposed", PROPOSED, 0.0)):
+        run = open_run(run_small(folder, case_file, variants))
+        results[name] = validate_hydrostatic(run, side_margin=margin).summary
+    return results
+
+
+def test_small_tank_kinetic_energy_decays(tank_small):
+    s = tank_small["shipped"]
+    assert s["kinetic_energy_final_over_peak"] < 0.05
+
+
+@pytest.mark.xfail(strict=True, reason="box walls without boundary particles: the wall and surface layers "
+                   "pack until their deficient density sum reaches rho0; the column sinks by a third")
+def test_small_tank_surface_stays_where_the_eos_puts_it(tank_small):
+    s = tank_small["shipped"]
+    expected = 0.08 - s["surface_sink_expected_m"]
+    assert abs(s["surface_settled_mean_m"] - expected) < 0.2 * s["spacing_m"]
+
+
+@pytest.mark.xfail(strict=True, reason="the pressure force (P_i + P_j)/2 is half the SPH gradient: the floor "
+                   "carries about 2 rho0 g d (docs/validation.md)")
+def test_small_tank_floor_pressure_is_the_weight_of_the_water(tank_small):
+    assert tank_small["shipped"]["floor_layer_pressure_over_exact"] == pytest.approx(1.0, abs=0.1)
+
+
+def test_small_tank_with_the_proposed_changes(tank_small):
+    """Boundary particles, the full gradient and the clamp: pressure slope within 5 % of rho0 g (0.975
+    measured), floor-layer pressure within 10 % of the exact profile, the surface within s/5 of where the
+    EOS compression puts it, and the kinetic energy decayed."""
+    s = tank_small["proposed"]
+    assert s["pressure_slope_over_rho0_g"] == pytest.approx(1.0, abs=0.05)
+    assert abs(s["pressure_error_mean_over_rho0gH"]) < 0.03
+    assert s["floor_layer_pressure_over_exact"] == pytest.approx(1.0, abs=0.1)
+    assert abs(s["density_error_mean_over_rho0"]) < 0.002
+    expected = 0.08 - s["surface_sink_expected_m"]
+    assert abs(s["surface_settled_mean_m"] - expected) < 0.2 * s["spacing_m"]
+    assert s["kinetic_energy_settled_mean_J"] < 0.3 * s["kinetic_energy_peak_J"]

@@ -32,6 +32,9 @@ def add_arguments(parser) -> None:
     _common(tank)
     tank.add_argument("--settled-from", type=float, default=None,
                       help="average the profiles over frames from this time on, s (default: the last quarter)")
+    tank.add_argument("--side-margin", type=float, default=None,
+                      help="profiles use particles at least this far from the side walls, m "
+                           "(default: one support radius)")
     tank.set_defaults(validation_main=_hydrostatic)
 
     variant = sub.add_parser(
@@ -110,7 +113,7 @@ def _hydrostatic(args) -> int:
     from ..validate import open_run, validate_hydrostatic, write_hydrostatic
 
     run = open_run(args.run_dir, args.case)
-    result = validate_hydrostatic(run, settled_from=args.settled_from)
+    result = validate_hydrostatic(run, settled_from=args.settled_from, side_margin=args.side_margin)
     written = write_hydrostatic(result, _out_dir(args), plot=not args.no_plot)
     s = result.summary
     print(f"hydrostatic: {s['particles']} particles, s = {s['spacing_m'] * 1e3:.2f} mm, "
