@@ -1,0 +1,402 @@
+"""The GPU backend: every stage of the reference (backends/numpy_ref.py) as CUDA kernels, resident on the GPU.
+
+What one step does on the device (kernels in ``kernels/*.cu``; no host transfer, no allocation):
+
+1. ``build_grid``: cell hash of each particle and a counting sort over the dense grid of cells
+   (``neighbours.cu``): count per cell, exclusive scan, scatter, in one int32 table of C + 1 entries (C the
+   cells of the Grid) that ends as ``start`` (first sorted slot of each cell, ``start[C] = N``), and a
+   deterministic rank inside each cell. Position, velocity and id
+   are then gathered into cell order (``reorder=True``, the default), so that the neighbours of consecutive
+   threads are consecutive in memory. The gather writes into a second set of buffers, which then become the
+   state's arrays: the state's rows are in cell order after every step, and ``id`` says which particle each
+   row is. Density, pressure and acceleration are not gathered: the stages after ``build_grid`` overwrite
+   them before anything reads them, so between ``build_grid`` and ``density_pressure``/``forces`` their rows
+   are stale (tests that feed a stage chosen inputs set them after ``build_grid``).
+2. ``density_pressure``, ``forces``: one thread per particle gathers over the 27 cells as nine runs of
+   consecutive cells, in a fixed order, summing in registers (``sph.cu``, ``cells.cuh``).
+3. ``integrate``, ``collide``: element-wise; the terrain maps are plain device arrays, sampled bilinearly by
+   exactly the arithmetic of ``sph.terrain.sample`` (a texture's 9-bit filtering weights would not match).
+
+``repeat`` captures the step as a CUDA graph and replays it: about 10 kernels per step cost one graph launch
+instead of about 10 Python launches. Because the reorder swaps buffers, the pointers a step uses alternate
+between two sets; the graph then holds two steps (captured until the state's arrays are back where they
+started), and an odd remainder is run directly.
+
+Options (keyword arguments, for measuring one optimisation at a time, docs/performance.md):
+``reorder`` (gather particle data by cell each step), ``graphs`` (CUDA graph replay in ``repeat``),
+``fast_math`` (reciprocal multiplies and fast float32 division in the pair terms; float64 always divides
+exactly), ``flat_runs`` (one loop over the nine row runs instead of nested loops).
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sph.solver import Grid, Parameters
+from sph.state import ParticleState
+
+from . import loader
+from .launch import KernelSet
+
+
+@dataclass
+class Workspace:
+    """Device scratch of the neighbour search for ``count`` particles on ``grid``.
+
+    slots:       (N,) int32, rows scattered into their cells' segments (unordered inside a segment)
+    order:       (N,) int32, sorted slot -> row (stable by row inside a cell); only without reorder
+                 ((1,) otherwise: with reorder, slot = row)
+    cell_start:  (C+1,) int32, first sorted slot of each cell, cell_start[C] = N (counts, then their scan,
+                 during build_grid)
+    tile_sums:   (tiles,) int32, scan scratch
+    spare_*:     the second set of position (N, 3), velocity (N, 3) and id (N,) buffers of the reorder
+    indirect:    0 when particle data are in cell order (slot = row), 1 when rows are reached through order
+    """
+
+    count: int
+    grid: Grid
+    slots: Any
+    order: Any
+    cell_start: Any
+    tile_sums: Any
+    spare_position: Any = None
+    spare_velocity: Any = None
+    spare_id: Any = None
+    indirect: int = 0
+
+    @property
+    def cells(self) -> int:
+        return self.grid.cell_count
+
+
+@dataclass
+class _GraphEntry:
+    """A captured graph of ``steps`` steps, valid while the states it touched hold the same buffers."""
+
+    graph: Any
+    steps: int
+    owner: Any                      # weakref to the object whose method is the step, or None
+    states: list = field(default_factory=list)  # [(weakref to ParticleState, pointer signature)]
+
+    def valid(self, signature) -> bool:
+        for reference, pointers in self.states:
+            state = reference()
+            if state is None or signature(state) != pointers:
+                return False
+        return True
+
+
+class _CaptureRecord:
+    """The states the stages touch during a capture, with their buffers when first touched."""
+
+    def __init__(self, signature):
+        self.signature = signature
+        self.states: dict[int, tuple[Any, tuple]] = {}
+
+    def note(self, state: ParticleState) -> None:
+        if id(state) not in self.states:
+            self.states[id(state)] = (weakref.ref(state), self.signature(state))
+
+    def periodic(self) -> bool:
+        """True when every touched state holds again the buffers it held when first touched."""
+        return all(ref() is not None and self.signature(ref()) == pointers for ref, pointers in self.states.values())
+
+
+class CupyBackend:
+    """Every stage of the reference on the GPU (see backends/protocol.py for the contract).
+
+    ``dtype`` 'float32' (default) or 'float64'. ``device`` is for tests (``emulate.EmulatedDevice`` runs
+    the same kernels on the CPU); by default the current CUDA device through CuPy.
+    """
+
+    name = "cupy"
+
+    def __init__(self, dtype: str = "float32", *, reorder: bool = True, graphs: bool = True,
+                 fast_math: bool = True, flat_runs: bool = True, device=None):
+        if device is None:
+            from .launch import CupyDevice
+
+            device = CupyDevice()
+        self.device = device
+        self.xp = device.xp
+        self.dtype = np.dtype(dtype)
+        if self.dtype not in loader.CTYPES:
+            raise ValueError(f"unsupported dtype {dtype}")
+        self.reorder = bool(reorder)
+        self.graphs = bool(graphs)
+        self.fast_math = bool(fast_math)
+        self.flat_runs = bool(flat_runs)
+        self._kernel_sets: dict[int, KernelSet] = {}
+        self._graph_cache: dict[tuple, list[_GraphEntry]] = {}
+        self._recording: _CaptureRecord | None = None
+        self._terrains: dict[int, tuple[Any, tuple]] = {}
+        self._kernel_id = 0
+
+    @property
+    def stream(self):
+        """The CUDA stream that all of this backend's work runs on (for timing with events)."""
+        return getattr(self.device, "stream", None)
+
+    def options(self) -> dict:
+        return {"reorder": self.reorder, "graphs": self.graphs, "fast_math": self.fast_math,
+                "flat_runs": self.flat_runs}
+
+    # --- protocol: memory ---------------------------------------------------------------------------------
+
+    def device_name(self) -> str:
+        return self.device.name()
+
+    def free_device_bytes(self) -> int:
+        """Device memory free for new arrays (driver's free memory plus the pool's cached blocks), bytes."""
+        return self.device.free_bytes()
+
+    def upload(self, host: ParticleState) -> ParticleState:
+        xp = self.xp
+
+        def convert(name, array):
+            dtype = np.int32 if name == "id" else self.dtype
+            return xp.array(np.ascontiguousarray(array, dtype=dtype), copy=True)
+
+        with self.device.context():
+            return host.replace(**{name: convert(name, a) for name, a in host.arrays().items()})
+
+    def download(self, state: ParticleState) -> ParticleState:
+        return state.map_arrays(self.to_numpy)
+
+    def to_numpy(self, array) -> np.ndarray:
+        return self.device.to_host(array)
+
+    def synchronize(self) -> None:
+        self.device.synchronize()
+
+    def allocate(self, count: int, grid: Grid, params: Parameters) -> Workspace:
+        xp = self.xp
+        cells = grid.cell_count
+        if cells + 1 > 2**31 - 1 or 3 * count > 2**31 - 1:
+            raise ValueError("the GPU backend indexes with int32: at most 2^31 - 2 cells and 7e8 particles")
+        tiles = -(-(cells + 1) // loader.SCAN_TILE)
+        self._kernel_id = loader.KERNEL_IDS[params.kernel]
+        self._kernels(params).load()  # compile now, not inside a graph capture
+        with self.device.context():
+            workspace = Workspace(
+                count=count, grid=grid,
+                slots=xp.zeros(count, dtype=np.int32),
+                order=xp.zeros(1 if self.reorder else count, dtype=np.int32),
+                cell_start=xp.zeros(cells + 1, dtype=np.int32),
+                tile_sums=xp.zeros(tiles, dtype=np.int32),
+                indirect=0 if self.reorder else 1,
+            )
+            if self.reorder:
+                workspace.spare_position = xp.zeros((count, 3), dtype=self.dtype)
+                workspace.spare_velocity = xp.zeros((count, 3), dtype=self.dtype)
+                workspace.spare_id = xp.zeros(count, dtype=np.int32)
+        return workspace
+
+    def upload_terrain(self, terrain):
+        """The terrain with its maps as device arrays of the state's dtype (a ``sph.terrain.Terrain``, so
+        array-API code such as ``sph.terrain.below_surface`` works on it); the scalars the collision kernel
+        needs are read once here, never in the step."""
+        host = terrain.astype(self.dtype)
+        xp = self.xp
+        with self.device.context():
+            device_terrain = host.with_arrays(lambda a: xp.array(np.ascontiguousarray(a), copy=True))
+        ny, nx = host.heights.shape
+        axis_a, axis_b = host.horizontal_axes
+        scalars = (nx, ny, float(host.origin[0]), float(host.origin[1]), float(host.spacing[0]),
+                   float(host.spacing[1]), axis_a, axis_b, host.up, -float(host.restitution),
+                   float(1.0 - host.friction))
+        self._terrains[id(device_terrain)] = (device_terrain, scalars)
+        return device_terrain
+
+    # --- protocol: the step ---------------------------------------------------------------------------------
+
+    def _kernels(self, params: Parameters | None = None) -> KernelSet:
+        """The kernels compiled for the smoothing kernel of ``params`` (or of the last ``allocate``: the stages
+        that use no smoothing kernel take whichever set is compiled already)."""
+        kernel_id = loader.KERNEL_IDS[params.kernel] if params is not None else self._kernel_id
+        kernels = self._kernel_sets.get(kernel_id)
+        if kernels is None:
+            defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs}
+            kernels = self._kernel_sets[kernel_id] = KernelSet(self.device, self.dtype, kernel_id, defines)
+        return kernels
+
+    def _signature(self, state: ParticleState) -> tuple:
+        return tuple(self.device.pointer(a) for a in state.arrays().values())
+
+    def _note(self, state: ParticleState, workspace: Workspace | None = None) -> None:
+        if self._recording is not None:
+            self._recording.note(state)
+        if workspace is not None and workspace.count != state.count:
+            raise ValueError(f"workspace for {workspace.count} particles used with {state.count}")
+
+    @staticmethod
+    def _grid_args(grid: Grid):
+        return (*grid.origin, grid.cell_size, *grid.dims)
+
+    def build_grid(self, state: ParticleState, grid: Grid, workspace: Workspace) -> None:
+        self._note(state, workspace)
+        k = self._kernels()
+        n, w = state.count, workspace
+        g = self._grid_args(grid)
+        table = w.cell_start
+        with self.device.context():
+            k("fill_int", table.shape[0], table, table.shape[0], 0)
+            k("hash_count", n, state.position, n, *g, table)
+            self._exclusive_scan(k, table, table, w.tile_sums)
+            k("scatter_to_cells", n, state.position, n, *g, table, w.slots)
+            if self.reorder:
+                k("reorder_by_cell", n, w.slots, table, n, *g, 1, state.position, state.velocity, state.id,
+                  w.spare_position, w.spare_velocity, w.spare_id, w.order)
+                state.position, w.spare_position = w.spare_position, state.position
+                state.velocity, w.spare_velocity = w.spare_velocity, state.velocity
+                state.id, w.spare_id = w.spare_id, state.id
+            else:
+                k("reorder_by_cell", n, w.slots, table, n, *g, 0, state.position, state.velocity, state.id,
+                  state.position, state.velocity, state.id, w.order)
+
+    @staticmethod
+    def _exclusive_scan(k: KernelSet, count, start, tile_sums) -> None:
+        """start = exclusive prefix sum of count (length C + 1, may be the same array), three launches."""
+        size = int(count.shape[0])
+        tiles = int(tile_sums.shape[0])
+        threads = loader.SCAN_THREADS
+        k("scan_tile_sums", 0, count, size, tile_sums, blocks=tiles, block=threads)
+        k("scan_tile_offsets", 0, tile_sums, tiles, blocks=1, block=threads)
+        k("scan_tiles", 0, count, size, tile_sums, start, blocks=tiles, block=threads)
+
+    def density_pressure(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
+        self._note(state, workspace)
+        k = self._kernels(params)
+        n, w, R = state.count, workspace, params.support_radius
+        with self.device.context():
+            k("density_pressure", n, state.position, w.order, w.indirect, w.cell_start, n,
+              *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass, params.stiffness,
+              params.rest_density, state.density, state.pressure)
+
+    def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
+        self._note(state, workspace)
+        k = self._kernels(params)
+        n, w, R = state.count, workspace, params.support_radius
+        g = params.gravity
+        with self.device.context():
+            k("forces", n, state.position, state.velocity, state.density, state.pressure, w.order, w.indirect,
+              w.cell_start, n, *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass,
+              params.viscosity * params.particle_mass, g[0], g[1], g[2], state.acceleration)
+
+    def integrate(self, state: ParticleState, params: Parameters) -> None:
+        self._note(state)
+        k = self._kernels()
+        n = state.count
+        with self.device.context():
+            k("integrate", 3 * n, state.position, state.velocity, state.acceleration, n, params.dt)
+
+    def collide(self, state: ParticleState, params: Parameters, terrain) -> None:
+        self._note(state)
+        k = self._kernels()
+        n = state.count
+        with self.device.context():
+            if terrain is not None:
+                entry = self._terrains.get(id(terrain))
+                if entry is None or entry[0] is not terrain:
+                    raise ValueError("collide() was given a terrain that upload_terrain() did not return")
+                nx, ny, oa, ob, sa, sb, axis_a, axis_b, up, minus_e, keep = entry[1]
+                k("collide_terrain", n, state.position, state.velocity, n, terrain.heights, terrain.normals,
+                  nx, ny, oa, ob, sa, sb, axis_a, axis_b, up, minus_e, keep)
+            lo, hi = params.domain_min, params.domain_max
+            k("collide_box", n, state.position, state.velocity, n, *lo, *hi, -params.wall_restitution)
+
+    # --- protocol: many steps -----------------------------------------------------------------------------
+
+    def repeat(self, stages, steps: int) -> None:
+        """Run ``stages`` ``steps`` times: by replaying a captured CUDA graph of one or two steps."""
+        if steps <= 0:
+            return
+        if not self.graphs:
+            with self.device.context():
+                for _ in range(steps):
+                    stages()
+            return
+        done = 0
+        while done < steps:
+            entry = self._find_graph(stages) or self._capture(stages)
+            left = steps - done
+            if left < entry.steps:
+                with self.device.context():
+                    stages()
+                done += 1
+                continue
+            replays = left // entry.steps
+            for _ in range(replays):
+                self.device.launch_graph(entry.graph)
+            done += replays * entry.steps
+
+    @staticmethod
+    def _graph_key(stages):
+        owner = getattr(stages, "__self__", None)
+        return (id(owner) if owner is not None else 0, getattr(stages, "__func__", stages)), owner
+
+    def _find_graph(self, stages) -> _GraphEntry | None:
+        key, owner = self._graph_key(stages)
+        entries = self._graph_cache.get(key, [])
+        alive = [e for e in entries if e.owner is None or e.owner() is not None]
+        if owner is not None:
+            alive = [e for e in alive if e.owner is not None and e.owner() is owner]
+        self._graph_cache[key] = alive
+        for entry in alive:
+            if entry.valid(self._signature):
+                return entry
+        return None
+
+    def _capture(self, stages) -> _GraphEntry:
+        """Capture one step, or two when one step leaves the state in the other set of buffers."""
+        record = _CaptureRecord(self._signature)
+        self._recording = record
+        steps = 0
+        with self.device.context():
+            self.device.begin_capture()
+            try:
+                stages()
+                steps = 1
+                if not record.periodic():
+                    stages()
+                    steps = 2
+            finally:
+                self._recording = None
+                graph = self.device.end_capture()
+        if not record.periodic():
+            raise RuntimeError("the step does not bring the state's buffers back after two steps; "
+                               "run with graphs=False")
+        key, owner = self._graph_key(stages)
+        entry = _GraphEntry(graph=graph, steps=steps, owner=weakref.ref(owner) if owner is not None else None,
+                            states=[(ref, pointers) for ref, pointers in record.states.values()])
+        entries = self._graph_cache.setdefault(key, [])
+        entries.append(entry)
+        del entries[:-4]  # both parities, with room to spare
+        return entry
+
+    # --- inspection (tests, sph bench) ----------------------------------------------------------------------
+
+    def neighbour_lists(self, state: ParticleState, grid: Grid, workspace: Workspace, radius: float | None = None,
+                        capacity: int = 64):
+        """Neighbours of every row (itself included) within ``radius`` (default: the cell size), from the
+        cell table of the last ``build_grid``: host arrays counts (N,) and rows (N, capacity), -1 padded;
+        rows index the state's current rows."""
+        n = state.count
+        radius = grid.cell_size if radius is None else radius
+        xp = self.xp
+        k = self._kernels()
+        with self.device.context():
+            counts = xp.zeros(n, dtype=np.int32)
+            rows = xp.full((n, max(capacity, 1)), -1, dtype=np.int32)
+            k("neighbour_list", n, state.position, workspace.order, workspace.indirect, workspace.cell_start, n,
+              *self._grid_args(grid), radius * radius, capacity, counts, rows)
+            return self.to_numpy(counts), self.to_numpy(rows)
+
+    def mean_neighbours(self, state: ParticleState, grid: Grid, workspace: Workspace) -> float:
+        """Mean number of neighbours per particle within the support radius, itself not counted."""
+        counts, _ = self.neighbour_lists(state, grid, workspace, capacity=0)
+        return float(np.mean(counts)) - 1.0 if len(counts) else 0.0

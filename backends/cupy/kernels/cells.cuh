@@ -1,0 +1,98 @@
+// The uniform grid of the neighbour search (sph.solver.Grid): cell size = support radius, cell
+// (ix, iy, iz) has hash ix + nx (iy + ny iz), x fastest, so the cells ix-1..ix+1 of one row are consecutive
+// hashes. With particles sorted by hash and the dense table start[c] = first sorted slot of cell c
+// (start[C] = N), the particles of those three cells are the one run start[row + x_lo] .. start[row + x_hi + 1]:
+// nine runs cover the 27 cells around a particle.
+#pragma once
+
+#include "device_math.cuh"
+
+template <typename T>
+struct GridSpec {
+    T origin_x, origin_y, origin_z;  // m
+    T cell_size;                     // m
+    int nx, ny, nz;                  // cells along each axis
+};
+
+// Kernels take the grid as seven scalars (CuPy passes scalars and arrays, not structs) and rebuild it.
+#define GRID_PARAMS(T) T grid_origin_x, T grid_origin_y, T grid_origin_z, T grid_cell_size, int grid_nx, \
+    int grid_ny, int grid_nz
+#define GRID_SPEC {grid_origin_x, grid_origin_y, grid_origin_z, grid_cell_size, grid_nx, grid_ny, grid_nz}
+
+// Cell index along one axis, as backends.numpy_ref.cell_coordinates computes it: floor((x - o) / cell)
+// in the state's float type, clamped into the grid (a particle on the far wall is in the last cell).
+template <typename T>
+SPH_INLINE int cell_coordinate(T x, T origin, T cell_size, int cells) {
+    const T f = sph_floor((x - origin) / cell_size);
+    // Compare in floating point first: a huge or NaN coordinate must not overflow the int conversion.
+    if (!(f >= T(0))) return 0;
+    if (f >= T(cells - 1)) return cells - 1;
+    return static_cast<int>(f);
+}
+
+template <typename T>
+SPH_INLINE int cell_hash(T x, T y, T z, const GridSpec<T>& g) {
+    const int ix = cell_coordinate(x, g.origin_x, g.cell_size, g.nx);
+    const int iy = cell_coordinate(y, g.origin_y, g.cell_size, g.ny);
+    const int iz = cell_coordinate(z, g.origin_z, g.cell_size, g.nz);
+    return ix + g.nx * (iy + g.ny * iz);
+}
+
+// Calls body(j, dx, dy, dz, r2) for every particle j with r2 = |x_i - x_j|^2 < radius2 (i itself included),
+// in a fixed order: rows dz = -1, 0, 1 (outer), dy = -1, 0, 1, then the run of sorted slots in increasing
+// order. `pos` is (N, 3); slot k of the sorted table is particle order[k] when `indirect`, else k itself
+// (particle data already reordered by cell).
+template <typename T, typename Body>
+SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
+                                   const int* SPH_RESTRICT start, const GridSpec<T>& g, T xi, T yi, T zi,
+                                   T radius2, Body body) {
+    const int ix = cell_coordinate(xi, g.origin_x, g.cell_size, g.nx);
+    const int iy = cell_coordinate(yi, g.origin_y, g.cell_size, g.ny);
+    const int iz = cell_coordinate(zi, g.origin_z, g.cell_size, g.nz);
+    const int x_lo = ix > 0 ? ix - 1 : 0;
+    const int x_hi = ix < g.nx - 1 ? ix + 1 : g.nx - 1;
+#if SPH_FLAT_RUNS
+    // One loop over the candidates of all nine runs: a warp's threads step together through their own
+    // candidate lists, instead of waiting at every row for the thread with the longest run of that row.
+    int row = -1;  // (oz + 1) * 3 + (oy + 1), the nested order below
+    int k = 0, end = 0;
+    for (;;) {
+        while (k >= end) {
+            if (++row >= 9) return;
+            const int z = iz + row / 3 - 1;
+            const int y = iy + row % 3 - 1;
+            if (z < 0 || z >= g.nz || y < 0 || y >= g.ny) continue;
+            const int base = g.nx * (y + g.ny * z);
+            k = start[base + x_lo];
+            end = start[base + x_hi + 1];
+        }
+        const int j = indirect ? order[k] : k;
+        const T dx = xi - pos[3 * j];
+        const T dy = yi - pos[3 * j + 1];
+        const T dz = zi - pos[3 * j + 2];
+        const T r2 = dx * dx + dy * dy + dz * dz;
+        if (r2 < radius2) body(j, dx, dy, dz, r2);
+        ++k;
+    }
+#else
+    for (int oz = -1; oz <= 1; ++oz) {
+        const int z = iz + oz;
+        if (z < 0 || z >= g.nz) continue;
+        for (int oy = -1; oy <= 1; ++oy) {
+            const int y = iy + oy;
+            if (y < 0 || y >= g.ny) continue;
+            const int row = g.nx * (y + g.ny * z);
+            const int begin = start[row + x_lo];
+            const int end = start[row + x_hi + 1];
+            for (int k = begin; k < end; ++k) {
+                const int j = indirect ? order[k] : k;
+                const T dx = xi - pos[3 * j];
+                const T dy = yi - pos[3 * j + 1];
+                const T dz = zi - pos[3 * j + 2];
+                const T r2 = dx * dx + dy * dy + dz * dz;
+                if (r2 < radius2) body(j, dx, dy, dz, r2);
+            }
+        }
+    }
+#endif
+}

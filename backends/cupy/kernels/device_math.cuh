@@ -1,0 +1,64 @@
+// Small portable layer under the kernels: inline qualifiers and the math functions for float and double.
+//
+// Under NVRTC/nvcc (__CUDACC__) these map to CUDA's device functions. Without it the same sources compile
+// as plain C++ for backends/cupy/emulate.py, which runs the kernels thread by thread on the CPU so that their
+// logic is tested where there is no GPU; there the CUDA built-ins come from emulate.py's prelude.
+#pragma once
+
+// Compile-time choices (backends/cupy/backend.py passes them as #defines; docs/performance.md measures them):
+// SPH_FAST_MATH  1: multiply by reciprocals of the support radius instead of dividing, and use the GPU's
+//                fast float32 division (__fdividef, 2 ulp) in the pair terms; 0: IEEE division everywhere,
+//                the reference's operation order. Doubles always divide exactly.
+// SPH_FLAT_RUNS  1: walk the nine row runs of the 27 cells as one loop (cells.cuh); 0: nested loops.
+#ifndef SPH_FAST_MATH
+#define SPH_FAST_MATH 0
+#endif
+#ifndef SPH_FLAT_RUNS
+#define SPH_FLAT_RUNS 0
+#endif
+
+#ifdef __CUDACC__
+#define SPH_INLINE __device__ __forceinline__
+#define SPH_RESTRICT __restrict__
+SPH_INLINE float sph_sqrt(float x) { return sqrtf(x); }
+SPH_INLINE double sph_sqrt(double x) { return sqrt(x); }
+SPH_INLINE float sph_floor(float x) { return floorf(x); }
+SPH_INLINE double sph_floor(double x) { return floor(x); }
+SPH_INLINE float sph_exp(float x) { return expf(x); }
+SPH_INLINE double sph_exp(double x) { return exp(x); }
+#else
+#define SPH_INLINE static inline
+#define SPH_RESTRICT __restrict
+SPH_INLINE float sph_sqrt(float x) { return std::sqrt(x); }
+SPH_INLINE double sph_sqrt(double x) { return std::sqrt(x); }
+SPH_INLINE float sph_floor(float x) { return std::floor(x); }
+SPH_INLINE double sph_floor(double x) { return std::floor(x); }
+SPH_INLINE float sph_exp(float x) { return std::exp(x); }
+SPH_INLINE double sph_exp(double x) { return std::exp(x); }
+#endif
+
+// a / b: exact, or the fast float32 division under SPH_FAST_MATH.
+SPH_INLINE double sph_div(double a, double b) { return a / b; }
+#if SPH_FAST_MATH
+SPH_INLINE float sph_div(float a, float b) { return __fdividef(a, b); }
+#else
+SPH_INLINE float sph_div(float a, float b) { return a / b; }
+#endif
+
+// r / h, written as r * (1 / h) under SPH_FAST_MATH (1 / h is the same for every pair: the compiler hoists it).
+template <typename T>
+SPH_INLINE T sph_scale(T r, T h) {
+#if SPH_FAST_MATH
+    return r * (T(1) / h);
+#else
+    return r / h;
+#endif
+}
+
+template <typename T>
+SPH_INLINE T sph_max(T a, T b) { return a > b ? a : b; }
+template <typename T>
+SPH_INLINE T sph_min(T a, T b) { return a < b ? a : b; }
+
+// Index of the thread over a 1-D launch.
+#define SPH_THREAD_INDEX (static_cast<long long>(blockIdx.x) * blockDim.x + threadIdx.x)

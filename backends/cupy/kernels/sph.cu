@@ -1,0 +1,152 @@
+// The physics of one SPH step (sph/solver.py, docs/method.md), one thread per particle, as the reference
+// backend (backends/numpy_ref.py) computes it:
+//
+//   density_pressure  rho_i = m sum_j W(r_ij), j over the 27 cells with r_ij < R, i included   (2)
+//                     P_i = k (rho_i - rho0)                                                    (5)
+//   forces            a_i = sum_j [ -m (P_i + P_j) / (2 rho_i rho_j) F(r_ij) (x_i - x_j)
+//                                   + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g          (6)
+//   integrate         v += dt a; x += dt v                                                      (7)-(8)
+//   collide_terrain   sph/terrain.py collide_with_terrain, rule 1-2 of its docstring
+//   collide_box       clamp into the domain box, reverse and scale the outward normal velocity
+//
+// Each sum runs over the neighbours in the fixed order of cells.cuh, in registers: no atomics, so a run is
+// repeatable bit for bit. T is float or double, K the smoothing kernel (smoothing.cuh).
+#include "cells.cuh"
+#include "smoothing.cuh"
+
+template <typename T, int K>
+__global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
+                                 const int* SPH_RESTRICT start, int n, GRID_PARAMS(T), T support_radius,
+                                 T radius2, T mass, T stiffness, T rest_density, T* SPH_RESTRICT density,
+                                 T* SPH_RESTRICT pressure) {
+    const long long i = SPH_THREAD_INDEX;
+    if (i >= n) return;
+    const GridSpec<T> grid = GRID_SPEC;
+    T sum = T(0);
+    for_each_neighbour(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
+                       [&](int, T, T, T, T r2) { sum += kernel_w<K>(sph_sqrt(r2), support_radius); });
+    const T rho = mass * sum;
+    density[i] = rho;
+    pressure[i] = stiffness * (rho - rest_density);
+}
+
+template <typename T, int K>
+__global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, const T* SPH_RESTRICT density,
+                       const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT order, int indirect,
+                       const int* SPH_RESTRICT start, int n, GRID_PARAMS(T), T support_radius, T radius2,
+                       T mass, T viscosity_mass, T gravity_x, T gravity_y, T gravity_z,
+                       T* SPH_RESTRICT acceleration) {
+    const long long i = SPH_THREAD_INDEX;
+    if (i >= n) return;
+    const GridSpec<T> grid = GRID_SPEC;
+    const T vxi = vel[3 * i], vyi = vel[3 * i + 1], vzi = vel[3 * i + 2];
+    const T rho_i = density[i];
+    const T p_i = pressure[i];
+    const T minus_mass = -mass;
+    T ax = T(0), ay = T(0), az = T(0);
+    for_each_neighbour(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
+                       [&](int j, T dx, T dy, T dz, T r2) {
+                           const T r = sph_sqrt(r2);
+                           const T rho_ij = rho_i * density[j];
+                           const T grad_factor = kernel_grad_factor<K>(r, support_radius);
+                           const T laplacian = kernel_laplacian_given<K>(r, support_radius, grad_factor);
+#if SPH_FAST_MATH
+                           const T inverse_rho_ij = sph_div(T(1), rho_ij);
+                           const T pressure_coeff = minus_mass * (p_i + pressure[j]) * (T(0.5) * inverse_rho_ij) *
+                                                    grad_factor;
+                           const T viscous_coeff = viscosity_mass * inverse_rho_ij * laplacian;
+#else
+                           const T pressure_coeff = minus_mass * (p_i + pressure[j]) / (T(2) * rho_ij) * grad_factor;
+                           const T viscous_coeff = viscosity_mass / rho_ij * laplacian;
+#endif
+                           ax += pressure_coeff * dx + viscous_coeff * (vel[3 * j] - vxi);
+                           ay += pressure_coeff * dy + viscous_coeff * (vel[3 * j + 1] - vyi);
+                           az += pressure_coeff * dz + viscous_coeff * (vel[3 * j + 2] - vzi);
+                       });
+    acceleration[3 * i] = ax + gravity_x;
+    acceleration[3 * i + 1] = ay + gravity_y;
+    acceleration[3 * i + 2] = az + gravity_z;
+}
+
+// Semi-implicit Euler: the new velocity moves the particle.
+template <typename T>
+__global__ void integrate(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH_RESTRICT acceleration, int n,
+                          T dt) {
+    const long long k = SPH_THREAD_INDEX;
+    if (k >= 3LL * n) return;
+    const T v = vel[k] + dt * acceleration[k];
+    vel[k] = v;
+    pos[k] = pos[k] + dt * v;
+}
+
+// Walls of the domain box, axis by axis: a particle past a wall moving outwards has v <- -e v; then x is
+// clamped into [lower, upper]. minus_e = -e.
+template <typename T>
+__global__ void collide_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, T lower_x, T lower_y, T lower_z,
+                            T upper_x, T upper_y, T upper_z, T minus_e) {
+    const long long i = SPH_THREAD_INDEX;
+    if (i >= n) return;
+    const T lower[3] = {lower_x, lower_y, lower_z};
+    const T upper[3] = {upper_x, upper_y, upper_z};
+#pragma unroll
+    for (int a = 0; a < 3; ++a) {
+        const T x = pos[3 * i + a];
+        const T v = vel[3 * i + a];
+        const bool low = x < lower[a];
+        const bool high = x > upper[a];
+        if ((low && v < T(0)) || (high && v > T(0))) vel[3 * i + a] = minus_e * v;
+        if (low) pos[3 * i + a] = lower[a];
+        else if (high) pos[3 * i + a] = upper[a];
+    }
+}
+
+// Lower pixel index and fraction along one map axis, as sph.terrain._cell: f = clip((x - o) / s, 0, n - 1),
+// i = min(floor(f), n - 2), t = f - i.
+template <typename T>
+SPH_INLINE int terrain_cell(T x, T origin, T spacing, int count, T* fraction) {
+    T f = (x - origin) / spacing;
+    f = f < T(0) ? T(0) : (f > T(count - 1) ? T(count - 1) : f);
+    const T i = sph_min(sph_floor(f), T(count - 2));
+    *fraction = f - i;
+    return static_cast<int>(i);
+}
+
+// sph/terrain.py collide_with_terrain, particle by particle: sample the height h and the unit normal n
+// bilinearly at the particle's horizontal position; if it is below (x_up < h): x_up = h, v_n = v.n,
+// v_t = v - v_n n, v_n = -e v_n if v_n < 0, v = (1 - f) v_t + v_n n. heights (ny, nx), normals (ny, nx, 3)
+// in world axes; axis_a, axis_b the horizontal axes (increasing), axis_up the vertical one.
+// A NaN coordinate is clamped like any other (NaN compares false); the health check reports it.
+template <typename T>
+__global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, const T* SPH_RESTRICT heights,
+                                const T* SPH_RESTRICT normals, int nx, int ny, T origin_a, T origin_b,
+                                T spacing_a, T spacing_b, int axis_a, int axis_b, int axis_up, T minus_e,
+                                T keep) {
+    const long long p = SPH_THREAD_INDEX;
+    if (p >= n) return;
+    T t, s;
+    const int i = terrain_cell(pos[3 * p + axis_a], origin_a, spacing_a, nx, &t);
+    const int j = terrain_cell(pos[3 * p + axis_b], origin_b, spacing_b, ny, &s);
+    const long long k00 = static_cast<long long>(j) * nx + i;
+    const long long k10 = k00 + 1, k01 = k00 + nx, k11 = k00 + nx + 1;
+    const T w00 = (T(1) - t) * (T(1) - s), w10 = t * (T(1) - s), w01 = (T(1) - t) * s, w11 = t * s;
+    const T height = w00 * heights[k00] + w10 * heights[k10] + w01 * heights[k01] + w11 * heights[k11];
+    if (!(pos[3 * p + axis_up] < height)) return;
+    T normal[3];
+#pragma unroll
+    for (int c = 0; c < 3; ++c) {
+        normal[c] = w00 * normals[3 * k00 + c] + w10 * normals[3 * k10 + c] + w01 * normals[3 * k01 + c] +
+                    w11 * normals[3 * k11 + c];
+    }
+    const T length = sph_sqrt(normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2]);
+#pragma unroll
+    for (int c = 0; c < 3; ++c) normal[c] = normal[c] / length;
+    pos[3 * p + axis_up] = height;
+    const T v[3] = {vel[3 * p], vel[3 * p + 1], vel[3 * p + 2]};
+    T v_n = v[0] * normal[0] + v[1] * normal[1] + v[2] * normal[2];
+    T tangential[3];
+#pragma unroll
+    for (int c = 0; c < 3; ++c) tangential[c] = v[c] - v_n * normal[c];
+    if (v_n < T(0)) v_n = minus_e * v_n;
+#pragma unroll
+    for (int c = 0; c < 3; ++c) vel[3 * p + c] = keep * tangential[c] + v_n * normal[c];
+}

@@ -1,0 +1,97 @@
+"""CUDA sources of the GPU backend: where they are, what each kernel takes, how they are compiled.
+
+The kernels live in real ``.cu``/``.cuh`` files under ``backends/cupy/kernels/``, read with
+:mod:`importlib.resources` (so they are found in an installed package too). CuPy's ``RawModule(path=...)``
+takes only cubin/PTX, so the sources are passed as ``code=``, with each local ``#include "x.cuh"`` replaced by
+that header's text (once per program), and compiled by NVRTC on first use, once per float type and
+smoothing kernel, with the templated names given as ``name_expressions``.
+
+:data:`SIGNATURES` states the parameter list of every kernel in the tokens of :mod:`.launch`
+("T*" an array of the float type, "i*" an int32 array, "T" a float scalar, "i" an int32 scalar). CuPy checks
+no kernel argument, so every launch goes through :class:`.launch.KernelSet`, which casts and checks against
+this table; a CPU test (tests/test_gpu_parity.py) parses the ``.cu`` files and checks that the table matches
+them.
+"""
+
+from __future__ import annotations
+
+import re
+from importlib import resources
+
+import numpy as np
+
+# The seven scalars of GRID_PARAMS(T) in cells.cuh: origin x, y, z (m), cell size (m), nx, ny, nz.
+GRID = ("T", "T", "T", "T", "i", "i", "i")
+
+# Kernel name -> (source file, template parameters, parameter tokens).
+SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
+    "fill_int": ("neighbours.cu", (), ("i*", "i", "i")),
+    "hash_count": ("neighbours.cu", ("T",), ("T*", "i", *GRID, "i*")),
+    "scatter_to_cells": ("neighbours.cu", ("T",), ("T*", "i", *GRID, "i*", "i*")),
+    "reorder_by_cell": ("neighbours.cu", ("T",),
+                        ("i*", "i*", "i", *GRID, "i", "T*", "T*", "i*", "T*", "T*", "i*", "i*")),
+    "neighbour_list": ("neighbours.cu", ("T",), ("T*", "i*", "i", "i*", "i", *GRID, "T", "i", "i*", "i*")),
+    "scan_tile_sums": ("scan.cu", (), ("i*", "i", "i*")),
+    "scan_tile_offsets": ("scan.cu", (), ("i*", "i")),
+    "scan_tiles": ("scan.cu", (), ("i*", "i", "i*", "i*")),
+    "density_pressure": ("sph.cu", ("T", "K"),
+                         ("T*", "i*", "i", "i*", "i", *GRID, "T", "T", "T", "T", "T", "T*", "T*")),
+    "forces": ("sph.cu", ("T", "K"),
+               ("T*", "T*", "T*", "T*", "i*", "i", "i*", "i", *GRID, "T", "T", "T", "T", "T", "T", "T", "T*")),
+    "integrate": ("sph.cu", ("T",), ("T*", "T*", "T*", "i", "T")),
+    "collide_box": ("sph.cu", ("T",), ("T*", "T*", "i", "T", "T", "T", "T", "T", "T", "T")),
+    "collide_terrain": ("sph.cu", ("T",),
+                        ("T*", "T*", "i", "T*", "T*", "i", "i", "T", "T", "T", "T", "i", "i", "i", "T", "T")),
+}
+
+SOURCES = ("neighbours.cu", "sph.cu", "scan.cu")
+
+# Template argument K of the SPH kernels (smoothing.cuh SPH_CUBIC_SPLINE, ...), by sph.kernels name.
+KERNEL_IDS = {"cubic_spline": 0, "gaussian": 1, "muller": 2}
+
+# Threads per block of the scan kernels and entries per tile (scan.cu SCAN_THREADS, SCAN_TILE).
+SCAN_THREADS = 512
+SCAN_TILE = 512 * 4
+
+CTYPES = {np.dtype(np.float32): "float", np.dtype(np.float64): "double"}
+
+_INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$', re.MULTILINE)
+
+
+def read_source(name: str) -> str:
+    """The text of one file of ``backends/cupy/kernels``."""
+    return resources.files("backends.cupy").joinpath("kernels", name).read_text(encoding="utf-8")
+
+
+def defines_text(defines: dict | None) -> str:
+    """``#define NAME VALUE`` lines for the compile-time choices (device_math.cuh lists them)."""
+    return "".join(f"#define {name} {int(value)}\n" for name, value in sorted((defines or {}).items()))
+
+
+def program_text(sources=SOURCES, defines: dict | None = None) -> str:
+    """The sources concatenated, with each local include replaced by its text the first time it appears,
+    after the ``defines``."""
+    included: set[str] = set()
+
+    def expand(text: str) -> str:
+        def replace(match: re.Match) -> str:
+            name = match.group(1)
+            if name in included:
+                return ""
+            included.add(name)
+            return expand(read_source(name))
+
+        return _INCLUDE.sub(replace, text.replace("#pragma once", ""))
+
+    return defines_text(defines) + "\n".join(f"// ---- {name}\n" + expand(read_source(name)) for name in sources)
+
+
+def name_expression(kernel: str, dtype, kernel_id: int) -> str:
+    """The C++ name of one instantiation, e.g. ``density_pressure<float, 0>``."""
+    _, template, _ = SIGNATURES[kernel]
+    arguments = [CTYPES[np.dtype(dtype)] if t == "T" else str(kernel_id) for t in template]
+    return f"{kernel}<{', '.join(arguments)}>" if arguments else kernel
+
+
+def all_name_expressions(dtype, kernel_id: int, kernels=None) -> list[str]:
+    return [name_expression(k, dtype, kernel_id) for k in (kernels or SIGNATURES)]

@@ -1,0 +1,396 @@
+"""SPH iterations per second against particle count: the paper's metric, measured the paper's way.
+
+For each requested count N the shipped case (``cases/sphere_on_terrain.toml``, else ``sphere_in_box``) is
+scaled to about N particles at the *same* spacing and support radius, so the neighbour count stays the
+paper's: the sphere's radius grows as N^(1/3), and the domain, the sphere's place and the terrain's extent
+and heights grow by the same factor about the domain's lower corner. Then:
+
+1. warm-up steps (kernel compilation, CUDA-graph capture) are run and not timed, and the state after them
+   is saved on the device;
+2. a window of at most 100 steps (fewer where a step is slow: about a third of ``seconds``) is timed as the
+   solver runs it (``Solver.advance``: graph replay on the GPU), between CUDA events on the backend's stream
+   (on the CPU: a clock read after ``synchronize``), again and again from the saved state, until ``seconds``
+   of stepping are timed (at least three windows; the first, untimed, warms the clocks); the median window
+   gives steps/s. Every window is the start of the drop, before the sphere lands (it falls for 160 steps or
+   more at every scale), so each count is measured at the lattice's rest density, with the paper's ~26
+   neighbours, and repeated windows measure the same work;
+3. the time per stage is taken separately, stage by stage with an event (or clock) between stages: on the
+   GPU these are direct launches, which carry the Python launch cost that graph replay avoids, so they say
+   where the time goes at large N and overstate the stages at small N;
+4. mean neighbours per particle (itself not counted) from the neighbour search at the start of the run;
+   bytes per particle: the arrays the backend holds for the run (state, workspace, terrain maps) over N.
+
+From the measured curve, the largest count that still runs at 30 and at 60 iterations per second is
+interpolated (log-log, between the two measured counts around it) and labelled as such.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import Case, load_case
+from .errors import SphError
+from .solver import Solver
+
+CASES = Path(__file__).resolve().parent.parent / "cases"
+DEFAULT_COUNTS = (1e4, 1e5, 1e6, 4e6, 1.6e7)
+STAGES = ("build_grid", "density_pressure", "forces", "integrate", "collide")
+REAL_TIME_RATES = (30.0, 60.0)
+
+# Iteration rates cited by the paper (Shapovalova & Forsyuk 2012): (particles, iterations/s, label).
+PAPER_BASELINES = (
+    (3_000, 5.0, "cited: 3 000 at 5 it/s"),
+    (49_000, 17.0, "cited: 49 000 at 17 it/s"),
+    (60_000, 57.0, "cited: 60 000 at 57 it/s"),
+    (10_000, 30.0, "the paper: ~10^4 at 30+ it/s"),
+)
+
+
+def default_case_path() -> Path:
+    """The shipped sphere-on-terrain case, or the sphere in a box where it is missing."""
+    terrain = CASES / "sphere_on_terrain.toml"
+    return terrain if terrain.is_file() else CASES / "sphere_in_box.toml"
+
+
+def parse_counts(text: str) -> list[int]:
+    """'1e4,1e5,4e6' -> [10000, 100000, 4000000]."""
+    counts = []
+    for item in text.split(","):
+        item = item.strip()
+        if not item:
+            continue
+        try:
+            value = float(item)
+        except ValueError:
+            raise SphError(f"--particles: '{item}' is not a number (expected e.g. 1e4,1e5,1e6)") from None
+        if not math.isfinite(value) or value < 1:
+            raise SphError(f"--particles: {item} is not a positive count")
+        counts.append(int(round(value)))
+    if not counts:
+        raise SphError("--particles: no count given")
+    return counts
+
+
+def scaled_case(case: Case, particles: int) -> Case:
+    """``case`` with its first sphere scaled to hold about ``particles`` particles at the same spacing.
+
+    The sphere's radius becomes s (3 N / 4 pi)^(1/3) (a simple cubic lattice of spacing s holds one particle
+    per s^3); every length of the scene (domain, the sphere's centre, the terrain's origin, extent and height
+    range) is scaled by the same factor about the domain's lower corner, so the scene keeps its shape.
+    Other bodies are dropped. The fluid, the time step and the support radius are unchanged.
+    """
+    spheres = [b for b in case.bodies if getattr(b, "radius", None) is not None]
+    if not spheres:
+        raise SphError(f"case '{case.case.name}' has no sphere to scale")
+    sphere = spheres[0]
+    radius = case.spacing * (3.0 * particles / (4.0 * math.pi)) ** (1.0 / 3.0)
+    factor = radius / sphere.radius
+    lower = np.asarray(case.domain.min, dtype=np.float64)
+
+    def scale_point(point, axes=(0, 1, 2)):
+        return tuple(float(lower[a] + (p - lower[a]) * factor) for p, a in zip(point, axes))
+
+    upper = scale_point(case.domain.max)
+    body = dataclasses.replace(sphere, radius=radius, center=scale_point(sphere.center))
+    changes: dict[str, Any] = {
+        "bodies": (body,),
+        "domain": dataclasses.replace(case.domain, max=upper),
+        "case": dataclasses.replace(case.case, name=f"{case.case.name}_x{factor:.3g}"),
+    }
+    if case.terrain is not None:
+        t = case.terrain
+        up = "xyz".index(t.up)
+        horizontal = tuple(a for a in range(3) if a != up)
+        changes["terrain"] = dataclasses.replace(
+            t, origin=scale_point(t.origin, horizontal), extent=tuple(e * factor for e in t.extent),
+            height_range=scale_point(t.height_range, (up, up)))
+    return dataclasses.replace(case, **changes)
+
+
+class _Clock:
+    """Marks on the backend's stream (CUDA events) or a host clock after synchronising."""
+
+    def __init__(self, backend):
+        self.backend = backend
+        stream = getattr(backend, "stream", None)
+        self.events = stream is not None and getattr(backend.xp, "__name__", "") == "cupy"
+        if self.events:
+            import cupy
+
+            self._cupy = cupy
+            self._stream = stream
+
+    def mark(self):
+        if self.events:
+            event = self._cupy.cuda.Event()
+            event.record(self._stream)
+            return event
+        self.backend.synchronize()
+        return time.perf_counter()
+
+    def seconds(self, start, end) -> float:
+        if self.events:
+            end.synchronize()
+            return self._cupy.cuda.get_elapsed_time(start, end) / 1e3
+        return end - start
+
+
+def _array_bytes(value, seen: set[int]) -> int:
+    """Bytes of the arrays held by ``value`` (an array, a dataclass, or a container of them)."""
+    if value is None or id(value) in seen:
+        return 0
+    seen.add(id(value))
+    if hasattr(value, "nbytes") and hasattr(value, "dtype") and hasattr(value, "shape"):
+        return int(value.nbytes)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return sum(_array_bytes(getattr(value, f.name), seen) for f in dataclasses.fields(value))
+    if isinstance(value, (list, tuple)):
+        return sum(_array_bytes(v, seen) for v in value)
+    if isinstance(value, dict):
+        return sum(_array_bytes(v, seen) for v in value.values())
+    return 0
+
+
+def held_bytes(solver: Solver) -> int:
+    """Bytes of the state, the workspace and the terrain maps that the backend holds for ``solver``."""
+    seen: set[int] = set()
+    return (_array_bytes(solver.state, seen) + _array_bytes(solver.workspace, seen)
+            + _array_bytes(solver.terrain, seen))
+
+
+def mean_neighbours(solver: Solver) -> float:
+    """Neighbours per particle within the support radius (itself not counted), at the current positions."""
+    backend = solver.backend
+    backend.build_grid(solver.state, solver.grid, solver.workspace)
+    if hasattr(backend, "mean_neighbours"):
+        return float(backend.mean_neighbours(solver.state, solver.grid, solver.workspace))
+    pairs = getattr(solver.workspace, "pair_i", None)
+    if pairs is None:
+        return float("nan")
+    # The reference keeps each unordered pair once (no self pairs); a full list holds both orders and i == i.
+    own = int(np.sum(pairs == solver.workspace.pair_j))
+    return (2 * (len(pairs) - own) if own == 0 else len(pairs) - own) / max(solver.state.count, 1)
+
+
+def lattice_sphere(center, radius: float, spacing: float) -> np.ndarray:
+    """The points of ``sph.seeding``'s sphere (lattice offsets k s from the centre within ``radius``), built
+    column by column: memory for the points only, which matters at 10^8 particles. (n, 3) float64."""
+    n = int(math.floor(radius / spacing))
+    offsets = spacing * np.arange(-n, n + 1)
+    a, b = np.meshgrid(offsets, offsets, indexing="ij")
+    a, b = a.ravel(), b.ravel()
+    left = radius * radius * (1 + 1e-12) - a * a - b * b
+    keep = left >= 0
+    a, b, left = a[keep], b[keep], left[keep]
+    top = np.minimum(np.floor(np.sqrt(left) / spacing).astype(np.int64), n)
+    top += ((top + 1) * spacing) ** 2 <= left
+    top -= (top * spacing) ** 2 > left
+    counts = 2 * top + 1
+    column = np.repeat(np.arange(len(counts)), counts)
+    first = np.cumsum(counts) - counts
+    k = np.arange(int(counts.sum())) - first[column] - top[column]
+    points = np.empty((len(k), 3))
+    points[:, 0] = a[column] + center[0]
+    points[:, 1] = b[column] + center[1]
+    points[:, 2] = spacing * k + center[2]
+    return points
+
+
+def initial_state(case: Case):
+    """The seeded state of a one-sphere case (the bench's scaled cases), without sph.seeding's full cube."""
+    from .state import ParticleState
+
+    body = case.bodies[0]
+    position = lattice_sphere(body.center, body.radius, case.spacing)
+    velocity = np.broadcast_to(np.asarray(body.velocity, dtype=np.float64), position.shape)
+    return ParticleState.at_rest(position, np.ascontiguousarray(velocity), case.fluid.rest_density)
+
+
+def _snapshot(solver: Solver) -> dict:
+    return {name: array.copy() for name, array in solver.state.arrays().items()}
+
+
+def _restore(solver: Solver, snapshot: dict, step: int, sim_time: float) -> None:
+    """Put the saved values back into the state's own buffers (a captured graph keeps pointing at them)."""
+    for name, saved in snapshot.items():
+        getattr(solver.state, name)[...] = saved
+    solver.state.step, solver.state.time = step, sim_time
+
+
+def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: int = 4,
+            stage_seconds: float = 0.3, window: int = 100) -> dict:
+    """One record of the benchmark for ``case`` scaled to about ``particles`` particles on ``backend``."""
+    scaled = scaled_case(case, particles)
+    solver = Solver(scaled, backend, state=initial_state(scaled))
+    n = solver.state.count
+    clock = _Clock(backend)
+
+    neighbours = mean_neighbours(solver)
+    solver.advance(warmup)
+    backend.synchronize()
+    snapshot, step0, time0 = _snapshot(solver), solver.state.step, solver.state.time
+
+    start = clock.mark()
+    solver.advance(2)
+    trial = clock.seconds(start, clock.mark()) / 2
+    window = int(min(window, max(4, seconds / 3 / max(trial, 1e-9))))
+    window += window % 2  # whole graphs of two steps
+    times: list[float] = []
+    for repetition in range(10_000):
+        _restore(solver, snapshot, step0, time0)
+        start = clock.mark()
+        solver.advance(window)
+        elapsed = clock.seconds(start, clock.mark())
+        if repetition > 0:  # the first window warms the clocks
+            times.append(elapsed)
+        if len(times) >= 3 and sum(times) >= seconds:
+            break
+    median = float(np.median(times))
+
+    _restore(solver, snapshot, step0, time0)
+    stage_totals = dict.fromkeys(STAGES, 0.0)
+    stage_steps = int(min(window, max(2, stage_seconds / max(trial, 1e-9))))
+    b, s, w, p = backend, solver.state, solver.workspace, solver.params
+    calls = {
+        "build_grid": lambda: b.build_grid(s, solver.grid, w),
+        "density_pressure": lambda: b.density_pressure(s, p, w),
+        "forces": lambda: b.forces(s, p, w),
+        "integrate": lambda: b.integrate(s, p),
+        "collide": lambda: b.collide(s, p, solver.terrain),
+    }
+    for _ in range(stage_steps):
+        marks = [clock.mark()]
+        for name in STAGES:
+            calls[name]()
+            marks.append(clock.mark())
+        for k, name in enumerate(STAGES):
+            stage_totals[name] += clock.seconds(marks[k], marks[k + 1])
+    backend.synchronize()
+
+    record = {
+        "particles": n,
+        "steps_per_second": window / median,
+        "ns_per_particle_step": median / window / n * 1e9,
+        "mean_neighbours": neighbours,
+        "bytes_per_particle": held_bytes(solver) / n,
+        "device": backend.device_name(),
+        "backend": backend.name,
+        "dtype": str(backend.dtype),
+        "options": backend.options() if hasattr(backend, "options") else {},
+        "requested_particles": int(particles),
+        "case": scaled.case.name,
+        "support_radius": scaled.fluid.support_radius,
+        "spacing": scaled.spacing,
+        "cells": solver.grid.cell_count,
+        "window_steps": window,
+        "windows_timed": len(times),
+        "ms_per_step": median / window * 1e3,
+        "ms_per_step_min_max": [min(times) / window * 1e3, max(times) / window * 1e3],
+        "stage_ms": {name: total / stage_steps * 1e3 for name, total in stage_totals.items()},
+        "stage_steps": stage_steps,
+        "timing": "CUDA events around Solver.advance" if clock.events else "host clock after synchronize",
+    }
+    del solver, s, w, calls, snapshot
+    if hasattr(backend.xp, "get_default_memory_pool"):  # CuPy: give the count's memory back before the next
+        backend.synchronize()
+        backend.xp.get_default_memory_pool().free_all_blocks()
+    return record
+
+
+def real_time_counts(records: list[dict], rates=REAL_TIME_RATES) -> dict[str, dict]:
+    """For each rate, the largest particle count at that iteration rate, by log-log interpolation of the
+    measured curve between the two counts around it; 'at_least' when even the largest count measured runs
+    faster, 'below_smallest' when the smallest runs slower."""
+    points = sorted((r["particles"], r["steps_per_second"]) for r in records)
+    result = {}
+    for rate in rates:
+        key = f"{rate:g}"
+        if not points:
+            result[key] = {"particles": None, "how": "no measurement"}
+            continue
+        if points[-1][1] >= rate:
+            result[key] = {"particles": points[-1][0], "how": "at_least (the largest count measured)"}
+            continue
+        if points[0][1] < rate:
+            result[key] = {"particles": None, "how": f"below_smallest ({points[0][0]} particles run slower)"}
+            continue
+        for (n0, r0), (n1, r1) in zip(points, points[1:]):
+            if r0 >= rate > r1:
+                t = (math.log(r0) - math.log(rate)) / (math.log(r0) - math.log(r1))
+                count = math.exp(math.log(n0) + t * (math.log(n1) - math.log(n0)))
+                result[key] = {"particles": int(count), "how": f"interpolated between {n0} and {n1}"}
+                break
+        else:  # the curve is not monotone: take the last measured count still at the rate
+            faster = [n for n, r in points if r >= rate]
+            result[key] = {"particles": max(faster), "how": "largest measured count at that rate"}
+    return result
+
+
+def format_table(records: list[dict], real_time: dict | None = None) -> str:
+    if not records:
+        return "no measurement"
+    first = records[0]
+    lines = [f"{first['backend']} ({first['dtype']}) on {first['device']}; support radius "
+             f"{first['support_radius']:.7g} m, spacing {first['spacing'] * 1e3:.3f} mm; options {first['options']}",
+             f"{'particles':>11} {'steps/s':>10} {'ns/p-step':>10} {'neighb.':>8} {'B/part.':>8}   "
+             + " ".join(f"{name[:9]:>9}" for name in STAGES) + "  (stage ms, direct launches)"]
+    for r in records:
+        lines.append(f"{r['particles']:>11,} {r['steps_per_second']:>10.1f} {r['ns_per_particle_step']:>10.3f} "
+                     f"{r['mean_neighbours']:>8.1f} {r['bytes_per_particle']:>8.1f}   "
+                     + " ".join(f"{r['stage_ms'][name]:>9.3f}" for name in STAGES))
+    if real_time:
+        for rate, entry in real_time.items():
+            count = entry["particles"]
+            lines.append(f"real time at {rate} it/s: " + (f"{count:,} particles ({entry['how']})" if count
+                                                          else entry["how"]))
+    return "\n".join(lines)
+
+
+def plot(records: list[dict], path: Path, title: str = "") -> None:
+    """Iterations/s against particles on log axes, with the paper's cited baselines marked."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise SphError("--plot needs matplotlib: pip install -e \".[render]\" (or pip install matplotlib)") from None
+    figure, axes = plt.subplots(figsize=(7, 4.5))
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["backend"], r["dtype"], r["device"], str(r.get("options"))), []).append(r)
+    for (backend, dtype, device, options), group in groups.items():
+        group = sorted(group, key=lambda r: r["particles"])
+        axes.loglog([r["particles"] for r in group], [r["steps_per_second"] for r in group], "o-",
+                    label=f"this code: {backend} {dtype}, {device}")
+    for count, rate, label in PAPER_BASELINES:
+        axes.loglog([count], [rate], "s", markersize=7, label=label)
+    for rate in REAL_TIME_RATES:
+        axes.axhline(rate, color="grey", linewidth=0.8, linestyle=":")
+    axes.set_xlabel("particles")
+    axes.set_ylabel("SPH iterations per second")
+    axes.set_title(title or "SPH iterations per second against particle count")
+    axes.grid(True, which="both", linewidth=0.3)
+    axes.legend(fontsize=7, loc="best")
+    figure.tight_layout()
+    figure.savefig(path, dpi=130)
+    plt.close(figure)
+
+
+def run_bench(backend, counts, case_path: Path | None = None, seconds: float = 1.0, progress=None) -> dict:
+    """Measure every count; the result holds the records, the real-time counts and what was measured."""
+    case_path = Path(case_path) if case_path is not None else default_case_path()
+    case = load_case(case_path)
+    records = []
+    for count in counts:
+        record = measure(case, backend, count, seconds=seconds)
+        records.append(record)
+        if progress is not None:
+            progress(record)
+    return {"case_file": str(case_path), "records": records, "real_time": real_time_counts(records)}

@@ -1,0 +1,250 @@
+"""The GPU backend against the reference: same case, same initial state, same float type, step by step.
+
+:func:`compare_case` runs both backends from one seeded state and reports, for density, pressure,
+acceleration, position and velocity (particles matched by ``id``), two errors relative to the reference:
+
+    rel_l2  = ||test - ref||_2 / ||ref||_2          (over all particles and components)
+    rel_max = max |test - ref| / max |ref|
+
+after the first step and after N steps, each beside a bound. The bounds are first-order rounding-error
+bounds, computed from the reference's own state and neighbour pairs after step 1 (docs/gpu.md derives them):
+
+* density, a sum of n (the neighbours, itself included) positive terms m W_ij: each term is evaluated with a
+  few roundings and the sum adds n - 1 more, so |d rho| <= C_W u n rho with u the unit roundoff
+  (2^-24 in float32, 2^-53 in float64) and C_W = 4; in L2 the errors of different particles are
+  independent and the sum's rounding grows as sqrt(n), so the L2 bound is C_W u sqrt(n).
+* pressure P = k (rho - rho0) inherits the absolute error of rho, so its relative error is that of rho times
+  ||rho|| / ||rho - rho0|| (max|rho| / max|rho - rho0| for rel_max): the cancellation of rho - rho0.
+* acceleration: a_i = sum_j t_ij + g. Its error has two parts, computed per particle from the pairs:
+  the density error carried in, |d t_ij| <= eps_rho (2 k rho_max m |F_ij| |x_ij| / (2 rho_i rho_j) + 2 |t_ij|),
+  and the rounding of the terms and their sum, (n + 8) u sum_j |t_ij|. Divided by ||a|| (max |a|), this
+  is the cancellation factor sum_j |t_ij| / |a_i| at work: forces are small differences of large terms.
+* velocity v1 = v0 + dt a: dt times the acceleration's absolute bound, plus 4 u |v1|; position
+  x1 = x0 + dt v1: dt times the velocity's absolute bound, plus 4 u |x1| (each backend rounds the product
+  and the sum, or once for a fused multiply-add on the GPU: up to 2 u each).
+* after N steps: N times the one-step bound. Each step adds its own rounding (the one-step bound) and,
+  below the stability limits, carries earlier errors on without amplifying them on average; the measured
+  growth (docs/gpu.md) is well below linear.
+
+``sph compare`` exits non-zero when any error exceeds its bound.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import Case
+from .kernels import get_kernel
+from .seeding import seed_particles
+from .solver import Solver
+from .state import ParticleState
+
+QUANTITIES = ("density", "pressure", "acceleration", "position", "velocity")
+DENSITY_TERM_ROUNDINGS = 4.0   # C_W: roundings per W evaluation and product, in units of u
+FORCE_TERM_ROUNDINGS = 8.0     # roundings per pair term of the force
+
+
+def unit_roundoff(dtype) -> float:
+    """u = 2^-(mantissa bits + 1): 5.96e-8 for float32, 1.11e-16 for float64."""
+    return float(np.finfo(np.dtype(dtype)).eps) / 2.0
+
+
+def relative_errors(test: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
+    """(||test - ref|| / ||ref||, max|test - ref| / max|ref|), in float64; inf where test is not finite."""
+    test = np.asarray(test, dtype=np.float64)
+    reference = np.asarray(reference, dtype=np.float64)
+    if not np.all(np.isfinite(test)):
+        return math.inf, math.inf
+    difference = test - reference
+    scale_l2 = float(np.linalg.norm(reference)) or 1.0
+    scale_max = float(np.max(np.abs(reference))) if reference.size else 1.0
+    scale_max = scale_max or 1.0
+    return float(np.linalg.norm(difference)) / scale_l2, float(np.max(np.abs(difference), initial=0.0)) / scale_max
+
+
+def ordered_pairs(workspace, count: int):
+    """Both orders (i, j) and (j, i) of every neighbour pair i != j of the reference's last build_grid, as
+    float64 (i, j, r, dx = x_i - x_j). The reference keeps each unordered pair once; a full list (with the
+    self pairs) is accepted too, its self pairs dropped."""
+    i, j = np.asarray(workspace.pair_i), np.asarray(workspace.pair_j)
+    r = np.asarray(workspace.pair_r, dtype=np.float64)
+    dx = np.asarray(workspace.pair_dx, dtype=np.float64)
+    if np.any(i == j):  # a full list already
+        keep = i != j
+        return i[keep], j[keep], r[keep], dx[keep]
+    return np.concatenate([i, j]), np.concatenate([j, i]), np.concatenate([r, r]), np.concatenate([dx, -dx])
+
+
+@dataclass
+class Bounds:
+    """Relative bounds (l2, max) of each quantity for one step, and what they were derived from."""
+
+    l2: dict[str, float]
+    max: dict[str, float]
+    neighbours: float                    # mean n, itself included
+    pressure_amplification: tuple[float, float]
+    acceleration_cancellation: tuple[float, float]
+
+    def after(self, steps: int) -> "Bounds":
+        return Bounds({q: v * steps for q, v in self.l2.items()}, {q: v * steps for q, v in self.max.items()},
+                      self.neighbours, self.pressure_amplification, self.acceleration_cancellation)
+
+
+def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> Bounds:
+    """The bounds of the module docstring, from the reference solver right after its first step.
+
+    Uses the reference's neighbour pairs of that step (backends.numpy_ref.Workspace: pair_i, pair_j, pair_r,
+    pair_dx), its state (density, pressure and acceleration of the step, position and velocity after it) and
+    ``initial_velocity`` (N, 3), the velocities the step started from (the reference keeps seeding order).
+    """
+    u = unit_roundoff(dtype)
+    state, params = reference.state, reference.params
+    n = state.count
+    i, j, r, dx = ordered_pairs(reference.workspace, n)
+    neighbours = len(i) / max(n, 1) + 1.0
+
+    rho = state.density.astype(np.float64)
+    p = state.pressure.astype(np.float64)
+    v = state.velocity.astype(np.float64)
+    x = state.position.astype(np.float64)
+    a = state.acceleration.astype(np.float64)
+    l2, mx = {}, {}
+
+    l2["density"] = DENSITY_TERM_ROUNDINGS * u * math.sqrt(neighbours)
+    mx["density"] = DENSITY_TERM_ROUNDINGS * u * neighbours
+    excess = rho - params.rest_density
+    tiny = np.finfo(np.float64).tiny
+    amp_l2 = float(np.linalg.norm(rho)) / max(float(np.linalg.norm(excess)), tiny)
+    amp_max = float(np.max(np.abs(rho))) / max(float(np.max(np.abs(excess))), tiny)
+    l2["pressure"] = l2["density"] * amp_l2 + 2 * u
+    mx["pressure"] = mx["density"] * amp_max + 2 * u
+
+    # Pair terms of the force of step 1, with the velocities the step started from.
+    kernel = get_kernel(params.kernel)
+    R = params.support_radius
+    m = params.particle_mass
+    v_before = np.asarray(initial_velocity, dtype=np.float64)
+    rho_ij = rho[i] * rho[j]
+    grad = np.abs(kernel.grad_factor(r, R))
+    pressure_coeff = m * np.abs(p[i] + p[j]) / (2.0 * rho_ij) * grad
+    viscous_coeff = params.viscosity * m / rho_ij * np.abs(kernel.laplacian(r, R))
+    distance = np.linalg.norm(dx, axis=1)
+    speed_difference = np.linalg.norm(v_before[j] - v_before[i], axis=1)
+    term = pressure_coeff * distance + viscous_coeff * speed_difference          # |t_ij|
+    carried = params.stiffness * float(np.max(rho)) * m * grad / rho_ij * distance  # 2 k rho_max m |F||x|/(2 rho rho)
+    term_sum = np.bincount(i, weights=term, minlength=n)
+    carried_sum = np.bincount(i, weights=carried, minlength=n)
+    eps_rho = mx["density"]
+    bound_a = eps_rho * (carried_sum + 2 * term_sum) + (neighbours + FORCE_TERM_ROUNDINGS) * u * term_sum
+    a_norm = np.linalg.norm(a, axis=1)
+    l2["acceleration"] = float(np.linalg.norm(bound_a)) / max(float(np.linalg.norm(a_norm)), tiny)
+    mx["acceleration"] = float(np.max(bound_a)) / max(float(np.max(np.abs(a))), tiny)
+    cancellation = (float(np.linalg.norm(term_sum)) / max(float(np.linalg.norm(a_norm)), tiny),
+                    float(np.max(term_sum)) / max(float(np.max(a_norm)), tiny))
+
+    v_norm = np.linalg.norm(v, axis=1)
+    bound_v = params.dt * bound_a + 4 * u * v_norm
+    l2["velocity"] = float(np.linalg.norm(bound_v)) / max(float(np.linalg.norm(v_norm)), tiny)
+    mx["velocity"] = float(np.max(bound_v)) / max(float(np.max(np.abs(v))), tiny)
+    x_norm = np.linalg.norm(x, axis=1)
+    bound_x = params.dt * bound_v + 4 * u * x_norm
+    l2["position"] = float(np.linalg.norm(bound_x)) / max(float(np.linalg.norm(x_norm)), tiny)
+    mx["position"] = float(np.max(bound_x)) / max(float(np.max(np.abs(x))), tiny)
+    return Bounds(l2, mx, neighbours, (amp_l2, amp_max), cancellation)
+
+
+@dataclass
+class Row:
+    step: int
+    quantity: str
+    rel_l2: float
+    bound_l2: float
+    rel_max: float
+    bound_max: float
+
+    @property
+    def passed(self) -> bool:
+        return self.rel_l2 <= self.bound_l2 and self.rel_max <= self.bound_max
+
+
+@dataclass
+class Report:
+    case: str
+    particles: int
+    dtype: str
+    steps: int
+    reference_device: str
+    test_device: str
+    bounds: Bounds
+    rows: list[Row] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return all(row.passed for row in self.rows)
+
+    def as_dict(self) -> dict:
+        return {
+            "case": self.case, "particles": self.particles, "dtype": self.dtype, "steps": self.steps,
+            "reference_device": self.reference_device, "test_device": self.test_device, "passed": self.passed,
+            "mean_neighbours_with_self": self.bounds.neighbours,
+            "pressure_amplification": self.bounds.pressure_amplification,
+            "acceleration_cancellation": self.bounds.acceleration_cancellation,
+            "rows": [{**row.__dict__, "passed": row.passed} for row in self.rows],
+        }
+
+
+def _rows(step: int, test: ParticleState, reference: ParticleState, bounds: Bounds) -> list[Row]:
+    if not np.array_equal(np.asarray(test.id), np.asarray(reference.id)):
+        raise AssertionError("the two backends hold different particle ids")
+    rows = []
+    for quantity in QUANTITIES:
+        l2, mx = relative_errors(getattr(test, quantity), getattr(reference, quantity))
+        rows.append(Row(step, quantity, l2, bounds.l2[quantity], mx, bounds.max[quantity]))
+    return rows
+
+
+def compare_case(case: Case, test_backend, reference_backend, steps: int = 100) -> Report:
+    """Run ``reference_backend`` and ``test_backend`` (same dtype) on ``case`` from the same seeded state."""
+    if np.dtype(test_backend.dtype) != np.dtype(reference_backend.dtype):
+        raise ValueError("both backends must use the same dtype")
+    steps = max(1, int(steps))
+    host = seed_particles(case)
+    reference = Solver(case, reference_backend, state=host)
+    test = Solver(case, test_backend, state=host, terrain=reference.host_terrain)
+    dtype = str(np.dtype(reference_backend.dtype))
+
+    reference.advance(1)
+    test.advance(1)
+    bounds = one_step_bounds(reference, dtype, host.velocity)
+    report = Report(case.case.name, host.count, dtype, steps, reference_backend.device_name(),
+                    test_backend.device_name(), bounds)
+    report.rows += _rows(1, test.host_state().sorted_by_id(), reference.host_state().sorted_by_id(), bounds)
+    if steps > 1:
+        reference.advance(steps - 1)
+        test.advance(steps - 1)
+        report.rows += _rows(steps, test.host_state().sorted_by_id(), reference.host_state().sorted_by_id(),
+                             bounds.after(steps))
+    return report
+
+
+def format_report(report: Report) -> str:
+    b = report.bounds
+    lines = [
+        f"{report.case}: {report.particles} particles, {report.dtype}; reference {report.reference_device}, "
+        f"test {report.test_device}",
+        f"  neighbours per particle (itself included) {b.neighbours:.1f}; pressure cancellation "
+        f"||rho||/||rho-rho0|| = {b.pressure_amplification[0]:.3g} (max {b.pressure_amplification[1]:.3g}); "
+        f"force cancellation sum|t_ij|/|a| = {b.acceleration_cancellation[0]:.3g} "
+        f"(max {b.acceleration_cancellation[1]:.3g})",
+        f"  {'step':>5}  {'quantity':<13}{'rel L2':>10} {'bound':>10}  {'rel max':>10} {'bound':>10}",
+    ]
+    for row in report.rows:
+        status = "ok" if row.passed else "BEYOND BOUND"
+        lines.append(f"  {row.step:>5}  {row.quantity:<13}{row.rel_l2:>10.2e} {row.bound_l2:>10.2e}  "
+                     f"{row.rel_max:>10.2e} {row.bound_max:>10.2e}  {status}")
+    lines.append("  within the bounds of docs/gpu.md" if report.passed else
+                 "  some errors exceed the bounds of docs/gpu.md")
+    return "\n".join(lines)

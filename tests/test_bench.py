@@ -1,0 +1,115 @@
+"""sph bench: the scaled case, the records and their fields, the real-time interpolation, the plot."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from backends.numpy_ref import NumpyBackend
+from sph.bench import measure, parse_counts, real_time_counts, scaled_case
+from sph.cli import main
+from sph.config import load_case
+from sph.errors import SphError
+from sph.seeding import seed_particles
+
+FIELDS = ("particles", "steps_per_second", "ns_per_particle_step", "mean_neighbours", "bytes_per_particle",
+          "device")
+
+
+@pytest.mark.parametrize("name", ["sphere_on_terrain.toml", "sphere_in_box.toml"])
+@pytest.mark.parametrize("count", [2_000, 30_000])
+def test_scaled_case_keeps_spacing_and_support_radius(cases_dir, name, count):
+    case = load_case(cases_dir / name)
+    scaled = scaled_case(case, count)
+    assert scaled.spacing == case.spacing
+    assert scaled.fluid.support_radius == case.fluid.support_radius
+    n = seed_particles(scaled).count
+    assert abs(n - count) < 0.05 * count  # a lattice sphere of radius s (3N/4pi)^(1/3) holds ~N points
+    body = scaled.bodies[0]
+    factor = body.radius / case.bodies[0].radius
+    lower, upper = np.array(scaled.domain.min), np.array(scaled.domain.max)
+    np.testing.assert_allclose(upper - lower, factor * (np.array(case.domain.max) - np.array(case.domain.min)))
+    assert np.all(np.array(body.center) - body.radius >= lower) and np.all(np.array(body.center) + body.radius <= upper)
+    if case.terrain is not None:
+        np.testing.assert_allclose(scaled.terrain.extent, factor * np.array(case.terrain.extent))
+        np.testing.assert_allclose(np.diff(scaled.terrain.height_range), factor * np.diff(case.terrain.height_range))
+
+
+def test_measure_on_numpy_has_the_issue_fields(cases_dir):
+    record = measure(load_case(cases_dir / "sphere_in_box.toml"), NumpyBackend("float32"), 400, seconds=0.05,
+                     stage_seconds=0.02)
+    for field in FIELDS:
+        assert field in record
+    assert record["steps_per_second"] > 0 and record["window_steps"] >= 4 and record["windows_timed"] >= 3
+    assert record["ns_per_particle_step"] == pytest.approx(1e9 / record["steps_per_second"] / record["particles"])
+    assert 10 < record["mean_neighbours"] < 30  # a lattice at Table 2's R: 26 inside, fewer at the surface
+    assert record["bytes_per_particle"] > 48  # at least the state in float32
+    assert set(record["stage_ms"]) == {"build_grid", "density_pressure", "forces", "integrate", "collide"}
+
+
+@pytest.mark.parametrize("radius", [0.05, 0.0931, 0.2])
+def test_lattice_sphere_is_the_seeded_sphere(cases_dir, radius):
+    """The bench's column-by-column sphere holds the points of sph.seeding's (to rounding at the boundary)."""
+    from sph.bench import lattice_sphere
+    from sph.seeding import _sphere_lattice
+
+    centre, spacing = (0.3, 0.2, 0.25), 0.00928
+    fast, full = lattice_sphere(centre, radius, spacing), _sphere_lattice(centre, radius, spacing)
+    assert abs(len(fast) - len(full)) <= 1e-4 * len(full) + 2
+    key = lambda p: set(map(tuple, np.round((p - centre) / spacing).astype(int).tolist()))  # noqa: E731
+    assert len(key(fast) ^ key(full)) <= 1e-4 * len(full) + 2
+    assert len(key(fast)) == len(fast)  # no point twice
+
+
+def test_real_time_interpolation():
+    records = [{"particles": n, "steps_per_second": 3e6 / n} for n in (1e3, 1e4, 1e5, 1e6)]  # rate ~ 1/N
+    result = real_time_counts(records)
+    assert result["30"]["particles"] == pytest.approx(1e5, rel=1e-6)
+    assert result["60"]["particles"] == pytest.approx(5e4, rel=1e-6)
+    assert "interpolated" in result["30"]["how"]
+    fast = real_time_counts([{"particles": 10, "steps_per_second": 1e4}])
+    assert fast["30"]["particles"] == 10 and "at_least" in fast["30"]["how"]
+    slow = real_time_counts([{"particles": 10, "steps_per_second": 1.0}])
+    assert slow["30"]["particles"] is None
+
+
+def test_parse_counts():
+    assert parse_counts("1e4, 1.6e7,300") == [10_000, 16_000_000, 300]
+    for bad in ("", "1e4,x", "-5", "nan"):
+        with pytest.raises(SphError):
+            parse_counts(bad)
+
+
+def test_bench_command_writes_json_and_plot(tmp_path, capsys, cases_dir):
+    out, picture = tmp_path / "bench.json", tmp_path / "bench.png"
+    arguments = ["bench", "--backend", "numpy", "--particles", "300,900", "--seconds", "0.05",
+                 "--case", str(cases_dir / "sphere_in_box.toml"), "--json", str(out)]
+    try:
+        import matplotlib  # noqa: F401
+
+        arguments += ["--plot", str(picture)]
+    except ImportError:
+        picture = None
+    assert main(arguments) == 0
+    result = json.loads(out.read_text())
+    assert [r["requested_particles"] for r in result["records"]] == [300, 900]
+    for record in result["records"]:
+        assert all(field in record for field in FIELDS)
+        assert math.isfinite(record["steps_per_second"])
+    assert set(result["real_time"]) == {"30", "60"}
+    if picture is not None:
+        assert picture.stat().st_size > 10_000
+    assert "steps/s" in capsys.readouterr().out
+
+
+def test_bench_on_the_gpu(gpu, cases_dir):
+    from backends.cupy import CupyBackend
+
+    record = measure(load_case(cases_dir / "sphere_on_terrain.toml"), CupyBackend("float32"), 20_000,
+                     seconds=0.2, stage_seconds=0.05)
+    assert record["timing"].startswith("CUDA events")
+    assert 15 < record["mean_neighbours"] < 30
+    assert record["bytes_per_particle"] < 200

@@ -1,0 +1,325 @@
+"""The GPU backend against the reference: each stage on identical inputs, one step, N steps, the neighbour
+search against brute force, graph replay against direct steps.
+
+Each test runs on two kinds of device: ``gpu`` (CuPy on a CUDA GPU; skipped where none works) and
+``emulated`` (the same kernel sources compiled as C++ and run thread by thread on the CPU,
+backends/cupy/emulate.py; skipped where there is no g++). The emulation checks the kernels' logic and the
+backend's buffer handling in CI; the GPU run checks the real thing (tools/gpu_tests.sh).
+
+Bounds are those of sph/compare.py (docs/gpu.md): first-order rounding bounds derived from the reference's
+own state, so a wrong neighbour, a missing term or a stale buffer fails by orders of magnitude.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from backends import cupy_problem
+from backends.cupy import loader
+from backends.numpy_ref import NumpyBackend
+from sph.compare import compare_case, one_step_bounds, relative_errors
+from sph.config import DomainConfig, load_case, with_changes
+from sph.kernels import _gaussian_norm
+from sph.seeding import seed_particles
+from sph.solver import Solver
+from sph.state import ParticleState
+
+DTYPES = ("float32", "float64")
+
+
+@pytest.fixture(params=["emulated", pytest.param("gpu", marks=pytest.mark.gpu)])
+def make_backend(request):
+    """A factory of GPU backends: ``make_backend(dtype, **options)``."""
+    if request.param == "gpu":
+        problem = cupy_problem()
+        if problem is not None:
+            pytest.skip(f"GPU backend unavailable: {problem}")
+        from backends.cupy import CupyBackend
+
+        return lambda dtype, **options: CupyBackend(dtype, **options)
+    from backends.cupy.emulate import compiler, emulated_backend
+
+    if compiler() is None:
+        pytest.skip("no C++ compiler to emulate the kernels")
+    return emulated_backend
+
+
+def small_case(cases_dir, name="sphere_in_box.toml"):
+    return load_case(cases_dir / name)
+
+
+def stirred(case, seed=0) -> ParticleState:
+    """The case's seeded state with positions jittered (by 0.2 spacings) and random velocities (0.3 m/s), so
+    that every term of the force is exercised and no two distances are equal."""
+    host = seed_particles(case)
+    rng = np.random.default_rng(seed)
+    host.position += rng.normal(scale=0.2 * case.spacing, size=host.position.shape)
+    host.position = np.clip(host.position, case.domain.min, case.domain.max)
+    host.velocity = rng.normal(scale=0.3, size=host.velocity.shape)
+    return host
+
+
+def by_id(backend, state: ParticleState) -> ParticleState:
+    return backend.download(state).sorted_by_id()
+
+
+def assert_within(test, reference, bound_l2, bound_max, what):
+    l2, mx = relative_errors(test, reference)
+    assert l2 <= bound_l2 and mx <= bound_max, (
+        f"{what}: rel L2 {l2:.3g} (bound {bound_l2:.3g}), rel max {mx:.3g} (bound {bound_max:.3g})")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Host-side checks of the sources (no device needed).
+
+
+def _cuda_parameter_tokens(text: str, kernel: str) -> list[str]:
+    match = re.search(r"__global__\s+void\s+" + kernel + r"\s*\((.*?)\)\s*\{", text, re.S)
+    assert match, f"kernel {kernel} not found"
+    parameters = match.group(1).replace("GRID_PARAMS(T)", "T a, T b, T c, T d, int e, int f, int g")
+    tokens = []
+    for parameter in parameters.split(","):
+        words = parameter.replace("SPH_RESTRICT", "").replace("const", "").split()
+        base, pointer = words[0], "*" in parameter
+        tokens.append(("T" if base.startswith("T") else "i") + ("*" if pointer else ""))
+    return tokens
+
+
+def test_signature_table_matches_the_cuda_sources():
+    """CuPy checks no kernel argument: the launch helper's table must say what the .cu files declare."""
+    for kernel, (source, _, tokens) in loader.SIGNATURES.items():
+        assert _cuda_parameter_tokens(loader.read_source(source), kernel) == list(tokens), kernel
+
+
+def test_kernel_constants_match_sph_kernels():
+    text = loader.read_source("smoothing.cuh")
+    constant = float(re.search(r"#define SPH_GAUSSIAN_NORM_3D ([0-9.e+-]+)", text).group(1))
+    assert constant == pytest.approx(_gaussian_norm(3), rel=1e-15)
+    assert float(re.search(r"#define SPH_CUBIC_SIGMA_3D ([0-9.e+-]+)", text).group(1)) == pytest.approx(1 / np.pi)
+
+
+def test_program_text_inlines_each_header_once():
+    text = loader.program_text()
+    assert "#include" not in text
+    assert text.count("SPH_INLINE T cubic_spline_w") == 1
+    assert text.count("struct GridSpec") == 1
+
+
+# --------------------------------------------------------------------------------------------------------
+# The neighbour search against brute force.
+
+
+@pytest.mark.parametrize("reorder", [True, False])
+def test_neighbour_lists_equal_brute_force(make_backend, reorder):
+    """Random points with clusters, points on cell faces and on the far corner: every row's neighbour set
+    (itself included) equals an O(N^2)-free exact KD-tree query, in float64 so that no distance ties R."""
+    rng = np.random.default_rng(1)
+    lower, upper, radius = np.zeros(3), np.array([0.2, 0.13, 0.1]), 0.02
+    n = 3000
+    x = rng.uniform(lower, upper, size=(n, 3))
+    x[:200] = x[0] + rng.normal(scale=0.002, size=(200, 3))
+    x[200:260, 0] = 0.06
+    x[260:300] = upper
+    x = np.clip(x, lower, upper)
+    from sph.solver import Grid, Parameters
+
+    grid = Grid.for_domain(lower, upper, radius)
+    backend = make_backend("float64", reorder=reorder)
+    host = ParticleState.at_rest(x, np.zeros_like(x), 1000.0)
+    state = backend.upload(host)
+    params = Parameters(0.001, 1000.0, 1.0, 0.0, radius, "cubic_spline", (0, 0, 0), 1e-4, tuple(lower),
+                        tuple(upper), 0.5)
+    workspace = backend.allocate(n, grid, params)
+    backend.build_grid(state, grid, workspace)
+    counts, rows = backend.neighbour_lists(state, grid, workspace, capacity=256)
+    ids = backend.to_numpy(state.id)
+    position = backend.to_numpy(state.position)
+    assert sorted(ids.tolist()) == list(range(n))
+    np.testing.assert_array_equal(position, x[ids])  # the reorder moved whole rows
+    tree = cKDTree(x)
+    expected = tree.query_ball_point(x, radius - 1e-12)
+    assert counts.max() <= 256
+    for row in range(n):
+        found = ids[rows[row, :counts[row]]]
+        assert len(set(found.tolist())) == counts[row], "a neighbour was visited twice"
+        assert set(found.tolist()) == set(expected[ids[row]]), f"row {row} (particle {ids[row]})"
+
+
+def test_cell_table_and_order_are_a_stable_sort(make_backend):
+    """After build_grid without reorder, ``order`` is the stable sort of the rows by cell hash and
+    ``cell_start`` the first slot of every cell (start[C] = N)."""
+    case = small_case_with_dense_domain()
+    backend = make_backend("float32", reorder=False)
+    solver = Solver(case, backend, state=stirred(case))
+    backend.build_grid(solver.state, solver.grid, solver.workspace)
+    from backends.numpy_ref import cell_coordinates, cell_hash
+
+    x = backend.to_numpy(solver.state.position)
+    hashes = cell_hash(cell_coordinates(x, solver.grid), solver.grid)
+    np.testing.assert_array_equal(backend.to_numpy(solver.workspace.order), np.argsort(hashes, kind="stable"))
+    counts = np.bincount(hashes, minlength=solver.grid.cell_count)
+    start = np.concatenate([[0], np.cumsum(counts)])
+    np.testing.assert_array_equal(backend.to_numpy(solver.workspace.cell_start), start)
+
+
+def small_case_with_dense_domain():
+    from pathlib import Path
+
+    case = load_case(Path(__file__).resolve().parent.parent / "cases" / "sphere_in_box.toml")
+    return with_changes(case, domain=DomainConfig(min=(0.05, 0.05, 0.04), max=(0.25, 0.25, 0.24),
+                                                  restitution=case.domain.restitution))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Each stage on identical inputs.
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_each_stage_on_identical_inputs(make_backend, cases_dir, dtype):
+    case = small_case(cases_dir)
+    host = stirred(case)
+    ref = Solver(case, NumpyBackend(dtype), state=host)
+    gpu_backend = make_backend(dtype)
+    gpu = Solver(case, gpu_backend, state=host)
+
+    # build_grid + density_pressure from the same positions.
+    for solver in (ref, gpu):
+        solver.backend.build_grid(solver.state, solver.grid, solver.workspace)
+        solver.backend.density_pressure(solver.state, solver.params, solver.workspace)
+    ref.advance(0)
+    # One step of the reference gives the bounds; compute them from a copy so `ref` stays at this stage.
+    probe = Solver(case, NumpyBackend(dtype), state=host)
+    probe.advance(1)
+    bounds = one_step_bounds(probe, dtype, host.velocity)
+    r, g = ref.host_state(), by_id(gpu_backend, gpu.state)
+    assert_within(g.density, r.density, bounds.l2["density"], bounds.max["density"], "density")
+    assert_within(g.pressure, r.pressure, bounds.l2["pressure"], bounds.max["pressure"], "pressure")
+
+    # forces from the reference's density and pressure (so the inputs are identical, not just close).
+    ids = gpu_backend.to_numpy(gpu.state.id)
+    xp = gpu_backend.xp
+    gpu.state.density[...] = xp.asarray(r.density[ids].astype(dtype))
+    gpu.state.pressure[...] = xp.asarray(r.pressure[ids].astype(dtype))
+    ref.backend.forces(ref.state, ref.params, ref.workspace)
+    gpu_backend.forces(gpu.state, gpu.params, gpu.workspace)
+    r, g = ref.host_state(), by_id(gpu_backend, gpu.state)
+    rounding = one_step_bounds(probe, dtype, host.velocity)
+    # Identical inputs: only the rounding of the pair terms and their sum remains.
+    u = np.finfo(dtype).eps / 2
+    term_bound = (rounding.neighbours + 8) * u * rounding.acceleration_cancellation[0]
+    assert_within(g.acceleration, r.acceleration, term_bound, 10 * term_bound, "acceleration")
+
+    # integrate and collide on identical inputs: the reference's state, pushed through the walls.
+    state = ref.host_state()
+    state.acceleration = r.acceleration
+    state.position[:50] += 0.02  # through the far walls for the particles near them
+    state.velocity[:50] = 3.0
+    g_state = gpu_backend.upload(state)
+    r_state = ref.backend.upload(state)
+    for backend, s in ((ref.backend, r_state), (gpu_backend, g_state)):
+        backend.integrate(s, ref.params)
+        backend.collide(s, ref.params, None)
+    r, g = r_state, by_id(gpu_backend, g_state)
+    # Element-wise updates: a fused multiply-add on the GPU rounds once where NumPy rounds twice.
+    for name in ("position", "velocity"):
+        assert_within(getattr(g, name), getattr(r, name), 4 * u, 4 * u, name)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Whole steps.
+
+
+@pytest.mark.parametrize("options", [{}, {"fast_math": False, "flat_runs": False, "reorder": False}],
+                         ids=["default", "exact-nested-unordered"])
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_one_step_and_n_steps_within_bounds(make_backend, cases_dir, dtype, options):
+    """sph compare's check: after 1 and after 30 steps, every quantity within its bound."""
+    report = compare_case(small_case(cases_dir), make_backend(dtype, **options), NumpyBackend(dtype), steps=30)
+    assert report.passed, "\n".join(f"{r.step} {r.quantity} {r.rel_l2:.3g}/{r.bound_l2:.3g} "
+                                    f"{r.rel_max:.3g}/{r.bound_max:.3g}" for r in report.rows)
+    # And not trivially: the errors are rounding, not zero (the two backends really are different code).
+    assert any(r.rel_l2 > 0 for r in report.rows)
+
+
+def test_terrain_case_within_bounds(make_backend, cases_dir):
+    """The shipped terrain case, stirred so that particles hit the ground within the run."""
+    case = small_case(cases_dir, "sphere_on_terrain.toml")
+    body = dataclasses.replace(case.bodies[0], velocity=(0.0, 0.0, -2.0))
+    case = dataclasses.replace(case, bodies=(body,))
+    report = compare_case(case, make_backend("float64"), NumpyBackend("float64"), steps=40)
+    assert report.passed, [(r.step, r.quantity, r.rel_l2, r.bound_l2) for r in report.rows if not r.passed]
+
+
+def test_terrain_collision_matches_the_reference(make_backend):
+    """collide() with a terrain on identical inputs: particles below a bumpy surface are put back on it
+    with the same velocities as sph.terrain.collide_with_terrain gives."""
+    from sph.terrain import terrain_from_heights
+
+    from sph.solver import Parameters
+
+    nx, ny = 40, 30
+    u_axis, v_axis = np.linspace(0, 1, nx), np.linspace(-0.3, 0.5, ny)
+    uu, vv = np.meshgrid(u_axis, v_axis)
+    heights = 0.05 + 0.03 * np.sin(6 * uu) * np.cos(5 * vv)
+    for up in (2, 1):
+        terrain = terrain_from_heights(heights, (0.0, -0.3), (1 / (nx - 1), 0.8 / (ny - 1)), up=up,
+                                       restitution=0.3, friction=0.2)
+        rng = np.random.default_rng(up)
+        low, high = np.array([-0.1, -0.1, -0.4]), np.array([1.1, 0.6, 0.12])
+        if up == 1:
+            low, high = low[[0, 2, 1]], high[[0, 2, 1]]
+        position = rng.uniform(low, high, (4000, 3))
+        velocity = rng.normal(size=(4000, 3))
+        params = Parameters(0.001, 1000.0, 1.0, 0.0, 0.02, "cubic_spline", (0, 0, 0), 1e-4, (-5, -5, -5),
+                            (5, 5, 5), 0.5)
+        for dtype in DTYPES:
+            host = ParticleState.at_rest(position, velocity, 1000.0)
+            ref_backend, gpu_backend = NumpyBackend(dtype), make_backend(dtype)
+            r_state, g_state = ref_backend.upload(host), gpu_backend.upload(host)
+            ref_backend.collide(r_state, params, ref_backend.upload_terrain(terrain))
+            gpu_backend.collide(g_state, params, gpu_backend.upload_terrain(terrain))
+            g = gpu_backend.download(g_state)
+            eps = np.finfo(dtype).eps
+            moved = np.any(r_state.position != position.astype(dtype), axis=1)
+            assert moved.sum() > 500  # many particles were below the surface
+            np.testing.assert_allclose(g.position, r_state.position, rtol=0, atol=8 * eps)
+            np.testing.assert_allclose(g.velocity, r_state.velocity, rtol=0, atol=64 * eps)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Graph replay.
+
+
+def test_graph_replay_equals_direct_steps_bit_for_bit(make_backend, cases_dir):
+    """``repeat`` replays a captured graph of the step (two steps, since the reorder swaps buffers); the
+    result equals stepping stage by stage exactly, including an odd number of steps."""
+    case = small_case(cases_dir)
+    host = stirred(case, seed=3)
+    results = []
+    for graphs in (True, False):
+        backend = make_backend("float32", graphs=graphs)
+        solver = Solver(case, backend, state=host)
+        solver.advance(7)
+        solver.advance(6)
+        results.append(by_id(backend, solver.state))
+    for name in ParticleState.ARRAYS:
+        np.testing.assert_array_equal(getattr(results[0], name), getattr(results[1], name), err_msg=name)
+
+
+def test_runs_are_repeatable(make_backend, cases_dir):
+    """No atomics in the sums and a deterministic sort: two runs agree bit for bit."""
+    case = small_case(cases_dir)
+    host = stirred(case, seed=4)
+    finals = []
+    for _ in range(2):
+        backend = make_backend("float32")
+        solver = Solver(case, backend, state=host)
+        solver.advance(10)
+        finals.append(backend.download(solver.state))
+    for name in ParticleState.ARRAYS:
+        np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
