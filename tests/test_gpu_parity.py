@@ -323,3 +323,20 @@ def test_runs_are_repeatable(make_backend, cases_dir):
         finals.append(backend.download(solver.state))
     for name in ParticleState.ARRAYS:
         np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
+
+
+@pytest.mark.parametrize("option", [{"flat_runs": True}, {"prune_rows": False}, {"direct_loop": False},
+                                    {"block": 64}], ids=lambda o: next(iter(o)))
+def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
+    """Row pruning, the loop's shape and the block size visit the same neighbours in the same order: the
+    results are identical bit for bit to the default's."""
+    case = small_case(cases_dir, "sphere_on_terrain.toml")
+    host = stirred(case, seed=6)
+    finals = []
+    for options in ({}, option):
+        backend = make_backend("float32", **options)
+        solver = Solver(case, backend, state=host)
+        solver.advance(6)
+        finals.append(by_id(backend, solver.state))
+    for name in ParticleState.ARRAYS:
+        np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)

@@ -25,7 +25,9 @@ started), and an odd remainder is run directly.
 Options (keyword arguments, for measuring one optimisation at a time, docs/performance.md):
 ``reorder`` (gather particle data by cell each step), ``graphs`` (CUDA graph replay in ``repeat``),
 ``fast_math`` (reciprocal multiplies and fast float32 division in the pair terms; float64 always divides
-exactly), ``flat_runs`` (one loop over the nine row runs instead of nested loops).
+exactly), ``flat_runs`` (one loop over the nine row runs instead of nested loops), ``prune_rows`` (skip
+corner rows of cells beyond R), ``direct_loop`` (a neighbour loop specialised for reordered data), ``block``
+(threads per block of the per-particle kernels). device_math.cuh says what each compile-time one changes.
 """
 
 from __future__ import annotations
@@ -116,7 +118,8 @@ class CupyBackend:
     name = "cupy"
 
     def __init__(self, dtype: str = "float32", *, reorder: bool = True, graphs: bool = True,
-                 fast_math: bool = True, flat_runs: bool = True, device=None):
+                 fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = True,
+                 direct_loop: bool = True, block: int = 256, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -130,6 +133,11 @@ class CupyBackend:
         self.graphs = bool(graphs)
         self.fast_math = bool(fast_math)
         self.flat_runs = bool(flat_runs)
+        self.prune_rows = bool(prune_rows)
+        self.direct_loop = bool(direct_loop)
+        if int(block) not in (32, 64, 128, 256, 512, 1024):
+            raise ValueError(f"block must be a power of two from 32 to 1024, got {block}")
+        self.block = int(block)
         self._kernel_sets: dict[int, KernelSet] = {}
         self._graph_cache: dict[tuple, list[_GraphEntry]] = {}
         self._recording: _CaptureRecord | None = None
@@ -143,7 +151,8 @@ class CupyBackend:
 
     def options(self) -> dict:
         return {"reorder": self.reorder, "graphs": self.graphs, "fast_math": self.fast_math,
-                "flat_runs": self.flat_runs}
+                "flat_runs": self.flat_runs, "prune_rows": self.prune_rows, "direct_loop": self.direct_loop,
+                "block": self.block}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -220,8 +229,10 @@ class CupyBackend:
         kernel_id = loader.KERNEL_IDS[params.kernel] if params is not None else self._kernel_id
         kernels = self._kernel_sets.get(kernel_id)
         if kernels is None:
-            defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs}
-            kernels = self._kernel_sets[kernel_id] = KernelSet(self.device, self.dtype, kernel_id, defines)
+            defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs,
+                       "SPH_PRUNE_ROWS": self.prune_rows, "SPH_DIRECT_LOOP": self.direct_loop}
+            kernels = self._kernel_sets[kernel_id] = KernelSet(self.device, self.dtype, kernel_id, defines,
+                                                               self.block)
         return kernels
 
     def _signature(self, state: ParticleState) -> tuple:

@@ -30,7 +30,9 @@ class KernelSet:
     THREADS_PER_BLOCK, or ``blocks``/``block`` given explicitly for the cooperative scan kernels).
     """
 
-    def __init__(self, device, dtype, kernel_id: int, defines: dict | None = None):
+    def __init__(self, device, dtype, kernel_id: int, defines: dict | None = None,
+                 threads_per_block: int = THREADS_PER_BLOCK):
+        self.threads_per_block = int(threads_per_block)
         self.device = device
         self.dtype = np.dtype(dtype)
         self.kernel_id = kernel_id
@@ -85,7 +87,7 @@ class KernelSet:
 
     def __call__(self, name: str, threads: int, *args, blocks: int | None = None, block: int | None = None):
         if blocks is None:
-            block = THREADS_PER_BLOCK
+            block = self.threads_per_block
             blocks = max(1, -(-int(threads) // block))
         self.device.launch(self._function(name), int(blocks), int(block), self.pack(name, args))
 

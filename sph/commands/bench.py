@@ -29,22 +29,23 @@ def add_arguments(parser) -> None:
                         help="case to scale (default cases/sphere_on_terrain.toml, else sphere_in_box.toml)")
     parser.add_argument("--seconds", type=float, default=1.0, help="stepping time to measure per count (s)")
     parser.add_argument("--option", action="append", default=[], metavar="NAME=0|1",
-                        help="GPU backend option (reorder, graphs, fast_math, flat_runs) =0|1, to measure one "
-                             "optimisation at a time")
+                        help="GPU backend option (reorder, graphs, fast_math, flat_runs, prune_rows, direct_loop =0|1; "
+                             "block=THREADS), to measure one optimisation at a time")
     parser.add_argument("--json", type=Path, default=None, help="write the records as JSON")
     parser.add_argument("--plot", type=Path, default=None, help="write iterations/s against particles (PNG)")
 
 
-OPTIONS = ("reorder", "graphs", "fast_math", "flat_runs")  # keyword options of backends.cupy.CupyBackend
+OPTIONS = ("reorder", "graphs", "fast_math", "flat_runs", "prune_rows", "direct_loop", "block")  # CupyBackend's
 
 
 def _options(items) -> dict:
     options = {}
     for item in items:
         name, _, value = item.partition("=")
-        if name not in OPTIONS or value not in ("0", "1"):
-            raise SphError(f"--option {item}: expected NAME=0 or NAME=1 with NAME one of " + ", ".join(OPTIONS))
-        options[name] = value == "1"
+        if name not in OPTIONS or not value.isdigit() or (name != "block" and value not in ("0", "1")):
+            raise SphError(f"--option {item}: expected NAME=0 or NAME=1 with NAME one of " + ", ".join(OPTIONS[:-1])
+                           + ", or block=THREADS")
+        options[name] = int(value) if name == "block" else value == "1"
     return options
 
 

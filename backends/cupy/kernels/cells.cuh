@@ -40,9 +40,9 @@ SPH_INLINE int cell_hash(T x, T y, T z, const GridSpec<T>& g) {
 
 // Calls body(j, dx, dy, dz, r2) for every particle j with r2 = |x_i - x_j|^2 < radius2 (i itself included),
 // in a fixed order: rows dz = -1, 0, 1 (outer), dy = -1, 0, 1, then the run of sorted slots in increasing
-// order. `pos` is (N, 3); slot k of the sorted table is particle order[k] when `indirect`, else k itself
-// (particle data already reordered by cell).
-template <typename T, typename Body>
+// order. `pos` is (N, 3); slot k of the sorted table is particle order[k] when indirect, else k itself
+// (particle data already reordered by cell). MODE 1: direct, 2: indirect, 0: the `indirect` argument says.
+template <int MODE, typename T, typename Body>
 SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
                                    const int* SPH_RESTRICT start, const GridSpec<T>& g, T xi, T yi, T zi,
                                    T radius2, Body body) {
@@ -66,7 +66,7 @@ SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RES
             k = start[base + x_lo];
             end = start[base + x_hi + 1];
         }
-        const int j = indirect ? order[k] : k;
+        const int j = MODE == 1 ? k : (MODE == 2 ? order[k] : (indirect ? order[k] : k));
         const T dx = xi - pos[3 * j];
         const T dy = yi - pos[3 * j + 1];
         const T dz = zi - pos[3 * j + 2];
@@ -75,17 +75,33 @@ SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RES
         ++k;
     }
 #else
+#if SPH_PRUNE_ROWS
+    // Distances from the particle to the faces of its cell below and above, in y and z: a row of cells
+    // one step off in both y and z is farther than these in both, and holds no neighbour when
+    // gap_y^2 + gap_z^2 >= R^2. The margin keeps rounding in the faces' positions from pruning a row that
+    // holds a particle just inside R.
+    const T below_y = yi - (g.origin_y + T(iy) * g.cell_size), above_y = g.origin_y + T(iy + 1) * g.cell_size - yi;
+    const T below_z = zi - (g.origin_z + T(iz) * g.cell_size), above_z = g.origin_z + T(iz + 1) * g.cell_size - zi;
+    const T prune2 = radius2 * T(1.0001);
+#endif
     for (int oz = -1; oz <= 1; ++oz) {
         const int z = iz + oz;
         if (z < 0 || z >= g.nz) continue;
         for (int oy = -1; oy <= 1; ++oy) {
             const int y = iy + oy;
             if (y < 0 || y >= g.ny) continue;
+#if SPH_PRUNE_ROWS
+            if (oy != 0 && oz != 0) {
+                const T gap_y = sph_max(oy < 0 ? below_y : above_y, T(0));
+                const T gap_z = sph_max(oz < 0 ? below_z : above_z, T(0));
+                if (gap_y * gap_y + gap_z * gap_z >= prune2) continue;
+            }
+#endif
             const int row = g.nx * (y + g.ny * z);
             const int begin = start[row + x_lo];
             const int end = start[row + x_hi + 1];
             for (int k = begin; k < end; ++k) {
-                const int j = indirect ? order[k] : k;
+                const int j = MODE == 1 ? k : (MODE == 2 ? order[k] : (indirect ? order[k] : k));
                 const T dx = xi - pos[3 * j];
                 const T dy = yi - pos[3 * j + 1];
                 const T dz = zi - pos[3 * j + 2];
@@ -96,3 +112,15 @@ SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RES
     }
 #endif
 }
+
+// The loop as the kernels call it: specialised for direct and indirect rows (SPH_DIRECT_LOOP), or one loop.
+#if SPH_DIRECT_LOOP
+#define SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, body)               \
+    do {                                                                                              \
+        if (indirect) for_each_neighbour<2>(pos, order, indirect, start, grid, x, y, z, radius2, body); \
+        else for_each_neighbour<1>(pos, order, indirect, start, grid, x, y, z, radius2, body);          \
+    } while (0)
+#else
+#define SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, body) \
+    for_each_neighbour<0>(pos, order, indirect, start, grid, x, y, z, radius2, body)
+#endif

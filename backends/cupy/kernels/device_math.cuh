@@ -10,6 +10,17 @@
 //                fast float32 division (__fdividef, 2 ulp) in the pair terms; 0: IEEE division everywhere,
 //                the reference's operation order. Doubles always divide exactly.
 // SPH_FLAT_RUNS  1: walk the nine row runs of the 27 cells as one loop (cells.cuh); 0: nested loops.
+// SPH_PRUNE_ROWS 1: skip a row of cells whose slab is farther than R from the particle in y and z (the
+//                same neighbours, in the same order); 0: visit all nine rows.
+// SPH_DIRECT_LOOP 1: compile the neighbour loop twice, for reordered data (slot = row) and through `order`,
+//                so the common loop reads consecutive rows with no per-candidate branch; 0: one loop that
+//                tests the flag per candidate.
+#ifndef SPH_PRUNE_ROWS
+#define SPH_PRUNE_ROWS 0
+#endif
+#ifndef SPH_DIRECT_LOOP
+#define SPH_DIRECT_LOOP 0
+#endif
 #ifndef SPH_FAST_MATH
 #define SPH_FAST_MATH 0
 #endif

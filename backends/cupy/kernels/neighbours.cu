@@ -80,10 +80,11 @@ __global__ void neighbour_list(const T* SPH_RESTRICT pos, const int* SPH_RESTRIC
     if (i >= n) return;
     const GridSpec<T> grid = GRID_SPEC;
     int found = 0;
-    for_each_neighbour(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
-                       [&](int j, T, T, T, T) {
-                           if (found < capacity) rows[i * capacity + found] = j;
-                           ++found;
-                       });
+    auto add = [&](int j, T, T, T, T) {
+        if (found < capacity) rows[i * capacity + found] = j;
+        ++found;
+    };
+    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
+                           add);
     counts[i] = found;
 }

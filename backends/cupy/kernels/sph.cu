@@ -23,8 +23,9 @@ __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTR
     if (i >= n) return;
     const GridSpec<T> grid = GRID_SPEC;
     T sum = T(0);
-    for_each_neighbour(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
-                       [&](int, T, T, T, T r2) { sum += kernel_w<K>(sph_sqrt(r2), support_radius); });
+    auto add = [&](int, T, T, T, T r2) { sum += kernel_w<K>(sph_sqrt(r2), support_radius); };
+    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
+                           add);
     const T rho = mass * sum;
     density[i] = rho;
     pressure[i] = stiffness * (rho - rest_density);
@@ -44,8 +45,7 @@ __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, con
     const T p_i = pressure[i];
     const T minus_mass = -mass;
     T ax = T(0), ay = T(0), az = T(0);
-    for_each_neighbour(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
-                       [&](int j, T dx, T dy, T dz, T r2) {
+    auto add = [&](int j, T dx, T dy, T dz, T r2) {
                            const T r = sph_sqrt(r2);
                            const T rho_ij = rho_i * density[j];
                            const T grad_factor = kernel_grad_factor<K>(r, support_radius);
@@ -62,7 +62,9 @@ __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, con
                            ax += pressure_coeff * dx + viscous_coeff * (vel[3 * j] - vxi);
                            ay += pressure_coeff * dy + viscous_coeff * (vel[3 * j + 1] - vyi);
                            az += pressure_coeff * dz + viscous_coeff * (vel[3 * j + 2] - vzi);
-                       });
+                       };
+    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
+                           add);
     acceleration[3 * i] = ax + gravity_x;
     acceleration[3 * i + 1] = ay + gravity_y;
     acceleration[3 * i + 2] = az + gravity_z;
