@@ -325,11 +325,12 @@ def test_runs_are_repeatable(make_backend, cases_dir):
         np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
 
 
-@pytest.mark.parametrize("option", [{"flat_runs": True}, {"prune_rows": False}, {"direct_loop": False},
+@pytest.mark.parametrize("option", [{"flat_runs": True}, {"prune_rows": True}, {"direct_loop": True},
                                     {"block": 64}], ids=lambda o: next(iter(o)))
 def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
     """Row pruning, the loop's shape and the block size visit the same neighbours in the same order: the
-    results are identical bit for bit to the default's."""
+    results equal the default's bit for bit. The specialised direct loop is other machine code, in which
+    the GPU compiler may fuse a multiply-add differently: there (on the GPU) they agree to a few ulp."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=6)
     finals = []
@@ -338,5 +339,11 @@ def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
         solver = Solver(case, backend, state=host)
         solver.advance(6)
         finals.append(by_id(backend, solver.state))
+    emulated = "emulated" in backend.device_name()
     for name in ParticleState.ARRAYS:
-        np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
+        a, b = getattr(finals[0], name), getattr(finals[1], name)
+        if "direct_loop" in option and not emulated:
+            scale = np.max(np.abs(a)) if a.size else 1.0
+            np.testing.assert_allclose(a, b, rtol=0, atol=8 * np.finfo(np.float32).eps * scale, err_msg=name)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)

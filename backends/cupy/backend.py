@@ -118,8 +118,8 @@ class CupyBackend:
     name = "cupy"
 
     def __init__(self, dtype: str = "float32", *, reorder: bool = True, graphs: bool = True,
-                 fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = True,
-                 direct_loop: bool = True, block: int = 256, device=None):
+                 fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = False,
+                 direct_loop: bool = False, block: int = 256, device=None):
         if device is None:
             from .launch import CupyDevice
 
