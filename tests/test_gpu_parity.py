@@ -330,20 +330,26 @@ def test_runs_are_repeatable(make_backend, cases_dir):
 def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
     """Row pruning, the loop's shape and the block size visit the same neighbours in the same order: the
     results equal the default's bit for bit. The specialised direct loop is other machine code, in which
-    the GPU compiler may fuse a multiply-add differently: there (on the GPU) they agree to a few ulp."""
+    the GPU compiler may fuse a multiply-add differently (seen: 1 ulp at a few particles, grown to 1e-6 of
+    the velocity in 6 steps by the pressure's cancellation): there the two must agree within sph compare's
+    6-step bounds."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=6)
+    steps = 6
     finals = []
     for options in ({}, option):
         backend = make_backend("float32", **options)
         solver = Solver(case, backend, state=host)
-        solver.advance(6)
+        solver.advance(steps)
         finals.append(by_id(backend, solver.state))
-    emulated = "emulated" in backend.device_name()
+    if "direct_loop" in option and "emulated" not in backend.device_name():
+        probe = Solver(case, NumpyBackend("float32"), state=host)
+        probe.advance(1)
+        bounds = one_step_bounds(probe, "float32", host.velocity).after(steps)
+        np.testing.assert_array_equal(finals[0].id, finals[1].id)
+        for name in ("density", "pressure", "acceleration", "position", "velocity"):
+            assert_within(getattr(finals[1], name), getattr(finals[0], name), bounds.l2[name], bounds.max[name],
+                          name)
+        return
     for name in ParticleState.ARRAYS:
-        a, b = getattr(finals[0], name), getattr(finals[1], name)
-        if "direct_loop" in option and not emulated:
-            scale = np.max(np.abs(a)) if a.size else 1.0
-            np.testing.assert_allclose(a, b, rtol=0, atol=8 * np.finfo(np.float32).eps * scale, err_msg=name)
-        else:
-            np.testing.assert_array_equal(a, b, err_msg=name)
+        np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
