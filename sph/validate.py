@@ -635,21 +635,30 @@ class BoundaryParticleBackend:
     the volume V_b = s^3 of the fluid lattice it continues, so its "mass" is Psi_b = rho0 V_b. Each fluid
     particle i gains, over the boundary particles b within R,
 
-        rho_i += sum_b Psi_b W(r_ib)                          (the missing part of the density sum (2)),
-        a_i   += -sum_b Psi_b f (P_i + P_b) / (2 rho_i^2) grad W_ib,   P_b = P_i + rho_i g . (x_b - x_i),
+        rho_i += sum_b Psi_b W(r_ib)              (the missing part of the density sum (2)),
+        a_i   += -sum_b Psi_b f (P_i + P_b) / (2 rho_i^2) grad W_ib,
 
-    the fluid's own pair term with the boundary particle at the fluid particle's density, f = 1 for the
-    solver's (P_i + P_j)/2 force and f = 2 with ``full_gradient``. Akinci et al. mirror P_b = P_i and
-    normalise V_b by the boundary's own density sum, so that one layer can stand for the wall; here a shell of
-    full lattice layers makes the density at a wall exactly the bulk lattice's (0.99997 rho0 for R = 2 s,
-    against 0.85 without), and P_b adds the hydrostatic step from x_i to x_b (as Adami et al. 2012 do), so a
-    column at rest needs no extra compression in its first layer. The walls stay frictionless (no viscous
+    the fluid's own pair term with the boundary particle at the fluid particle's density; f = 1 for the
+    solver's (P_i + P_j)/2 force, f = 2 with ``full_gradient``. Two choices of P_b:
+
+    - ``mode="akinci"``: P_b = 0, i.e. a_i = -sum_b Psi_b (f P_i / 2) / rho_i^2 grad W_ib, the force of
+      Akinci et al. (their -Psi_b p_i / rho_i^2 grad W with the solver's effective pressure f P / 2). It is
+      the force that the boundary terms of the density sum imply for an energy-conserving scheme: fixed
+      particles then neither add nor remove energy.
+    - ``mode="hydrostatic"``: P_b = P_i + rho_i g . (x_b - x_i), the fluid's pressure carried to x_b with the
+      hydrostatic step (as Adami et al. 2012 extrapolate). On a column at rest the first layer then gets
+      exactly the bulk's force, so it needs no extra compression; the term in g is not the gradient of a
+      potential, so in a flow along the wall it can do work (measured in docs/validation.md).
+
+    Akinci et al. normalise V_b by the boundary's own density sum so that one layer can stand for the wall;
+    here a shell of full lattice layers makes the density at a wall exactly the bulk lattice's (0.99997 rho0
+    for R = 2 s, against 0.85 without) without that normalisation. The walls stay frictionless (no viscous
     term), like the clamp, and the clamp/reflect collision still runs after the step. NumPy only (k-d tree).
     """
 
     variant = "boundary-particles"
 
-    def __init__(self, inner, case: Case, full_gradient: bool = False):
+    def __init__(self, inner, case: Case, full_gradient: bool = False, mode: str = "akinci"):
         from scipy.spatial import cKDTree
 
         if inner.name != "numpy":
@@ -659,6 +668,9 @@ class BoundaryParticleBackend:
                                        case.fluid.support_radius)
         self.psi = case.fluid.rest_density * case.spacing ** 3    # Psi_b, kg
         self.factor = 2.0 if full_gradient else 1.0
+        if mode not in ("akinci", "hydrostatic"):
+            raise ValueError(f"unknown boundary pressure mode {mode!r}")
+        self.mode = mode
         self.tree = cKDTree(self.points)
         self._pairs = None
 
@@ -667,7 +679,7 @@ class BoundaryParticleBackend:
 
     def device_name(self) -> str:
         return (f"{self.inner.device_name()} + variant {self.variant} "
-                f"({len(self.points)} fixed wall particles)")
+                f"({len(self.points)} fixed wall particles, {self.mode} wall pressure)")
 
     def _boundary_pairs(self, position, radius):
         from scipy.spatial import cKDTree
@@ -694,7 +706,10 @@ class BoundaryParticleBackend:
         i, r, dx = self._pairs
         kernel = get_kernel(params.kernel)
         rho, p = state.density[i], state.pressure[i]
-        p_b = p - rho * (dx @ np.asarray(params.gravity))          # P_i + rho_i g . (x_b - x_i)
+        if self.mode == "hydrostatic":
+            p_b = p - rho * (dx @ np.asarray(params.gravity))      # P_i + rho_i g . (x_b - x_i)
+        else:
+            p_b = 0.0
         coeff = (-self.psi * self.factor * (p + p_b) / (2.0 * rho * rho)
                  * kernel.grad_factor(r, params.support_radius))
         for axis in range(3):
@@ -731,7 +746,7 @@ class FullGradientBackend:
 
 
 VARIANTS = {"pressure-clamp": PressureClampBackend, "boundary-particles": BoundaryParticleBackend,
-            "full-gradient": FullGradientBackend}
+            "boundary-hydrostatic": BoundaryParticleBackend, "full-gradient": FullGradientBackend}
 
 
 def with_variants(backend, names, case: Case):
@@ -744,8 +759,11 @@ def with_variants(backend, names, case: Case):
         raise ValidationError(f"unknown variant(s) {sorted(unknown)}; expected: {', '.join(VARIANTS)}")
     if "full-gradient" in names:
         backend = FullGradientBackend(backend)
-    if "boundary-particles" in names:
-        backend = BoundaryParticleBackend(backend, case, full_gradient="full-gradient" in names)
+    if "boundary-particles" in names and "boundary-hydrostatic" in names:
+        raise ValidationError("choose one of the variants boundary-particles and boundary-hydrostatic")
+    for name, mode in (("boundary-particles", "akinci"), ("boundary-hydrostatic", "hydrostatic")):
+        if name in names:
+            backend = BoundaryParticleBackend(backend, case, full_gradient="full-gradient" in names, mode=mode)
     if "pressure-clamp" in names:
         backend = PressureClampBackend(backend)
     return backend
@@ -793,7 +811,7 @@ def read_reference_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
             from None
 
 
-def plot_dam_break(result: DamBreakResult, path: Path, references=(), others=()) -> None:
+def plot_dam_break(result: DamBreakResult, path: Path, references=(), others=(), label="SPH front") -> None:
     """Z(T) of ``result`` beside Ritter's line, with optional published data (label, CSV of T, Z) and other
     results (label, DamBreakResult) drawn on the same axes."""
     plt = _pyplot()
@@ -802,18 +820,18 @@ def plot_dam_break(result: DamBreakResult, path: Path, references=(), others=())
     T_line = np.linspace(0.0, max(float(np.nanmax(result.T)), 0.1), 50)
     ax.plot(T_line, g.ritter_front(T_line), "k--", lw=1.2, label="Ritter (shallow water), Z = 1 + 2T")
     ax.plot(result.T, result.Z_max, color="0.65", lw=0.8, label="largest x near the floor")
-    ax.plot(result.T, result.Z, "o-", ms=3, color="tab:blue",
-            label=f"SPH front ({result.quantile:g} quantile, z < {result.band * 1e3:.1f} mm)")
+    ax.plot(result.T, result.Z, "o-", ms=3, color="tab:blue", label=label)
     colours = iter(["tab:green", "tab:purple", "tab:brown", "tab:olive"])
-    for label, other in others:
-        ax.plot(other.T, other.Z, "s-", ms=3, color=next(colours, "k"), label=label)
+    for other_label, other in others:
+        ax.plot(other.T, other.Z, "s-", ms=2.5, lw=1, color=next(colours, "k"), label=other_label)
     markers = iter("s^vDP")
     for label, reference in references:
         T_ref, Z_ref = read_reference_csv(reference)
         ax.plot(T_ref, Z_ref, next(markers, "x"), mfc="none", color="tab:red", label=label)
     ax.set_xlabel(r"$T = t\,\sqrt{2g/a}$")
     ax.set_ylabel(r"$Z = x_{front}/a$")
-    ax.set_title(f"Dam break, a = {g.width * 1e3:.2f} mm, a/s = {g.width / g.spacing:.0f}")
+    ax.set_title(f"Dam break, a = {g.width * 1e3:.2f} mm, a/s = {g.width / g.spacing:.0f}; front = "
+                 f"{result.quantile:g} quantile of x over z < {result.band * 1e3:.1f} mm, + s/2", fontsize=9)
     ax.set_xlim(0.0, T_line[-1])
     top = min(float(np.nanmax(g.ritter_front(T_line))), float(np.nanmax(result.Z_max)) + 1.0)
     ax.set_ylim(0.8, max(top, 2.0))
@@ -821,6 +839,41 @@ def plot_dam_break(result: DamBreakResult, path: Path, references=(), others=())
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_dam_break_snapshots(runs, times_T, path: Path) -> None:
+    """Side views (x, z) of the particles at the frames nearest to each T, one row per (label, RunFolder),
+    coloured by speed; the surge front of each frame is marked."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(runs), len(times_T), figsize=(3.2 * len(times_T), 1.15 * len(runs) + 0.5),
+                             squeeze=False, sharex=True, sharey=True)
+    for row, (label, run) in enumerate(runs):
+        geometry = DamBreakGeometry.from_case(run.case)
+        T_frames = run.times / geometry.time_unit
+        for col, T in enumerate(times_T):
+            ax = axes[row, col]
+            k = int(np.argmin(np.abs(T_frames - T)))
+            frame = run.frame(k)
+            x = frame.position
+            speed = np.linalg.norm(frame.velocity, axis=1) if frame.velocity is not None else np.zeros(len(x))
+            order = np.argsort(x[:, 1])            # draw the layers nearest the viewer last
+            ax.scatter(x[order, 0] / geometry.width, x[order, 2] / geometry.width, c=speed[order], s=1.2,
+                       cmap="viridis", vmin=0.0, vmax=2.0 * math.sqrt(geometry.gravity * geometry.height),
+                       linewidths=0)
+            front, _, _ = surge_front(x, geometry.floor, 2.0 * geometry.spacing, 0.99)
+            ax.axvline((front + 0.5 * geometry.spacing - geometry.back_wall) / geometry.width, color="tab:red",
+                       lw=0.8)
+            ax.set_title(f"{label}, T = {T_frames[k]:.2f}", fontsize=8)
+            ax.set_aspect("equal")
+            ax.set_xlim(0.0, run.case.domain.max[0] / geometry.width)
+            ax.set_ylim(0.0, 2.2)
+    for ax in axes[-1]:
+        ax.set_xlabel("x / a")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("z / a")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
@@ -879,43 +932,56 @@ def plot_hydrostatic(result: HydrostaticResult, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_walls(result: HydrostaticResult, path: Path) -> None:
-    """Density / exact and nearest-neighbour distance against distance from the floor and side walls."""
+def plot_walls(result: HydrostaticResult, path: Path, others=(), label: str = "this run") -> None:
+    """Density / exact and nearest-neighbour distance against distance from the floor (solid) and the side
+    walls (dashed), for ``result`` and any (label, HydrostaticResult) in ``others``."""
     plt = _pyplot()
-    g = result.geometry
-    s = g.spacing
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for rows, label, marker in ((result.floor_layers, "floor", "o"), (result.side_layers, "side walls", "s")):
-        x = np.array([0.5 * (r["lo"] + r["hi"]) for r in rows]) / s
-        axes[0].plot(x, [r["density_over_exact"] for r in rows], marker + "-", label=label)
-        axes[1].plot(x, [r["nn_over_spacing"] for r in rows], marker + "-", label=label)
-    axes[0].axhline(1.0, color="k", lw=0.8)
+    s = result.geometry.spacing
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    colours = iter(["tab:blue", "tab:green", "tab:purple", "tab:brown", "tab:olive"])
+    for name, res in [(label, result), *others]:
+        colour = next(colours, "k")
+        for rows, where, style in ((res.floor_layers, "floor", "o-"), (res.side_layers, "side walls", "s--")):
+            x = np.array([0.5 * (r["lo"] + r["hi"]) for r in rows]) / s
+            axes[0].plot(x, [r["density_over_exact"] for r in rows], style, color=colour, ms=4,
+                         label=f"{name}, {where}")
+            axes[1].plot(x, [r["pressure_Pa"] / r["pressure_exact_Pa"] for r in rows], style, color=colour,
+                         ms=4, label=f"{name}, {where}")
+            axes[2].plot(x, [r["particles_per_frame"] for r in rows], style, color=colour, ms=4,
+                         label=f"{name}, {where}")
     axes[0].set_ylabel(r"$\rho / \rho_{exact}(d)$")
-    axes[1].axhline(1.0, color="k", lw=0.8)
-    axes[1].set_ylabel("mean nearest-neighbour distance / s")
+    axes[1].set_ylabel(r"$P / P_{exact}(d)$")
+    axes[2].set_ylabel("particles per frame in the bin (bins of s/2)")
+    for ax in axes[:2]:
+        ax.axhline(1.0, color="k", lw=0.8)
     for ax in axes:
-        ax.axvline(g.support_radius / s, color="tab:orange", lw=0.8, label="one support radius")
+        ax.axvline(result.geometry.support_radius / s, color="tab:orange", lw=0.8)
         ax.set_xlabel("distance from the wall / s")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle("Box walls without boundary particles (hydrostatic tank, settled)")
+    axes[2].legend(fontsize=7)
+    fig.suptitle("Layers next to the walls (hydrostatic tank, settled); orange: one support radius")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def write_dam_break(result: DamBreakResult, out_dir: Path, plot: bool = True, references=()) -> list[Path]:
+def write_dam_break(result: DamBreakResult, out_dir: Path, plot: bool = True, references=(), others=(),
+                    label: str = "SPH front") -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     written = [out_dir / "dam_break_front.csv", out_dir / "dam_break_summary.json"]
     write_csv(written[0], result.rows())
-    write_json(written[1], result.summary)
+    summary = dict(result.summary)
+    if others:
+        summary["compared"] = {name: other.summary for name, other in others}
+    write_json(written[1], summary)
     if plot:
         written.append(out_dir / "dam_break_front.png")
-        plot_dam_break(result, written[-1], references)
+        plot_dam_break(result, written[-1], references, others, label)
     return written
 
 
-def write_hydrostatic(result: HydrostaticResult, out_dir: Path, plot: bool = True) -> list[Path]:
+def write_hydrostatic(result: HydrostaticResult, out_dir: Path, plot: bool = True, others=(),
+                      label: str = "this run") -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     written = [out_dir / "hydrostatic_profile.csv", out_dir / "hydrostatic_history.csv",
                out_dir / "hydrostatic_floor_layers.csv", out_dir / "hydrostatic_side_layers.csv",
@@ -928,5 +994,5 @@ def write_hydrostatic(result: HydrostaticResult, out_dir: Path, plot: bool = Tru
     if plot:
         written += [out_dir / "hydrostatic.png", out_dir / "hydrostatic_walls.png"]
         plot_hydrostatic(result, written[-2])
-        plot_walls(result, written[-1])
+        plot_walls(result, written[-1], others, label)
     return written

@@ -24,6 +24,11 @@ def add_arguments(parser) -> None:
                      help="the front is this quantile of the near-floor particles' x (default 0.99)")
     dam.add_argument("--reference", nargs=2, action="append", default=[], metavar=("LABEL", "CSV"),
                      help="overlay published data: a CSV with columns T and Z (may repeat)")
+    dam.add_argument("--compare", nargs=2, action="append", default=[], metavar=("LABEL", "RUN_DIR"),
+                     help="overlay the front of another run folder (same band and quantile; may repeat)")
+    dam.add_argument("--label", default="SPH front", help="legend label of RUN_DIR's front")
+    dam.add_argument("--snapshots", default=None, metavar="T1,T2,...",
+                     help="also draw side views of the particles at these T (this run and the --compare runs)")
     dam.set_defaults(validation_main=_dam_break)
 
     tank = sub.add_parser("hydrostatic", help="pressure and density against depth in a tank at rest",
@@ -35,6 +40,9 @@ def add_arguments(parser) -> None:
     tank.add_argument("--side-margin", type=float, default=None,
                       help="profiles use particles at least this far from the side walls, m "
                            "(default: one support radius)")
+    tank.add_argument("--compare", nargs=2, action="append", default=[], metavar=("LABEL", "RUN_DIR"),
+                      help="overlay another run folder's wall layers (may repeat)")
+    tank.add_argument("--label", default="this run", help="legend label of RUN_DIR in the wall plot")
     tank.set_defaults(validation_main=_hydrostatic)
 
     variant = sub.add_parser(
@@ -42,11 +50,12 @@ def add_arguments(parser) -> None:
         description="Run a case like 'sph run', with a proposed change wrapped around the backend's stages; "
                     "the run folder can then be validated like any other.")
     variant.add_argument("case", type=Path, help="the case file (TOML)")
-    variant.add_argument("--variant", choices=("pressure-clamp", "boundary-particles", "full-gradient"),
-                         required=True, action="append",
+    variant.add_argument("--variant", required=True, action="append",
+                         choices=("pressure-clamp", "boundary-particles", "boundary-hydrostatic", "full-gradient"),
                          help="pressure-clamp: P = max(0, k (rho - rho0)); boundary-particles: the box walls as "
-                         "fixed particles (NumPy only); full-gradient: Monaghan's pressure force, without the "
-                         "1/2 of (P_i + P_j)/2; may repeat")
+                         "fixed particles with Akinci's pressure force (NumPy only); boundary-hydrostatic: the "
+                         "same with the wall pressure extrapolated hydrostatically; full-gradient: Monaghan's "
+                         "pressure force, without the 1/2 of (P_i + P_j)/2; may repeat")
     variant.add_argument("--backend", choices=("auto", "numpy", "cupy"), default="auto")
     variant.add_argument("--dtype", choices=("float32", "float64"), default=None)
     variant.add_argument("--out", type=Path, required=True, help="output folder")
@@ -94,7 +103,20 @@ def _dam_break(args) -> int:
     for _, path in references:
         if not path.is_file():
             raise SphError(f"reference file not found: {path}")
-    written = write_dam_break(result, _out_dir(args), plot=not args.no_plot, references=references)
+    others = [(label, validate_dam_break(open_run(Path(path)), band=args.band, quantile=args.quantile))
+              for label, path in args.compare]
+    written = write_dam_break(result, _out_dir(args), plot=not args.no_plot, references=references,
+                              others=others, label=args.label)
+    if args.snapshots and not args.no_plot:
+        from ..validate import plot_dam_break_snapshots
+
+        try:
+            times = [float(v) for v in args.snapshots.split(",")]
+        except ValueError:
+            raise SphError(f"--snapshots wants numbers separated by commas, got {args.snapshots!r}") from None
+        runs = [(args.label, run)] + [(label, open_run(Path(path))) for label, path in args.compare]
+        written.append(_out_dir(args) / "dam_break_snapshots.png")
+        plot_dam_break_snapshots(runs, times, written[-1])
     s = result.summary
     print(f"dam break: a = {s['column_width_a_m'] * 1e3:.2f} mm, a/s = {s['a_over_spacing']:.1f}, "
           f"{s['frames']} frames, front free of the far wall up to T = {s['T_last_free']:.2f}")
@@ -114,7 +136,9 @@ def _hydrostatic(args) -> int:
 
     run = open_run(args.run_dir, args.case)
     result = validate_hydrostatic(run, settled_from=args.settled_from, side_margin=args.side_margin)
-    written = write_hydrostatic(result, _out_dir(args), plot=not args.no_plot)
+    others = [(label, validate_hydrostatic(open_run(Path(path)), settled_from=args.settled_from,
+                                           side_margin=args.side_margin)) for label, path in args.compare]
+    written = write_hydrostatic(result, _out_dir(args), plot=not args.no_plot, others=others, label=args.label)
     s = result.summary
     print(f"hydrostatic: {s['particles']} particles, s = {s['spacing_m'] * 1e3:.2f} mm, "
           f"water depth {s['water_depth_m'] * 1e3:.1f} mm, settled window from t = {s['settled_from_s']:.3g} s "
