@@ -1,7 +1,9 @@
 """Validation against solutions no one here wrote: the dam break and the hydrostatic tank.
 
 Everything here post-processes a run folder written by ``sph run`` (any backend, any resolution): the frame
-series ``particles.vtu.series`` and the case file copied beside it as ``case.toml``. Nothing is re-run.
+series ``particles.vtu.series`` and the case file copied beside it as ``case.toml``. Nothing is re-run. The
+last section holds proposed solver changes as backend wrappers (``sph validate variant``), so that what they
+would change can be measured before anyone edits the solver.
 ``sph validate dam-break RUN_DIR`` and ``sph validate hydrostatic RUN_DIR`` (sph/commands/validate.py) write
 the tables, a summary and a plot; docs/validation.md shows the numbers measured with them.
 
@@ -18,8 +20,7 @@ the start, so x_f = x_w + a + 2 sqrt(g H0) t. With H0 = 2a, 2 sqrt(2 g a) t / a 
     Z_Ritter(T) = 1 + 2 T        (equivalently 1 + 2 sqrt(2) t sqrt(g/a) in the time unit sqrt(a/g)).
 
 It is an upper bound, not a prediction: it neglects the vertical acceleration that the column needs to get
-moving (real fronts start slower) and the bed friction and turbulence that slow the tip (measured fronts move
-at about 1.3-1.5 a sqrt(2g/a), below 2).
+moving (real fronts start slower) and the bed friction and turbulence that slow the tip.
 
 Hydrostatic tank
 ----------------
@@ -37,7 +38,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 

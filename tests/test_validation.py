@@ -17,7 +17,7 @@ import pytest
 
 from backends import get_backend
 from sph.cli import main as cli_main
-from sph.config import load_case, with_changes
+from sph.config import load_case
 from sph.io.series import SeriesIndex
 from sph.io.vtk import write_frame
 from sph.run import run_case
