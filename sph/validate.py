@@ -579,6 +579,15 @@ def hydrostatic_summary(run, geometry, history, settled_from, water, d, p, rho, 
 # the solver (``sph validate variant``; docs/validation.md reports what they do). Not used by ``sph run``.
 
 
+def _on_backend_stream(backend):
+    """The backend's stream as the current one, where it has one (CuPy), so that an element-wise operation
+    added by a wrapper is ordered with the backend's kernels and lands in its captured CUDA graphs."""
+    import contextlib
+
+    device = getattr(backend, "device", None)
+    return device.context() if device is not None and hasattr(device, "context") else contextlib.nullcontext()
+
+
 class PressureClampBackend:
     """Any backend with the EOS clamped at zero: P_i = max(0, k (rho_i - rho0)).
 
@@ -605,7 +614,8 @@ class PressureClampBackend:
 
     def density_pressure(self, state, params, workspace) -> None:
         self.inner.density_pressure(state, params, workspace)
-        self.inner.xp.maximum(state.pressure, 0.0, out=state.pressure)
+        with _on_backend_stream(self.inner):
+            self.inner.xp.maximum(state.pressure, 0.0, out=state.pressure)
 
 
 def boundary_lattice(lower, upper, spacing: float, thickness: float) -> np.ndarray:
@@ -741,9 +751,11 @@ class FullGradientBackend:
 
     def forces(self, state, params, workspace) -> None:
         xp = self.inner.xp
-        xp.multiply(state.pressure, 2.0, out=state.pressure)
+        with _on_backend_stream(self.inner):
+            xp.multiply(state.pressure, 2.0, out=state.pressure)
         self.inner.forces(state, params, workspace)
-        xp.multiply(state.pressure, 0.5, out=state.pressure)
+        with _on_backend_stream(self.inner):
+            xp.multiply(state.pressure, 0.5, out=state.pressure)
 
 
 VARIANTS = {"pressure-clamp": PressureClampBackend, "boundary-particles": BoundaryParticleBackend,
