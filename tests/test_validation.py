@@ -368,3 +368,23 @@ def test_small_tank_with_the_proposed_changes(tank_small):
                    "(the boundary-hydrostatic variant fixes it but does work on a flow; docs/validation.md)")
 def test_small_tank_floor_pressure_with_the_proposed_changes(tank_small):
     assert tank_small["proposed"]["floor_layer_pressure_over_exact"] == pytest.approx(1.0, abs=0.1)
+
+
+def test_element_wise_variants_agree_on_every_backend(backend_name, tmp_path):
+    """The clamp and the full gradient wrap any backend (on the GPU they land in its CUDA graphs): 400 steps of
+    the small dam break (past the 27 ms in which the column falls the s/2 between its lowest layer and the
+    floor) agree with the NumPy reference, and no pressure is negative."""
+    from sph.solver import Solver
+
+    case = load_case(small_case_file(tmp_path, "dam_break.toml", DAM_SMALL))
+    variants = ["pressure-clamp", "full-gradient"]
+    states = []
+    for name in ("numpy", backend_name):
+        solver = Solver(case, with_variants(get_backend(name, "float64"), variants, case))
+        solver.advance(400)
+        solver.refresh_fields()
+        states.append(solver.host_state().sorted_by_id())
+    reference, other = states
+    assert reference.pressure.min() >= 0.0 and other.pressure.min() >= 0.0
+    assert np.abs(reference.position - other.position).max() < 1e-7   # m; s = 7 mm
+    assert reference.velocity[:, 0].max() > 0.05   # the column has started to spread
