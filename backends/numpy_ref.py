@@ -192,12 +192,16 @@ class NumpyBackend:
                                                                                     minlength=n)
         state.density[:] = params.particle_mass * (self_term + sums)
         state.pressure[:] = params.stiffness * (state.density - params.rest_density)
+        if params.clamp_negative_pressure:
+            np.maximum(state.pressure, 0.0, out=state.pressure)
 
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
-        """a_i = sum_j [ -m (P_i + P_j) / (2 rho_i rho_j) F(r_ij) (x_i - x_j)
-                       + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g,
+        """a_i = sum_j [ -m Pi_ij F(r_ij) (x_i - x_j) + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g,
 
-        F = (dW/dr)/r and L the viscosity kernel (sph/kernels.py). For equal masses the pair term T_ij is
+        with Pi_ij = P_i/rho_i^2 + P_j/rho_j^2 (Monaghan 1992, ``pressure_force = "monaghan"``) or
+        Pi_ij = (P_i + P_j)/(2 rho_i rho_j) (Mueller et al. 2003, the paper's reading, ``"muller"``).
+        On a uniform lattice sum_j V_j grad W_ij = 0, so Mueller's form is half of grad P / rho: it holds a
+        column at rest only at twice the hydrostatic pressure (docs/method.md). F = (dW/dr)/r and L the viscosity kernel (sph/kernels.py). For equal masses the pair term T_ij is
         antisymmetric, T_ji = -T_ij: each unordered pair adds T to i and subtracts it from j, so total
         momentum is conserved to rounding.
         """
@@ -207,7 +211,11 @@ class NumpyBackend:
         rho, p, v = state.density, state.pressure, state.velocity
         m = params.particle_mass
         rho_ij = rho[i] * rho[j]
-        pressure_coeff = -m * (p[i] + p[j]) / (2.0 * rho_ij) * kernel.grad_factor(r, R)
+        if params.pressure_force == "muller":
+            pressure_term = (p[i] + p[j]) / (2.0 * rho_ij)
+        else:
+            pressure_term = p[i] / (rho[i] * rho[i]) + p[j] / (rho[j] * rho[j])
+        pressure_coeff = -m * pressure_term * kernel.grad_factor(r, R)
         viscous_coeff = (params.viscosity * m) / rho_ij * kernel.laplacian(r, R)
         dv = v[j] - v[i]
         n = state.count

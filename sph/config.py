@@ -25,6 +25,8 @@ Vector3 = tuple[float, float, float]
 Vector2 = tuple[float, float]
 
 KERNELS = ("cubic_spline", "gaussian", "muller")
+PRESSURE_FORCES = ("monaghan", "muller")
+NEGATIVE_PRESSURE = ("clamp", "keep")
 OUTPUT_FIELDS = ("velocity", "density", "pressure", "id", "acceleration", "speed")
 
 
@@ -91,6 +93,16 @@ class FluidConfig:
         unit="m", doc="radius beyond which the kernel is zero; also the neighbour-grid cell size", check=positive
     )
     gravity: Vector3 = spec((0.0, 0.0, -9.81), unit="m/s^2", doc="body acceleration", check=finite_vector)
+    pressure_force: str = spec(
+        "muller", check=one_of(*PRESSURE_FORCES),
+        doc="'monaghan': -m (P_i/rho_i^2 + P_j/rho_j^2) grad W, the full pressure gradient; 'muller': "
+            "-m (P_i + P_j)/(2 rho_i rho_j) grad W, the paper's reading, half the gradient (docs/method.md)",
+    )
+    negative_pressure: str = spec(
+        "keep", check=one_of(*NEGATIVE_PRESSURE),
+        doc="'clamp': P = max(0, k (rho - rho0)); 'keep': the paper's EOS (5), whose tension at free "
+            "surfaces and walls can tear the fluid apart (docs/validation.md)",
+    )
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -4,8 +4,8 @@ One step (Shapovalova & Forsyuk 2012, sections 2-3; docs/method.md gives every e
 
 1. ``build_grid``: hash each particle to its cell (cell size = support radius), sort by cell, build the
    table of cells (first particle, count): the paper's broad phase.
-2. ``density_pressure``: rho_i = sum_j m W(r_ij) (2), P_i = k (rho_i - rho0) (5).
-3. ``forces``: a_i = -sum_j m (P_i + P_j) / (2 rho_i rho_j) grad W_ij
+2. ``density_pressure``: rho_i = sum_j m W(r_ij) (2), P_i = k (rho_i - rho0) (5), optionally clamped at 0.
+3. ``forces``: a_i = -sum_j m (P_i/rho_i^2 + P_j/rho_j^2) grad W_ij   (or Mueller's (P_i+P_j)/(2 rho_i rho_j))
                   + mu / rho_i sum_j m (v_j - v_i) / rho_j L(r_ij)  (6)  + g.
 4. ``integrate``: semi-implicit Euler, v += dt a, then x += dt v (7)-(8).
 5. ``collide``: terrain (if any), then the walls of the domain box.
@@ -41,6 +41,8 @@ class Parameters:
     domain_min: tuple[float, float, float]  # m
     domain_max: tuple[float, float, float]  # m
     wall_restitution: float     # fraction of normal speed kept at the walls
+    pressure_force: str = "muller"          # "muller" or "monaghan" (see backends/numpy_ref.py forces)
+    clamp_negative_pressure: bool = False   # P = max(0, k (rho - rho0)) when True
 
     @classmethod
     def from_case(cls, case: Case) -> "Parameters":
@@ -49,7 +51,8 @@ class Parameters:
             particle_mass=case.particle_mass, rest_density=f.rest_density, stiffness=f.stiffness,
             viscosity=f.viscosity, support_radius=f.support_radius, kernel=f.kernel, gravity=f.gravity,
             dt=case.time.dt, domain_min=case.domain.min, domain_max=case.domain.max,
-            wall_restitution=case.domain.restitution,
+            wall_restitution=case.domain.restitution, pressure_force=f.pressure_force,
+            clamp_negative_pressure=f.negative_pressure == "clamp",
         )
 
 

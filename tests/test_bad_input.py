@@ -241,7 +241,8 @@ def test_real_command_prints_one_line_and_debug_shows_the_traceback(tmp_path):
     assert plain.returncode == 2
     assert plain.stderr.strip().splitlines() == [
         f"sph run: error: {case}: unknown key 'fluid.viscosty' (did you mean 'viscosity'?); expected one of: "
-        "rest_density, particle_mass, spacing, stiffness, viscosity, kernel, support_radius, gravity"]
+        "rest_density, particle_mass, spacing, stiffness, viscosity, kernel, support_radius, gravity, "
+        "pressure_force, negative_pressure"]
     debug = subprocess.run([sys.executable, "-m", "sph", "--debug", "run", str(case)], cwd=REPO,
                            capture_output=True, text=True, timeout=60)
     assert debug.returncode == 1 and "Traceback" in debug.stderr and "CaseError" in debug.stderr
