@@ -14,9 +14,12 @@ bounds, computed from the reference's own state and neighbour pairs after step 1
   (2^-24 in float32, 2^-53 in float64) and C_W = 4; in L2 the errors of different particles are
   independent and the sum's rounding grows as sqrt(n), so the L2 bound is C_W u sqrt(n).
 * pressure P = k (rho - rho0) inherits the absolute error of rho, so its relative error is that of rho times
-  ||rho|| / ||rho - rho0|| (max|rho| / max|rho - rho0| for rel_max): the cancellation of rho - rho0.
+  ||rho|| / ||rho - rho0|| (max|rho| / max|rho - rho0| for rel_max): the cancellation of rho - rho0. With
+  the clamp P = max(0, k (rho - rho0)) the absolute error is no larger, over the smaller ||P||: the factor
+  is ||rho|| / ||P / k||.
 * acceleration: a_i = sum_j t_ij + g. Its error has two parts, computed per particle from the pairs:
-  the density error carried in, |d t_ij| <= eps_rho (2 k rho_max m |F_ij| |x_ij| / (2 rho_i rho_j) + 2 |t_ij|),
+  the density error carried in, |d t_ij| <= eps_rho (2 k rho_max m |F_ij| |x_ij| / (2 rho_i rho_j) + 2 |t_ij|)
+  for Mueller's pressure term (for Monaghan's, m |F_ij| |x_ij| sum over i, j of (k rho + 2|P|) / rho^2),
   and the rounding of the terms and their sum, (n + 8) u sum_j |t_ij|. Divided by ||a|| (max |a|), this
   is the cancellation factor sum_j |t_ij| / |a_i| at work: forces are small differences of large terms.
 * velocity v1 = v0 + dt a: dt times the acceleration's absolute bound, plus 4 u |v1|; position
@@ -115,7 +118,8 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
 
     l2["density"] = DENSITY_TERM_ROUNDINGS * u * math.sqrt(neighbours)
     mx["density"] = DENSITY_TERM_ROUNDINGS * u * neighbours
-    excess = rho - params.rest_density
+    # P / k: rho - rho0, or max(0, rho - rho0) under the clamp (1-Lipschitz, so |dP| <= k |d rho| still).
+    excess = p / params.stiffness if params.stiffness else rho - params.rest_density
     tiny = np.finfo(np.float64).tiny
     amp_l2 = float(np.linalg.norm(rho)) / max(float(np.linalg.norm(excess)), tiny)
     amp_max = float(np.max(np.abs(rho))) / max(float(np.max(np.abs(excess))), tiny)
@@ -129,12 +133,19 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
     v_before = np.asarray(initial_velocity, dtype=np.float64)
     rho_ij = rho[i] * rho[j]
     grad = np.abs(kernel.grad_factor(r, R))
-    pressure_coeff = m * np.abs(p[i] + p[j]) / (2.0 * rho_ij) * grad
-    viscous_coeff = params.viscosity * m / rho_ij * np.abs(kernel.laplacian(r, R))
     distance = np.linalg.norm(dx, axis=1)
+    if getattr(params, "pressure_force", "muller") == "monaghan":
+        # Pi_ij = P_i/rho_i^2 + P_j/rho_j^2; d(P/rho^2)/d rho = k/rho^2 - 2P/rho^3, so a relative density
+        # error eps carries |d Pi_ij| <= eps sum over i and j of (k rho + 2|P|)/rho^2.
+        pressure_coeff = m * np.abs(p[i] / rho[i] ** 2 + p[j] / rho[j] ** 2) * grad
+        sensitivity = (params.stiffness * rho + 2.0 * np.abs(p)) / rho ** 2
+        carried = m * grad * distance * (sensitivity[i] + sensitivity[j])
+    else:
+        pressure_coeff = m * np.abs(p[i] + p[j]) / (2.0 * rho_ij) * grad
+        carried = params.stiffness * float(np.max(rho)) * m * grad / rho_ij * distance  # 2 k rho_max m |F||x|/(2 rho rho)
+    viscous_coeff = params.viscosity * m / rho_ij * np.abs(kernel.laplacian(r, R))
     speed_difference = np.linalg.norm(v_before[j] - v_before[i], axis=1)
     term = pressure_coeff * distance + viscous_coeff * speed_difference          # |t_ij|
-    carried = params.stiffness * float(np.max(rho)) * m * grad / rho_ij * distance  # 2 k rho_max m |F||x|/(2 rho rho)
     term_sum = np.bincount(i, weights=term, minlength=n)
     carried_sum = np.bincount(i, weights=carried, minlength=n)
     eps_rho = mx["density"]

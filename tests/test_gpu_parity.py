@@ -246,6 +246,50 @@ def test_one_step_and_n_steps_within_bounds(make_backend, cases_dir, dtype, opti
     assert any(r.rel_l2 > 0 for r in report.rows)
 
 
+@pytest.mark.parametrize("pressure_force, negative_pressure",
+                         [("monaghan", "keep"), ("monaghan", "clamp"), ("muller", "clamp")])
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_pressure_formulations_within_bounds(make_backend, cases_dir, dtype, pressure_force, negative_pressure):
+    """Monaghan's pressure term and the clamp of negative pressures (fluid.pressure_force,
+    fluid.negative_pressure) against the reference: sph compare's bounds after 1 and 20 steps. The sphere's
+    surface particles have rho < rho0, so the clamp acts on many of them."""
+    case = small_case(cases_dir)
+    fluid = dataclasses.replace(case.fluid, pressure_force=pressure_force, negative_pressure=negative_pressure)
+    case = with_changes(case, fluid=fluid)
+    report = compare_case(case, make_backend(dtype), NumpyBackend(dtype), steps=20)
+    assert report.passed, "\n".join(f"{r.step} {r.quantity} {r.rel_l2:.3g}/{r.bound_l2:.3g} "
+                                    f"{r.rel_max:.3g}/{r.bound_max:.3g}" for r in report.rows)
+    assert any(r.rel_l2 > 0 for r in report.rows)
+
+
+@pytest.mark.parametrize("pressure_force", ["muller", "monaghan"])
+def test_pressure_stage_options_against_the_reference(make_backend, cases_dir, pressure_force):
+    """The two options on identical inputs, float64: the clamped pressures are exactly max(0, k(rho-rho0))
+    of the GPU's own density, and the force of each form equals the reference's to rounding, while the two
+    forms differ from each other by far more (so the flag really reaches the kernel)."""
+    case = small_case(cases_dir)
+    fluid = dataclasses.replace(case.fluid, pressure_force=pressure_force, negative_pressure="clamp")
+    case = with_changes(case, fluid=fluid)
+    host = stirred(case, seed=8)
+    ref = Solver(case, NumpyBackend("float64"), state=host)
+    gpu_backend = make_backend("float64")
+    gpu = Solver(case, gpu_backend, state=host)
+    ref.refresh_fields()
+    gpu.refresh_fields()
+    g = by_id(gpu_backend, gpu.state)
+    r = ref.host_state()
+    np.testing.assert_array_equal(g.pressure, np.maximum(0.0, case.fluid.stiffness * (g.density - case.fluid.rest_density)))
+    assert np.mean(g.pressure == 0.0) > 0.05   # the clamp acted
+    np.testing.assert_allclose(g.pressure, r.pressure, rtol=0, atol=1e-12 * np.max(np.abs(r.pressure)))
+    scale = np.max(np.abs(r.acceleration))
+    np.testing.assert_allclose(g.acceleration, r.acceleration, rtol=0, atol=1e-11 * scale)
+    other = "muller" if pressure_force == "monaghan" else "monaghan"
+    other_case = with_changes(case, fluid=dataclasses.replace(case.fluid, pressure_force=other))
+    o = Solver(other_case, NumpyBackend("float64"), state=host)
+    o.refresh_fields()
+    assert np.max(np.abs(o.host_state().acceleration - r.acceleration)) > 1e-3 * scale
+
+
 def test_terrain_case_within_bounds(make_backend, cases_dir):
     """The shipped terrain case, stirred so that particles hit the ground within the run."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")

@@ -108,6 +108,15 @@ class _CaptureRecord:
         return all(ref() is not None and self.signature(ref()) == pointers for ref, pointers in self.states.values())
 
 
+def _pressure_form(params: Parameters) -> int:
+    """The ``monaghan`` flag of the forces kernel: 1 for Monaghan's P_i/rho_i^2 + P_j/rho_j^2, 0 for
+    Mueller's (P_i + P_j)/(2 rho_i rho_j)."""
+    forms = {"muller": 0, "monaghan": 1}
+    if params.pressure_force not in forms:
+        raise ValueError(f"unknown pressure_force {params.pressure_force!r}")
+    return forms[params.pressure_force]
+
+
 class CupyBackend:
     """Every stage of the reference on the GPU (see backends/protocol.py for the contract).
 
@@ -286,7 +295,7 @@ class CupyBackend:
         with self.device.context():
             k("density_pressure", n, state.position, w.order, w.indirect, w.cell_start, n,
               *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass, params.stiffness,
-              params.rest_density, state.density, state.pressure)
+              params.rest_density, int(params.clamp_negative_pressure), state.density, state.pressure)
 
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         self._note(state, workspace)
@@ -296,7 +305,8 @@ class CupyBackend:
         with self.device.context():
             k("forces", n, state.position, state.velocity, state.density, state.pressure, w.order, w.indirect,
               w.cell_start, n, *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass,
-              params.viscosity * params.particle_mass, g[0], g[1], g[2], state.acceleration)
+              params.viscosity * params.particle_mass, g[0], g[1], g[2], _pressure_form(params),
+              state.acceleration)
 
     def integrate(self, state: ParticleState, params: Parameters) -> None:
         self._note(state)

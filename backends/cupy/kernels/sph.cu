@@ -2,9 +2,11 @@
 // backend (backends/numpy_ref.py) computes it:
 //
 //   density_pressure  rho_i = m sum_j W(r_ij), j over the 27 cells with r_ij < R, i included   (2)
-//                     P_i = k (rho_i - rho0)                                                    (5)
-//   forces            a_i = sum_j [ -m (P_i + P_j) / (2 rho_i rho_j) F(r_ij) (x_i - x_j)
+//                     P_i = k (rho_i - rho0), or max(0, k (rho_i - rho0)) when clamp            (5)
+//   forces            a_i = sum_j [ -m Pi_ij F(r_ij) (x_i - x_j)
 //                                   + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g          (6)
+//                     Pi_ij = (P_i + P_j) / (2 rho_i rho_j)  (Mueller et al. 2003, monaghan = 0)
+//                     Pi_ij = P_i / rho_i^2 + P_j / rho_j^2   (Monaghan 1992, monaghan = 1)
 //   integrate         v += dt a; x += dt v                                                      (7)-(8)
 //   collide_terrain   sph/terrain.py collide_with_terrain, rule 1-2 of its docstring
 //   collide_box       clamp into the domain box, reverse and scale the outward normal velocity
@@ -17,8 +19,8 @@
 template <typename T, int K>
 __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
                                  const int* SPH_RESTRICT start, int n, GRID_PARAMS(T), T support_radius,
-                                 T radius2, T mass, T stiffness, T rest_density, T* SPH_RESTRICT density,
-                                 T* SPH_RESTRICT pressure) {
+                                 T radius2, T mass, T stiffness, T rest_density, int clamp,
+                                 T* SPH_RESTRICT density, T* SPH_RESTRICT pressure) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = GRID_SPEC;
@@ -28,14 +30,15 @@ __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTR
                            add);
     const T rho = mass * sum;
     density[i] = rho;
-    pressure[i] = stiffness * (rho - rest_density);
+    const T p = stiffness * (rho - rest_density);
+    pressure[i] = clamp && p < T(0) ? T(0) : p;
 }
 
 template <typename T, int K>
 __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, const T* SPH_RESTRICT density,
                        const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT order, int indirect,
                        const int* SPH_RESTRICT start, int n, GRID_PARAMS(T), T support_radius, T radius2,
-                       T mass, T viscosity_mass, T gravity_x, T gravity_y, T gravity_z,
+                       T mass, T viscosity_mass, T gravity_x, T gravity_y, T gravity_z, int monaghan,
                        T* SPH_RESTRICT acceleration) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
@@ -44,19 +47,39 @@ __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, con
     const T rho_i = density[i];
     const T p_i = pressure[i];
     const T minus_mass = -mass;
+#if SPH_FAST_MATH
+    const T inverse_rho_i = sph_div(T(1), rho_i);
+    const T p_over_rho2_i = p_i * inverse_rho_i * inverse_rho_i;  // Monaghan's P_i / rho_i^2
+#else
+    const T p_over_rho2_i = p_i / (rho_i * rho_i);
+#endif
     T ax = T(0), ay = T(0), az = T(0);
+    // The branch on `monaghan` is the same for every thread of the launch: no divergence.
     auto add = [&](int j, T dx, T dy, T dz, T r2) {
                            const T r = sph_sqrt(r2);
-                           const T rho_ij = rho_i * density[j];
+                           const T rho_j = density[j];
+                           const T p_j = pressure[j];
                            const T grad_factor = kernel_grad_factor<K>(r, support_radius);
                            const T laplacian = kernel_laplacian_given<K>(r, support_radius, grad_factor);
 #if SPH_FAST_MATH
-                           const T inverse_rho_ij = sph_div(T(1), rho_ij);
-                           const T pressure_coeff = minus_mass * (p_i + pressure[j]) * (T(0.5) * inverse_rho_ij) *
-                                                    grad_factor;
+                           // One approximate division per pair: 1 / rho_j, or 1 / (rho_i rho_j).
+                           T pressure_term, inverse_rho_ij;
+                           if (monaghan) {
+                               const T inverse_rho_j = sph_div(T(1), rho_j);
+                               inverse_rho_ij = inverse_rho_i * inverse_rho_j;
+                               pressure_term = p_over_rho2_i + p_j * inverse_rho_j * inverse_rho_j;
+                           } else {
+                               inverse_rho_ij = sph_div(T(1), rho_i * rho_j);
+                               pressure_term = (p_i + p_j) * (T(0.5) * inverse_rho_ij);
+                           }
+                           const T pressure_coeff = minus_mass * pressure_term * grad_factor;
                            const T viscous_coeff = viscosity_mass * inverse_rho_ij * laplacian;
 #else
-                           const T pressure_coeff = minus_mass * (p_i + pressure[j]) / (T(2) * rho_ij) * grad_factor;
+                           // The reference's operation order (backends/numpy_ref.py forces).
+                           const T rho_ij = rho_i * rho_j;
+                           const T pressure_term = monaghan ? p_over_rho2_i + p_j / (rho_j * rho_j)
+                                                            : (p_i + p_j) / (T(2) * rho_ij);
+                           const T pressure_coeff = minus_mass * pressure_term * grad_factor;
                            const T viscous_coeff = viscosity_mass / rho_ij * laplacian;
 #endif
                            ax += pressure_coeff * dx + viscous_coeff * (vel[3 * j] - vxi);
