@@ -6,6 +6,10 @@ every sum over neighbours is a ``bincount`` over the explicit list of (i, j) pai
 
 The three cells ix-1..ix+1 of one row of the grid are consecutive hashes, so their particles are one
 contiguous run of the sorted table: each particle looks up 9 runs instead of 27 cells.
+
+Boundary particles (``domain.boundary = "particles"``, sph/boundary.py) have their own cell table over the
+same grid, built once in ``allocate``; each step, every fluid particle searches all 9 of its row-runs in it
+(fluid-boundary pairs are not symmetric, so the half scheme of the fluid pairs does not apply).
 """
 
 from __future__ import annotations
@@ -49,6 +53,15 @@ class Workspace:
     pair_j: np.ndarray | None = None   # (P,) int64, the other (i != j; the self term is added apart)
     pair_r: np.ndarray | None = None   # (P,) distances |x_i - x_j| in m
     pair_dx: np.ndarray | None = None  # (P, 3) x_i - x_j in m
+    # Boundary particles (domain.boundary = "particles"); None without them. Built once in allocate.
+    boundary_position: np.ndarray | None = None  # (B, 3) m (boundary_table.order sorts them by cell)
+    boundary_psi: np.ndarray | None = None       # (B,) kg, Psi_b = rho0 V_b
+    boundary_table: CellTable | None = None      # static: the boundary never moves
+    # Fluid-boundary pairs of this step (every fluid particle i and boundary particle b with r_ib < R).
+    wall_i: np.ndarray | None = None    # (Q,) int64 fluid particle
+    wall_b: np.ndarray | None = None    # (Q,) int64 boundary particle
+    wall_r: np.ndarray | None = None    # (Q,) |x_i - x_b| in m
+    wall_dx: np.ndarray | None = None   # (Q, 3) x_i - x_b in m
 
 
 def cell_coordinates(position: np.ndarray, grid: Grid) -> np.ndarray:
@@ -126,6 +139,60 @@ def half_neighbour_pairs(position: np.ndarray, grid: Grid, table: CellTable, rad
     return i, j, r, dx
 
 
+# All nine rows (dy, dz) around a cell: the search of another particle set (the boundary), where no pair
+# is met twice.
+ALL_ROWS = np.array([(dy, dz) for dz in (-1, 0, 1) for dy in (-1, 0, 1)])
+
+
+def cross_pairs(position: np.ndarray, grid: Grid, other: np.ndarray, table: CellTable, radius: float):
+    """Every pair (i, b) of a particle i of ``position`` and a particle b of ``other`` with |x_i - x_b| < radius.
+
+    ``table`` is the cell table of ``other`` (over the same grid); each particle of ``position`` searches the
+    nine row-runs (ix-1..ix+1 of rows iy-1..iy+1, iz-1..iz+1) of its cell. Returns (i, b, r, dx): i, b (Q,)
+    int64 indices into ``position`` and ``other``, r (Q,) distances in m, dx (Q, 3) = x_i - x_b.
+    ``radius`` must not exceed the cell size.
+    """
+    n = len(position)
+    nx, ny, nz = grid.dims
+    rows = len(ALL_ROWS)
+    cells = cell_coordinates(position, grid)                         # (N, 3)
+    row_y = cells[:, None, 1] + ALL_ROWS[None, :, 0]                 # (N, 9)
+    row_z = cells[:, None, 2] + ALL_ROWS[None, :, 1]
+    valid = (row_y >= 0) & (row_y < ny) & (row_z >= 0) & (row_z < nz)
+    x_lo = np.maximum(cells[:, 0] - 1, 0)[:, None]
+    x_hi = np.minimum(cells[:, 0] + 1, nx - 1)[:, None]
+    row_base = nx * (row_y + ny * row_z)
+    begin = table.first[np.searchsorted(table.cells, row_base + x_lo, side="left")]
+    end = table.first[np.searchsorted(table.cells, row_base + x_hi, side="right")]
+    counts = np.where(valid, np.maximum(end - begin, 0), 0)
+    per_particle = counts.sum(axis=1)
+    counts, begin = counts.ravel(), begin.ravel()
+
+    order = table.order
+    other_x = [np.ascontiguousarray(other[order, axis]) for axis in range(3)]
+    radius2 = radius * radius
+    pieces = []
+    start = 0
+    while start < n:  # chunks of particles bound the memory of the candidate list
+        budget = np.cumsum(per_particle[start:])
+        stop = start + max(1, int(np.searchsorted(budget, CANDIDATES_PER_CHUNK, side="right")))
+        c = counts[rows * start:rows * stop]
+        total = int(c.sum())
+        s_i = np.repeat(np.repeat(np.arange(start, stop), rows), c)
+        s_b = np.repeat(begin[rows * start:rows * stop] - (np.cumsum(c) - c), c) + np.arange(total)
+        d = [position[s_i, axis] - other_x[axis][s_b] for axis in range(3)]
+        r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+        keep = np.flatnonzero(r2 < radius2)
+        pieces.append((s_i[keep], order[s_b[keep]], np.sqrt(r2[keep]),
+                       np.stack([component[keep] for component in d], axis=1)))
+        start = stop
+    if not pieces:
+        return (np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, position.dtype),
+                np.empty((0, 3), position.dtype))
+    i, b, r, dx = (np.concatenate(parts) for parts in zip(*pieces))
+    return i, b, r, dx
+
+
 def neighbour_pairs(position: np.ndarray, grid: Grid, table: CellTable, radius: float):
     """All ordered pairs (i, j) with |x_i - x_j| < radius, i == j included: the full neighbour lists."""
     i, j, r, dx = half_neighbour_pairs(position, grid, table, radius)
@@ -162,8 +229,19 @@ class NumpyBackend:
     def synchronize(self) -> None:
         pass
 
-    def allocate(self, count: int, grid: Grid, params: Parameters) -> Workspace:
-        return Workspace()
+    def allocate(self, count: int, grid: Grid, params: Parameters, boundary=None) -> Workspace:
+        """An empty workspace; with ``boundary`` (a :class:`sph.boundary.BoundaryParticles`), its particles in
+        this backend's dtype and their cell table over ``grid``, built once (the boundary never moves).
+        Boundary particles outside the domain are clamped into the edge cells by the hash, as fluid
+        particles are, so the 27-cell search still finds every pair within R."""
+        workspace = Workspace()
+        if boundary is not None and boundary.count:
+            position = np.array(boundary.position, dtype=self.dtype)
+            table = build_cell_table(position, grid)
+            workspace.boundary_position = position
+            workspace.boundary_psi = np.array(boundary.psi, dtype=self.dtype)
+            workspace.boundary_table = table
+        return workspace
 
     def upload_terrain(self, terrain):
         return terrain.astype(self.dtype) if hasattr(terrain, "astype") else terrain
@@ -178,9 +256,13 @@ class NumpyBackend:
         workspace.table = build_cell_table(state.position, grid)
         workspace.pair_i, workspace.pair_j, workspace.pair_r, workspace.pair_dx = half_neighbour_pairs(
             state.position, grid, workspace.table, grid.cell_size)
+        if workspace.boundary_table is not None:
+            workspace.wall_i, workspace.wall_b, workspace.wall_r, workspace.wall_dx = cross_pairs(
+                state.position, grid, workspace.boundary_position, workspace.boundary_table, grid.cell_size)
 
     def density_pressure(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
-        """rho_i = m sum_j W(r_ij) over all neighbours, self included (2); P_i = k (rho_i - rho0) (5).
+        """rho_i = m sum_j W(r_ij) over all neighbours, self included (2), + sum_b Psi_b W(r_ib) over the
+        boundary particles (if any); P_i = k (rho_i - rho0) (5), clamped at 0 with ``negative_pressure = "clamp"``.
 
         Each unordered pair adds W to both of its particles; the self term is m W(0)."""
         kernel = get_kernel(params.kernel)
@@ -191,6 +273,9 @@ class NumpyBackend:
         sums = np.bincount(workspace.pair_i, weights=w, minlength=n) + np.bincount(workspace.pair_j, weights=w,
                                                                                     minlength=n)
         state.density[:] = params.particle_mass * (self_term + sums)
+        if workspace.boundary_table is not None:
+            state.density += np.bincount(workspace.wall_i, minlength=n,
+                                         weights=workspace.boundary_psi[workspace.wall_b] * kernel.w(workspace.wall_r, R))
         state.pressure[:] = params.stiffness * (state.density - params.rest_density)
         if params.clamp_negative_pressure:
             np.maximum(state.pressure, 0.0, out=state.pressure)
@@ -204,6 +289,10 @@ class NumpyBackend:
         column at rest only at twice the hydrostatic pressure (docs/method.md). F = (dW/dr)/r and L the viscosity kernel (sph/kernels.py). For equal masses the pair term T_ij is
         antisymmetric, T_ji = -T_ij: each unordered pair adds T to i and subtracts it from j, so total
         momentum is conserved to rounding.
+
+        Boundary particles (if any) add a_i += -sum_b Psi_b (P_i / rho_i^2) F(r_ib) (x_i - x_b), whatever the
+        ``pressure_force`` (Akinci et al. 2012, eq. 10 / m_i; sph/boundary.py); no viscosity (free slip).
+        The boundary is external, so this force does not conserve the fluid's momentum.
         """
         kernel = get_kernel(params.kernel)
         i, j, r, dx = workspace.pair_i, workspace.pair_j, workspace.pair_r, workspace.pair_dx
@@ -223,6 +312,13 @@ class NumpyBackend:
             contribution = pressure_coeff * dx[:, axis] + viscous_coeff * dv[:, axis]
             state.acceleration[:, axis] = (np.bincount(i, weights=contribution, minlength=n)
                                            - np.bincount(j, weights=contribution, minlength=n) + params.gravity[axis])
+        if workspace.boundary_table is not None:
+            wi = workspace.wall_i
+            wall_coeff = (-workspace.boundary_psi[workspace.wall_b] * p[wi] / (rho[wi] * rho[wi])
+                          * kernel.grad_factor(workspace.wall_r, R))
+            for axis in range(3):
+                state.acceleration[:, axis] += np.bincount(wi, weights=wall_coeff * workspace.wall_dx[:, axis],
+                                                           minlength=n)
 
     def integrate(self, state: ParticleState, params: Parameters) -> None:
         """Semi-implicit Euler (7)-(8): the new velocity moves the particle."""

@@ -36,8 +36,16 @@ class Backend(Protocol):
     def synchronize(self) -> None:
         """Wait for all queued device work."""
 
-    def allocate(self, count: int, grid: Grid, params: Parameters) -> Any:
-        """Workspace for ``count`` particles: the hash table, the cell table, scratch."""
+    def allocate(self, count: int, grid: Grid, params: Parameters, boundary=None) -> Any:
+        """Workspace for ``count`` particles: the hash table, the cell table, scratch.
+
+        ``boundary`` (optional keyword; the solver passes it only for ``domain.boundary = "particles"``) is a
+        host :class:`sph.boundary.BoundaryParticles` (position (B, 3) float64 m, psi (B,) float64 kg). The
+        backend keeps it in its workspace with its own static cell table over the same ``grid`` (built once;
+        the boundary never moves), and then ``density_pressure`` adds sum_b Psi_b W(r_ib) to rho_i and
+        ``forces`` adds -sum_b Psi_b (P_i / rho_i^2) F(r_ib) (x_i - x_b) to a_i (no boundary viscosity).
+        A backend without the keyword gets a clear SphError from the solver for such a case.
+        """
 
     def upload_terrain(self, terrain) -> Any:
         """The terrain's maps in this backend's memory (textures on the GPU)."""
@@ -49,10 +57,12 @@ class Backend(Protocol):
         """Cell hash per particle, sort by hash, table of cells (first, count)."""
 
     def density_pressure(self, state: ParticleState, params: Parameters, workspace) -> None:
-        """state.density by summation (2) over the 27 cells, state.pressure by the EOS (5)."""
+        """state.density by summation (2) over the 27 cells (plus the boundary's sum_b Psi_b W_ib),
+        state.pressure by the EOS (5), clamped at 0 if ``params.clamp_negative_pressure``."""
 
     def forces(self, state: ParticleState, params: Parameters, workspace) -> None:
-        """state.acceleration: symmetric pressure force, viscosity (6), gravity."""
+        """state.acceleration: symmetric pressure force (``params.pressure_force``), viscosity (6), gravity,
+        and the boundary particles' pressure force."""
 
     def integrate(self, state: ParticleState, params: Parameters) -> None:
         """Semi-implicit Euler: v += dt a; x += dt v."""

@@ -27,6 +27,7 @@ Vector2 = tuple[float, float]
 KERNELS = ("cubic_spline", "gaussian", "muller")
 PRESSURE_FORCES = ("monaghan", "muller")
 NEGATIVE_PRESSURE = ("clamp", "keep")
+BOUNDARIES = ("particles", "reflect")
 OUTPUT_FIELDS = ("velocity", "density", "pressure", "id", "acceleration", "speed")
 
 
@@ -130,12 +131,19 @@ BODY_SHAPES: dict[str, type] = {"sphere": SphereBody, "box": BoxBody}
 
 @dataclass(frozen=True, kw_only=True)
 class DomainConfig:
-    """The box that holds the simulation; its walls clamp particles and reflect their normal velocity."""
+    """The box that holds the simulation; its walls clamp particles and reflect their normal velocity, and
+    may be lined with boundary particles (``boundary``)."""
 
     min: Vector3 = spec(unit="m", doc="lower corner of the domain box", check=finite_vector)
     max: Vector3 = spec(unit="m", doc="upper corner of the domain box", check=finite_vector)
     restitution: float = spec(
         0.3, doc="fraction of the normal velocity kept (reversed) on hitting a wall", check=unit_interval
+    )
+    boundary: str = spec(
+        "reflect", check=one_of(*BOUNDARIES),
+        doc="'particles': fixed boundary particles (Akinci et al. 2012) outside the six walls and under the "
+            "terrain complete the density and push the fluid off the walls (sph/boundary.py); 'reflect': the "
+            "walls only clamp and reflect. The clamp/reflect and the terrain collision run in both modes",
     )
 
 

@@ -10,6 +10,10 @@ One step (Shapovalova & Forsyuk 2012, sections 2-3; docs/method.md gives every e
 4. ``integrate``: semi-implicit Euler, v += dt a, then x += dt v (7)-(8).
 5. ``collide``: terrain (if any), then the walls of the domain box.
 
+With ``domain.boundary = "particles"`` the walls and the terrain are also lined with fixed boundary
+particles (sph/boundary.py, Akinci et al. 2012): stages 2 and 3 add their terms
+rho_i += sum_b Psi_b W_ib and a_i += -sum_b Psi_b (P_i/rho_i^2) grad W_ib.
+
 The solver never looks at a backend's name; the backend is a value passed in (see backends/protocol.py).
 """
 
@@ -20,7 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .boundary import build_boundary
 from .config import Case
+from .errors import SphError
 from .kernels import get_kernel
 from .seeding import seed_particles
 from .state import ParticleState
@@ -78,11 +84,27 @@ class Grid:
         return self.dims[0] * self.dims[1] * self.dims[2]
 
 
+def check_boundary_support(backend) -> None:
+    """Raise one clear SphError if ``backend.allocate`` takes no ``boundary`` keyword (a backend that does
+    not implement boundary particles yet), instead of a TypeError from deep inside the solver."""
+    import inspect
+
+    try:
+        parameters = inspect.signature(backend.allocate).parameters
+    except (TypeError, ValueError):   # a builtin or wrapped callable: let the call decide
+        return
+    if "boundary" not in parameters and not any(p.kind is p.VAR_KEYWORD for p in parameters.values()):
+        raise SphError(f"the {getattr(backend, 'name', type(backend).__name__)} backend does not support "
+                       "boundary particles (domain.boundary = \"particles\") yet: run with --backend numpy, "
+                       "or set domain.boundary = \"reflect\"")
+
+
 class Solver:
     """Holds a case's state on a backend and advances it step by step.
 
     ``state`` (optional) is a host :class:`ParticleState` to start from (a checkpoint); by default the case's
-    bodies are seeded.
+    bodies are seeded. With ``domain.boundary = "particles"`` the fixed boundary particles
+    (:func:`sph.boundary.build_boundary`) are built here, once, and handed to ``backend.allocate``.
     """
 
     def __init__(self, case: Case, backend, state: ParticleState | None = None, terrain=None):
@@ -97,8 +119,13 @@ class Solver:
 
             terrain = load_terrain(case.terrain)
         self.host_terrain = terrain
+        self.boundary = build_boundary(case, terrain)
         self.state = backend.upload(host)
-        self.workspace = backend.allocate(self.state.count, self.grid, self.params)
+        if self.boundary is None:
+            self.workspace = backend.allocate(self.state.count, self.grid, self.params)
+        else:
+            check_boundary_support(backend)
+            self.workspace = backend.allocate(self.state.count, self.grid, self.params, boundary=self.boundary)
         self.terrain = backend.upload_terrain(terrain) if terrain is not None else None
 
     # The step, stage by stage. Kept free of host work so a backend may capture it as a CUDA graph.
