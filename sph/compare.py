@@ -22,6 +22,8 @@ bounds, computed from the reference's own state and neighbour pairs after step 1
   for Mueller's pressure term (for Monaghan's, m |F_ij| |x_ij| sum over i, j of (k rho + 2|P|) / rho^2),
   and the rounding of the terms and their sum, (n + 8) u sum_j |t_ij|. Divided by ||a|| (max |a|), this
   is the cancellation factor sum_j |t_ij| / |a_i| at work: forces are small differences of large terms.
+  Boundary particles (domain.boundary = "particles") add their terms Psi_b |P_i| / rho_i^2 |F_ib| |x_ib| to
+  sum_j |t_ij| and their count to n.
 * velocity v1 = v0 + dt a: dt times the acceleration's absolute bound, plus 4 u |v1|; position
   x1 = x0 + dt v1: dt times the velocity's absolute bound, plus 4 u |x1| (each backend rounds the product
   and the sum, or once for a fused multiply-add on the GPU: up to 2 u each).
@@ -81,6 +83,15 @@ def ordered_pairs(workspace, count: int):
     return np.concatenate([i, j]), np.concatenate([j, i]), np.concatenate([r, r]), np.concatenate([dx, -dx])
 
 
+def wall_pairs(workspace):
+    """The reference's fluid-boundary pairs of its last build_grid, (i, b, r, dx = x_i - x_b) in float64;
+    empty arrays where the case has no boundary particles."""
+    if getattr(workspace, "wall_i", None) is None:
+        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0), np.empty((0, 3))
+    return (np.asarray(workspace.wall_i), np.asarray(workspace.wall_b),
+            np.asarray(workspace.wall_r, dtype=np.float64), np.asarray(workspace.wall_dx, dtype=np.float64))
+
+
 @dataclass
 class Bounds:
     """Relative bounds (l2, max) of each quantity for one step, and what they were derived from."""
@@ -107,7 +118,8 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
     state, params = reference.state, reference.params
     n = state.count
     i, j, r, dx = ordered_pairs(reference.workspace, n)
-    neighbours = len(i) / max(n, 1) + 1.0
+    walls = wall_pairs(reference.workspace)
+    neighbours = (len(i) + len(walls[0])) / max(n, 1) + 1.0   # boundary neighbours are terms of the sums too
 
     rho = state.density.astype(np.float64)
     p = state.pressure.astype(np.float64)
@@ -148,6 +160,15 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
     term = pressure_coeff * distance + viscous_coeff * speed_difference          # |t_ij|
     term_sum = np.bincount(i, weights=term, minlength=n)
     carried_sum = np.bincount(i, weights=carried, minlength=n)
+    wi, wb, wr, wdx = walls
+    if len(wi):
+        # Boundary terms |t_ib| = Psi_b |P_i| / rho_i^2 |F| |x_ib|; a density error eps carries
+        # eps Psi_b (k rho_i + 2|P_i|) / rho_i^2 |F| |x_ib| into each (d(P/rho^2)/d rho, as above).
+        psi = np.asarray(reference.workspace.boundary_psi, dtype=np.float64)[wb]
+        wall_grad = np.abs(kernel.grad_factor(wr, R)) * np.linalg.norm(wdx, axis=1) * psi
+        term_sum += np.bincount(wi, weights=wall_grad * np.abs(p[wi]) / rho[wi] ** 2, minlength=n)
+        carried_sum += np.bincount(wi, weights=wall_grad * (params.stiffness * rho[wi] + 2.0 * np.abs(p[wi]))
+                                   / rho[wi] ** 2, minlength=n)
     eps_rho = mx["density"]
     bound_a = eps_rho * (carried_sum + 2 * term_sum) + (neighbours + FORCE_TERM_ROUNDINGS) * u * term_sum
     a_norm = np.linalg.norm(a, axis=1)

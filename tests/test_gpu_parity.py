@@ -397,3 +397,92 @@ def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
         return
     for name in ParticleState.ARRAYS:
         np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Boundary particles (domain.boundary = "particles", sph/boundary.py).
+
+
+def _boundary_case(cases_dir, name="hydrostatic.toml"):
+    """A shipped case lined with boundary particles, with Monaghan's force and the clamp (named explicitly,
+    since the defaults may change)."""
+    if "boundary" not in {f.name for f in dataclasses.fields(DomainConfig)}:
+        pytest.skip("the case schema has no domain.boundary yet")
+    case = load_case(cases_dir / name)
+    fluid = dataclasses.replace(case.fluid, pressure_force="monaghan", negative_pressure="clamp")
+    return with_changes(case, fluid=fluid, domain=dataclasses.replace(case.domain, boundary="particles"))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_boundary_particles_within_bounds(make_backend, cases_dir, dtype):
+    """The hydrostatic tank lined with boundary particles, stirred so that fluid particles press on every wall:
+    sph compare's bounds (which count the boundary terms) after 1 and 20 steps."""
+    case = _boundary_case(cases_dir)
+    body = dataclasses.replace(case.bodies[0], velocity=(0.4, -0.3, -0.5))
+    case = dataclasses.replace(case, bodies=(body,))
+    report = compare_case(case, make_backend(dtype), NumpyBackend(dtype), steps=20)
+    assert report.passed, "\n".join(f"{r.step} {r.quantity} {r.rel_l2:.3g}/{r.bound_l2:.3g} "
+                                    f"{r.rel_max:.3g}/{r.bound_max:.3g}" for r in report.rows)
+
+
+def test_boundary_terms_equal_brute_force(make_backend, cases_dir):
+    """Against an exact KD-tree sum over all boundary particles (float64, no cell table): the GPU's density
+    with boundary particles minus its density without them is sum_b Psi_b W(r_ib), and the force differs by
+    -(P_i / rho_i^2) sum_b Psi_b F(r_ib) (x_i - x_b) (the pressures of the run with the boundary)."""
+    from sph.boundary import build_boundary
+    from sph.kernels import get_kernel
+
+    case = _boundary_case(cases_dir)
+    host = stirred(case, seed=9)
+    backend = make_backend("float64")
+    with_boundary = Solver(case, backend, state=host)
+    assert with_boundary.boundary is not None and with_boundary.boundary.count > 1000
+    bare_case = with_changes(case, domain=dataclasses.replace(case.domain, boundary="reflect"))
+    bare = Solver(bare_case, make_backend("float64"), state=host)
+    for solver in (with_boundary, bare):
+        solver.refresh_fields()
+    b = by_id(backend, with_boundary.state)
+    f = by_id(bare.backend, bare.state)
+    boundary = build_boundary(case, None)
+    kernel, R = get_kernel(case.fluid.kernel), case.fluid.support_radius
+    tree = cKDTree(boundary.position)
+    expected_rho = np.zeros(host.count)
+    expected_a = np.zeros((host.count, 3))
+    x = host.position
+    for i, near in enumerate(tree.query_ball_point(x, R)):
+        near = np.asarray(near, dtype=int)
+        if len(near) == 0:
+            continue
+        d = x[i] - boundary.position[near]
+        r = np.linalg.norm(d, axis=1)
+        inside = r < R
+        expected_rho[i] = np.sum(boundary.psi[near][inside] * kernel.w(r[inside], R))
+        weights = boundary.psi[near][inside] * kernel.grad_factor(r[inside], R)
+        expected_a[i] = -(b.pressure[i] / b.density[i] ** 2) * (weights[:, None] * d[inside]).sum(axis=0)
+    assert np.count_nonzero(expected_rho) > 0.3 * host.count   # the walls touch many particles
+    np.testing.assert_allclose(b.density - f.density, expected_rho, rtol=0, atol=1e-12 * case.fluid.rest_density)
+    # The force without the boundary, recomputed from the boundary run's density and pressure.
+    xp = bare.backend.xp
+    ids = bare.backend.to_numpy(bare.state.id)
+    bare.state.density[...] = xp.asarray(b.density[ids])
+    bare.state.pressure[...] = xp.asarray(b.pressure[ids])
+    bare.backend.forces(bare.state, bare.params, bare.workspace)
+    f = by_id(bare.backend, bare.state)
+    scale = np.max(np.abs(expected_a))
+    assert scale > 0
+    np.testing.assert_allclose(b.acceleration - f.acceleration, expected_a, rtol=0, atol=1e-10 * scale)
+
+
+def test_too_many_particles_is_one_clear_error(make_backend):
+    """Beyond the kernels' int32 indexing, allocate stops with a SphError naming the limit, before allocating."""
+    from sph.errors import SphError
+    from sph.solver import Grid, Parameters
+
+    backend = make_backend("float32")
+    grid = Grid.for_domain((0, 0, 0), (1, 1, 1), 0.1)
+    params = Parameters(0.001, 1000.0, 1.0, 0.0, 0.1, "cubic_spline", (0, 0, 0), 1e-4, (0, 0, 0), (1, 1, 1), 0.5)
+    with pytest.raises(SphError, match="int32: at most 715 827 882 particles"):
+        backend.allocate(800_000_000, grid, params)
+    huge = Grid((0.0, 0.0, 0.0), 1e-4, (2000, 2000, 1000))
+    with pytest.raises(SphError, match="grid cells"):
+        backend.allocate(10, huge, params)

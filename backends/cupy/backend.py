@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from sph.errors import BackendUnavailable
 from sph.solver import Grid, Parameters
 from sph.state import ParticleState
 
@@ -57,6 +58,11 @@ class Workspace:
     tile_sums:   (tiles,) int32, scan scratch
     spare_*:     the second set of position (N, 3), velocity (N, 3) and id (N,) buffers of the reorder
     indirect:    0 when particle data are in cell order (slot = row), 1 when rows are reached through order
+    boundary_position: (B, 3) fixed boundary particles sorted by cell (sph/boundary.py), m
+    boundary_psi:      (B,) their Psi_b = rho0 V_b in the same order, kg
+    boundary_start:    (C+1,) int32, first slot of each cell in that order; boundary_start[C] = B
+    boundary_count:    B (0 without boundary particles: the three arrays are then one-element placeholders
+                       that the kernels never read)
     """
 
     count: int
@@ -69,6 +75,15 @@ class Workspace:
     spare_velocity: Any = None
     spare_id: Any = None
     indirect: int = 0
+    boundary_position: Any = None
+    boundary_psi: Any = None
+    boundary_start: Any = None
+    boundary_count: int = 0
+
+    @property
+    def boundary_args(self) -> tuple:
+        """The BOUNDARY arguments of the SPH kernels (loader.BOUNDARY)."""
+        return (self.boundary_position, self.boundary_psi, self.boundary_start, int(self.boundary_count > 0))
 
     @property
     def cells(self) -> int:
@@ -106,6 +121,28 @@ class _CaptureRecord:
     def periodic(self) -> bool:
         """True when every touched state holds again the buffers it held when first touched."""
         return all(ref() is not None and self.signature(ref()) == pointers for ref, pointers in self.states.values())
+
+
+# int32 indexing: 3 N components of a (N, 3) array and C + 1 table entries must stay below 2^31.
+MAX_PARTICLES = (2**31 - 1) // 3
+MAX_CELLS = 2**31 - 2
+
+
+class TooLargeForTheGpuBackend(BackendUnavailable):
+    """More particles or grid cells than the GPU backend's int32 indices reach."""
+
+
+def check_index_range(count: int, cells: int) -> None:
+    """Raise TooLargeForTheGpuBackend with one message if ``count`` particles or ``cells`` cells exceed the
+    int32 indexing of the kernels."""
+    if count > MAX_PARTICLES or cells > MAX_CELLS:
+        def spaced(value: int) -> str:
+            return f"{value:,}".replace(",", " ")
+
+        raise TooLargeForTheGpuBackend(
+            f"the GPU backend indexes with int32: at most {spaced(MAX_PARTICLES)} particles and "
+            f"{spaced(MAX_CELLS)} grid cells, and this run has {spaced(count)} particles on {spaced(cells)} "
+            "cells (a coarser spacing or a smaller domain would fit)")
 
 
 def _pressure_form(params: Parameters) -> int:
@@ -191,11 +228,13 @@ class CupyBackend:
     def synchronize(self) -> None:
         self.device.synchronize()
 
-    def allocate(self, count: int, grid: Grid, params: Parameters) -> Workspace:
+    def allocate(self, count: int, grid: Grid, params: Parameters, boundary=None) -> Workspace:
+        """The workspace for ``count`` particles on ``grid``; with ``boundary`` (a host
+        ``sph.boundary.BoundaryParticles``), its particles sorted by cell, with their own static cell table
+        over the same grid, uploaded once (the boundary never moves)."""
         xp = self.xp
         cells = grid.cell_count
-        if cells + 1 > 2**31 - 1 or 3 * count > 2**31 - 1:
-            raise ValueError("the GPU backend indexes with int32: at most 2^31 - 2 cells and 7e8 particles")
+        check_index_range(count, cells)
         tiles = -(-(cells + 1) // loader.SCAN_TILE)
         self._kernel_id = loader.KERNEL_IDS[params.kernel]
         self._kernels(params).load()  # compile now, not inside a graph capture
@@ -212,7 +251,34 @@ class CupyBackend:
                 workspace.spare_position = xp.zeros((count, 3), dtype=self.dtype)
                 workspace.spare_velocity = xp.zeros((count, 3), dtype=self.dtype)
                 workspace.spare_id = xp.zeros(count, dtype=np.int32)
+            position, psi, start = self._boundary_table(boundary, grid)
+            check_index_range(len(position), cells)
+            workspace.boundary_count = len(position)
+            if workspace.boundary_count == 0:  # placeholders the kernels never read (boundary flag 0)
+                position, psi, start = np.zeros((1, 3), self.dtype), np.zeros(1, self.dtype), np.zeros(1, np.int32)
+            workspace.boundary_position = xp.array(position, copy=True)
+            workspace.boundary_psi = xp.array(psi, copy=True)
+            workspace.boundary_start = xp.array(start, copy=True)
         return workspace
+
+    def _boundary_table(self, boundary, grid: Grid):
+        """The boundary particles in this backend's dtype, stably sorted by the cell hash of cells.cuh
+        (computed in that dtype, as the kernels and the reference hash, so a particle on a cell face falls in
+        the same cell everywhere), their Psi in that order and the start table (C + 1,) int32. Built on the
+        host, once."""
+        from backends.numpy_ref import cell_coordinates, cell_hash
+
+        if boundary is None or len(boundary.position) == 0:
+            return np.zeros((0, 3), self.dtype), np.zeros(0, self.dtype), np.zeros(0, np.int32)
+        position = np.ascontiguousarray(boundary.position, dtype=self.dtype)
+        psi = np.ascontiguousarray(boundary.psi, dtype=self.dtype)
+        if position.ndim != 2 or position.shape[1] != 3 or psi.shape != (len(position),):
+            raise ValueError("boundary particles need position (B, 3) and psi (B,)")
+        hashes = cell_hash(cell_coordinates(position, grid), grid)
+        order = np.argsort(hashes, kind="stable")
+        counts = np.bincount(hashes, minlength=grid.cell_count)
+        start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        return np.ascontiguousarray(position[order]), np.ascontiguousarray(psi[order]), start
 
     def upload_terrain(self, terrain):
         """The terrain with its maps as device arrays of the state's dtype (a ``sph.terrain.Terrain``, so
@@ -295,7 +361,8 @@ class CupyBackend:
         with self.device.context():
             k("density_pressure", n, state.position, w.order, w.indirect, w.cell_start, n,
               *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass, params.stiffness,
-              params.rest_density, int(params.clamp_negative_pressure), state.density, state.pressure)
+              params.rest_density, int(params.clamp_negative_pressure), *w.boundary_args, state.density,
+              state.pressure)
 
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         self._note(state, workspace)
@@ -306,7 +373,7 @@ class CupyBackend:
             k("forces", n, state.position, state.velocity, state.density, state.pressure, w.order, w.indirect,
               w.cell_start, n, *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass,
               params.viscosity * params.particle_mass, g[0], g[1], g[2], _pressure_form(params),
-              state.acceleration)
+              *w.boundary_args, state.acceleration)
 
     def integrate(self, state: ParticleState, params: Parameters) -> None:
         self._note(state)

@@ -23,6 +23,10 @@ import numpy as np
 # The seven scalars of GRID_PARAMS(T) in cells.cuh: origin x, y, z (m), cell size (m), nx, ny, nz.
 GRID = ("T", "T", "T", "T", "i", "i", "i")
 
+# The boundary particles' arguments of the SPH kernels: positions (B, 3) and Psi (B,) sorted by cell, their
+# cell table (C + 1,), and the flag that they exist (else the arrays are one-element placeholders).
+BOUNDARY = ("T*", "T*", "i*", "i")
+
 # Kernel name -> (source file, template parameters, parameter tokens).
 SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "fill_int": ("neighbours.cu", (), ("i*", "i", "i")),
@@ -35,9 +39,10 @@ SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "scan_tile_offsets": ("scan.cu", (), ("i*", "i")),
     "scan_tiles": ("scan.cu", (), ("i*", "i", "i*", "i*")),
     "density_pressure": ("sph.cu", ("T", "K"),
-                         ("T*", "i*", "i", "i*", "i", *GRID, "T", "T", "T", "T", "T", "i", "T*", "T*")),
+                         ("T*", "i*", "i", "i*", "i", *GRID, "T", "T", "T", "T", "T", "i", *BOUNDARY, "T*", "T*")),
     "forces": ("sph.cu", ("T", "K"),
-               ("T*", "T*", "T*", "T*", "i*", "i", "i*", "i", *GRID, "T", "T", "T", "T", "T", "T", "T", "i", "T*")),
+               ("T*", "T*", "T*", "T*", "i*", "i", "i*", "i", *GRID, "T", "T", "T", "T", "T", "T", "T", "i", *BOUNDARY,
+                "T*")),
     "integrate": ("sph.cu", ("T",), ("T*", "T*", "T*", "i", "T")),
     "collide_box": ("sph.cu", ("T",), ("T*", "T*", "i", "T", "T", "T", "T", "T", "T", "T")),
     "collide_terrain": ("sph.cu", ("T",),

@@ -7,6 +7,9 @@
 //                                   + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g          (6)
 //                     Pi_ij = (P_i + P_j) / (2 rho_i rho_j)  (Mueller et al. 2003, monaghan = 0)
 //                     Pi_ij = P_i / rho_i^2 + P_j / rho_j^2   (Monaghan 1992, monaghan = 1)
+//   boundary          with fixed boundary particles b (Akinci et al. 2012, sph/boundary.py; boundary = 1):
+//                     rho_i += sum_b Psi_b W(r_ib),  a_i += -(P_i / rho_i^2) sum_b Psi_b F(r_ib) (x_i - x_b),
+//                     b over the boundary's own static cell table (bstart) in the same 27 cells
 //   integrate         v += dt a; x += dt v                                                      (7)-(8)
 //   collide_terrain   sph/terrain.py collide_with_terrain, rule 1-2 of its docstring
 //   collide_box       clamp into the domain box, reverse and scale the outward normal velocity
@@ -20,7 +23,9 @@ template <typename T, int K>
 __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
                                  const int* SPH_RESTRICT start, int n, GRID_PARAMS(T), T support_radius,
                                  T radius2, T mass, T stiffness, T rest_density, int clamp,
-                                 T* SPH_RESTRICT density, T* SPH_RESTRICT pressure) {
+                                 const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi,
+                                 const int* SPH_RESTRICT bstart, int boundary, T* SPH_RESTRICT density,
+                                 T* SPH_RESTRICT pressure) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = GRID_SPEC;
@@ -28,7 +33,17 @@ __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTR
     auto add = [&](int, T, T, T, T r2) { sum += kernel_w<K>(sph_sqrt(r2), support_radius); };
     SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
                            add);
-    const T rho = mass * sum;
+    T rho = mass * sum;
+    if (boundary) {
+        // The boundary's particles are sorted by cell once (slot = row): the direct loop over its table.
+        T boundary_sum = T(0);
+        auto add_boundary = [&](int b, T, T, T, T r2) {
+            boundary_sum += bpsi[b] * kernel_w<K>(sph_sqrt(r2), support_radius);
+        };
+        for_each_neighbour<1>(bpos, bstart, 0, bstart, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
+                              add_boundary);
+        rho += boundary_sum;
+    }
     density[i] = rho;
     const T p = stiffness * (rho - rest_density);
     pressure[i] = clamp && p < T(0) ? T(0) : p;
@@ -39,7 +54,8 @@ __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, con
                        const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT order, int indirect,
                        const int* SPH_RESTRICT start, int n, GRID_PARAMS(T), T support_radius, T radius2,
                        T mass, T viscosity_mass, T gravity_x, T gravity_y, T gravity_z, int monaghan,
-                       T* SPH_RESTRICT acceleration) {
+                       const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi, const int* SPH_RESTRICT bstart,
+                       int boundary, T* SPH_RESTRICT acceleration) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = GRID_SPEC;
@@ -88,6 +104,21 @@ __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, con
                        };
     SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
                            add);
+    if (boundary) {
+        // Akinci's boundary pressure force at the fluid particle's own P_i / rho_i^2; no viscosity.
+        T bx = T(0), by = T(0), bz = T(0);
+        auto add_boundary = [&](int b, T dx, T dy, T dz, T r2) {
+            const T weight = bpsi[b] * kernel_grad_factor<K>(sph_sqrt(r2), support_radius);
+            bx += weight * dx;
+            by += weight * dy;
+            bz += weight * dz;
+        };
+        for_each_neighbour<1>(bpos, bstart, 0, bstart, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
+                              add_boundary);
+        ax -= p_over_rho2_i * bx;
+        ay -= p_over_rho2_i * by;
+        az -= p_over_rho2_i * bz;
+    }
     acceleration[3 * i] = ax + gravity_x;
     acceleration[3 * i + 1] = ay + gravity_y;
     acceleration[3 * i + 2] = az + gravity_z;
