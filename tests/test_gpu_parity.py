@@ -114,8 +114,10 @@ def test_program_text_inlines_each_header_once():
 # The neighbour search against brute force.
 
 
+@pytest.mark.parametrize("layout", [{}, {"packed": True}, {"x_window": True}, {"x_window": True, "packed": True}],
+                         ids=["plain", "packed", "x-window", "x-window-packed"])
 @pytest.mark.parametrize("reorder", [True, False])
-def test_neighbour_lists_equal_brute_force(make_backend, reorder):
+def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
     """Random points with clusters, points on cell faces and on the far corner: every row's neighbour set
     (itself included) equals an O(N^2)-free exact KD-tree query, in float64 so that no distance ties R."""
     rng = np.random.default_rng(1)
@@ -129,7 +131,7 @@ def test_neighbour_lists_equal_brute_force(make_backend, reorder):
     from sph.solver import Grid, Parameters
 
     grid = Grid.for_domain(lower, upper, radius)
-    backend = make_backend("float64", reorder=reorder)
+    backend = make_backend("float64", reorder=reorder, **layout)
     host = ParticleState.at_rest(x, np.zeros_like(x), 1000.0)
     state = backend.upload(host)
     params = Parameters(0.001, 1000.0, 1.0, 0.0, radius, "cubic_spline", (0, 0, 0), 1e-4, tuple(lower),
@@ -234,8 +236,11 @@ def test_each_stage_on_identical_inputs(make_backend, cases_dir, dtype):
 # Whole steps.
 
 
-@pytest.mark.parametrize("options", [{}, {"fast_math": False, "flat_runs": False, "reorder": False}],
-                         ids=["default", "exact-nested-unordered"])
+@pytest.mark.parametrize("options", [{}, {"fast_math": False, "flat_runs": False, "reorder": False},
+                                     {"packed": True}, {"packed": True, "reorder": False},
+                                     {"x_window": True}, {"x_window": True, "packed": True, "reorder": False}],
+                         ids=["default", "exact-nested-unordered", "packed", "packed-unordered", "x-window",
+                              "x-window-packed-unordered"])
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_one_step_and_n_steps_within_bounds(make_backend, cases_dir, dtype, options):
     """sph compare's check: after 1 and after 30 steps, every quantity within its bound."""
@@ -339,14 +344,15 @@ def test_terrain_collision_matches_the_reference(make_backend):
 # Graph replay.
 
 
-def test_graph_replay_equals_direct_steps_bit_for_bit(make_backend, cases_dir):
+@pytest.mark.parametrize("packed", [False, True], ids=["unpacked", "packed"])
+def test_graph_replay_equals_direct_steps_bit_for_bit(make_backend, cases_dir, packed):
     """``repeat`` replays a captured graph of the step (two steps, since the reorder swaps buffers); the
     result equals stepping stage by stage exactly, including an odd number of steps."""
     case = small_case(cases_dir)
     host = stirred(case, seed=3)
     results = []
     for graphs in (True, False):
-        backend = make_backend("float32", graphs=graphs)
+        backend = make_backend("float32", graphs=graphs, packed=packed)
         solver = Solver(case, backend, state=host)
         solver.advance(7)
         solver.advance(6)
@@ -370,13 +376,14 @@ def test_runs_are_repeatable(make_backend, cases_dir):
 
 
 @pytest.mark.parametrize("option", [{"flat_runs": True}, {"prune_rows": True}, {"direct_loop": True},
-                                    {"block": 64}], ids=lambda o: next(iter(o)))
+                                    {"block": 64}, {"packed": True}, {"x_window": True}],
+                         ids=lambda o: next(iter(o)))
 def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
     """Row pruning, the loop's shape and the block size visit the same neighbours in the same order: the
     results equal the default's bit for bit. The specialised direct loop is other machine code, in which
     the GPU compiler may fuse a multiply-add differently (seen: 1 ulp at a few particles, grown to 1e-6 of
     the velocity in 6 steps by the pressure's cancellation): there the two must agree within sph compare's
-    6-step bounds."""
+    6-step bounds. The same holds for the packed layout (same arithmetic, other loads)."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=6)
     steps = 6
@@ -386,7 +393,9 @@ def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
         solver = Solver(case, backend, state=host)
         solver.advance(steps)
         finals.append(by_id(backend, solver.state))
-    if "direct_loop" in option and "emulated" not in backend.device_name():
+    # The x window visits the same neighbours in another order (sorted by x inside each cell): other sums.
+    if ("x_window" in option or
+            ("direct_loop" in option or "packed" in option) and "emulated" not in backend.device_name()):
         probe = Solver(case, NumpyBackend("float32"), state=host)
         probe.advance(1)
         bounds = one_step_bounds(probe, "float32", host.velocity).after(steps)
@@ -413,14 +422,15 @@ def _boundary_case(cases_dir, name="hydrostatic.toml"):
     return with_changes(case, fluid=fluid, domain=dataclasses.replace(case.domain, boundary="particles"))
 
 
+@pytest.mark.parametrize("layout", [{}, {"packed": True, "x_window": True}], ids=["plain", "packed-x-window"])
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_boundary_particles_within_bounds(make_backend, cases_dir, dtype):
+def test_boundary_particles_within_bounds(make_backend, cases_dir, dtype, layout):
     """The hydrostatic tank lined with boundary particles, stirred so that fluid particles press on every wall:
     sph compare's bounds (which count the boundary terms) after 1 and 20 steps."""
     case = _boundary_case(cases_dir)
     body = dataclasses.replace(case.bodies[0], velocity=(0.4, -0.3, -0.5))
     case = dataclasses.replace(case, bodies=(body,))
-    report = compare_case(case, make_backend(dtype), NumpyBackend(dtype), steps=20)
+    report = compare_case(case, make_backend(dtype, **layout), NumpyBackend(dtype), steps=20)
     assert report.passed, "\n".join(f"{r.step} {r.quantity} {r.rel_l2:.3g}/{r.bound_l2:.3g} "
                                     f"{r.rel_max:.3g}/{r.bound_max:.3g}" for r in report.rows)
 

@@ -125,6 +125,7 @@ class _CaptureRecord:
 
 # int32 indexing: 3 N components of a (N, 3) array and C + 1 table entries must stay below 2^31.
 MAX_PARTICLES = (2**31 - 1) // 3
+MAX_PARTICLES_PACKED = (2**31 - 1) // 4   # 4 N components with packed=True
 MAX_CELLS = 2**31 - 2
 
 
@@ -132,15 +133,15 @@ class TooLargeForTheGpuBackend(BackendUnavailable):
     """More particles or grid cells than the GPU backend's int32 indices reach."""
 
 
-def check_index_range(count: int, cells: int) -> None:
-    """Raise TooLargeForTheGpuBackend with one message if ``count`` particles or ``cells`` cells exceed the
-    int32 indexing of the kernels."""
-    if count > MAX_PARTICLES or cells > MAX_CELLS:
+def check_index_range(count: int, cells: int, limit: int = MAX_PARTICLES) -> None:
+    """Raise TooLargeForTheGpuBackend with one message if ``count`` particles (more than ``limit``) or
+    ``cells`` cells exceed the int32 indexing of the kernels."""
+    if count > limit or cells > MAX_CELLS:
         def spaced(value: int) -> str:
             return f"{value:,}".replace(",", " ")
 
         raise TooLargeForTheGpuBackend(
-            f"the GPU backend indexes with int32: at most {spaced(MAX_PARTICLES)} particles and "
+            f"the GPU backend indexes with int32: at most {spaced(limit)} particles and "
             f"{spaced(MAX_CELLS)} grid cells, and this run has {spaced(count)} particles on {spaced(cells)} "
             "cells (a coarser spacing or a smaller domain would fit)")
 
@@ -165,7 +166,8 @@ class CupyBackend:
 
     def __init__(self, dtype: str = "float32", *, reorder: bool = True, graphs: bool = True,
                  fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = False,
-                 direct_loop: bool = False, block: int = 256, device=None):
+                 direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
+                 device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -181,6 +183,10 @@ class CupyBackend:
         self.flat_runs = bool(flat_runs)
         self.prune_rows = bool(prune_rows)
         self.direct_loop = bool(direct_loop)
+        self.packed = bool(packed)
+        self.x_window = bool(x_window)
+        if self.x_window and self.flat_runs:
+            raise ValueError("x_window works on the nested row loops: not with flat_runs")
         if int(block) not in (32, 64, 128, 256, 512, 1024):
             raise ValueError(f"block must be a power of two from 32 to 1024, got {block}")
         self.block = int(block)
@@ -198,7 +204,7 @@ class CupyBackend:
     def options(self) -> dict:
         return {"reorder": self.reorder, "graphs": self.graphs, "fast_math": self.fast_math,
                 "flat_runs": self.flat_runs, "prune_rows": self.prune_rows, "direct_loop": self.direct_loop,
-                "block": self.block}
+                "block": self.block, "packed": self.packed, "x_window": self.x_window}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -210,6 +216,8 @@ class CupyBackend:
         return self.device.free_bytes()
 
     def upload(self, host: ParticleState) -> ParticleState:
+        """The host state on the device. With ``packed``, position and density are the columns 0-2 and 3 of one
+        (N, 4) array, velocity and pressure of another (views: the state's arrays keep their shapes)."""
         xp = self.xp
 
         def convert(name, array):
@@ -217,12 +225,44 @@ class CupyBackend:
             return xp.array(np.ascontiguousarray(array, dtype=dtype), copy=True)
 
         with self.device.context():
-            return host.replace(**{name: convert(name, a) for name, a in host.arrays().items()})
+            arrays = {name: convert(name, a) for name, a in host.arrays().items()}
+            if self.packed:
+                for vector, scalar in (("position", "density"), ("velocity", "pressure")):
+                    packed = xp.empty((host.count, 4), dtype=self.dtype)
+                    packed[:, :3] = arrays[vector]
+                    packed[:, 3] = arrays[scalar]
+                    arrays[vector], arrays[scalar] = packed[:, :3], packed[:, 3]
+            return host.replace(**arrays)
+
+    def _packed_base(self, view, column: int):
+        """The (N, 4) array of which ``view`` is column ``column`` (or columns 0-2)."""
+        base = getattr(view, "base", None)
+        if (base is None or base.ndim != 2 or base.shape[1] != 4 or base.dtype != self.dtype
+                or not base.flags.c_contiguous
+                or self.device.pointer(view) != self.device.pointer(base) + column * self.dtype.itemsize):
+            raise ValueError("the state's arrays are not in this backend's packed layout (upload the state "
+                             "through the backend, and assign into its arrays rather than replacing them)")
+        return base
+
+    def _arrays(self, state: ParticleState):
+        """(position, velocity, density, pressure) as the kernels take them: the state's arrays, or with
+        ``packed`` the two (N, 4) arrays, each standing for its vector and its scalar column."""
+        if not self.packed:
+            return state.position, state.velocity, state.density, state.pressure
+        x4, v4 = self._packed_base(state.position, 0), self._packed_base(state.velocity, 0)
+        pointer = self.device.pointer
+        if (pointer(self._packed_base(state.density, 3)) != pointer(x4)
+                or pointer(self._packed_base(state.pressure, 3)) != pointer(v4)):
+            raise ValueError("density and pressure are not the fourth columns of the position and velocity arrays")
+        return x4, v4, x4, v4
 
     def download(self, state: ParticleState) -> ParticleState:
         return state.map_arrays(self.to_numpy)
 
     def to_numpy(self, array) -> np.ndarray:
+        if not array.flags.c_contiguous:  # a column of a packed array
+            with self.device.context():
+                array = self.xp.ascontiguousarray(array)
         return self.device.to_host(array)
 
     def synchronize(self) -> None:
@@ -234,7 +274,8 @@ class CupyBackend:
         over the same grid, uploaded once (the boundary never moves)."""
         xp = self.xp
         cells = grid.cell_count
-        check_index_range(count, cells)
+        limit = MAX_PARTICLES_PACKED if self.packed else MAX_PARTICLES
+        check_index_range(count, cells, limit)
         tiles = -(-(cells + 1) // loader.SCAN_TILE)
         self._kernel_id = loader.KERNEL_IDS[params.kernel]
         self._kernels(params).load()  # compile now, not inside a graph capture
@@ -248,14 +289,17 @@ class CupyBackend:
                 indirect=0 if self.reorder else 1,
             )
             if self.reorder:
-                workspace.spare_position = xp.zeros((count, 3), dtype=self.dtype)
-                workspace.spare_velocity = xp.zeros((count, 3), dtype=self.dtype)
+                columns = 4 if self.packed else 3
+                workspace.spare_position = xp.zeros((count, columns), dtype=self.dtype)
+                workspace.spare_velocity = xp.zeros((count, columns), dtype=self.dtype)
                 workspace.spare_id = xp.zeros(count, dtype=np.int32)
             position, psi, start = self._boundary_table(boundary, grid)
-            check_index_range(len(position), cells)
+            check_index_range(len(position), cells, limit)
             workspace.boundary_count = len(position)
             if workspace.boundary_count == 0:  # placeholders the kernels never read (boundary flag 0)
                 position, psi, start = np.zeros((1, 3), self.dtype), np.zeros(1, self.dtype), np.zeros(1, np.int32)
+            if self.packed:  # rows (x, y, z, Psi)
+                position = np.ascontiguousarray(np.concatenate([position, psi[:, None]], axis=1))
             workspace.boundary_position = xp.array(position, copy=True)
             workspace.boundary_psi = xp.array(psi, copy=True)
             workspace.boundary_start = xp.array(start, copy=True)
@@ -275,7 +319,9 @@ class CupyBackend:
         if position.ndim != 2 or position.shape[1] != 3 or psi.shape != (len(position),):
             raise ValueError("boundary particles need position (B, 3) and psi (B,)")
         hashes = cell_hash(cell_coordinates(position, grid), grid)
-        order = np.argsort(hashes, kind="stable")
+        # By cell, and inside a cell by x (the order the x_window loop needs; the boundary is sorted once).
+        x = np.where(np.isnan(position[:, 0]), np.inf, position[:, 0])
+        order = np.lexsort((np.arange(len(position)), x, hashes))
         counts = np.bincount(hashes, minlength=grid.cell_count)
         start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
         return np.ascontiguousarray(position[order]), np.ascontiguousarray(psi[order]), start
@@ -304,7 +350,8 @@ class CupyBackend:
         kernel_id = loader.KERNEL_IDS[params.kernel] if params is not None else self._kernel_id
         kernels = self._kernel_sets.get(kernel_id)
         if kernels is None:
-            defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs,
+            defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs, "SPH_PACKED": self.packed,
+                       "SPH_X_WINDOW": self.x_window,
                        "SPH_PRUNE_ROWS": self.prune_rows, "SPH_DIRECT_LOOP": self.direct_loop}
             kernels = self._kernel_sets[kernel_id] = KernelSet(self.device, self.dtype, kernel_id, defines,
                                                                self.block)
@@ -329,20 +376,26 @@ class CupyBackend:
         n, w = state.count, workspace
         g = self._grid_args(grid)
         table = w.cell_start
+        x, v, _, _ = self._arrays(state)
         with self.device.context():
             k("fill_int", table.shape[0], table, table.shape[0], 0)
-            k("hash_count", n, state.position, n, *g, table)
+            k("hash_count", n, x, n, *g, table)
             self._exclusive_scan(k, table, table, w.tile_sums)
-            k("scatter_to_cells", n, state.position, n, *g, table, w.slots)
+            k("scatter_to_cells", n, x, n, *g, table, w.slots)
             if self.reorder:
-                k("reorder_by_cell", n, w.slots, table, n, *g, 1, state.position, state.velocity, state.id,
+                k("reorder_by_cell", n, w.slots, table, n, *g, 1, x, v, state.id,
                   w.spare_position, w.spare_velocity, w.spare_id, w.order)
-                state.position, w.spare_position = w.spare_position, state.position
-                state.velocity, w.spare_velocity = w.spare_velocity, state.velocity
+                if self.packed:
+                    x4, v4 = w.spare_position, w.spare_velocity
+                    state.position, state.density = x4[:, :3], x4[:, 3]
+                    state.velocity, state.pressure = v4[:, :3], v4[:, 3]
+                    w.spare_position, w.spare_velocity = x, v
+                else:
+                    state.position, w.spare_position = w.spare_position, state.position
+                    state.velocity, w.spare_velocity = w.spare_velocity, state.velocity
                 state.id, w.spare_id = w.spare_id, state.id
             else:
-                k("reorder_by_cell", n, w.slots, table, n, *g, 0, state.position, state.velocity, state.id,
-                  state.position, state.velocity, state.id, w.order)
+                k("reorder_by_cell", n, w.slots, table, n, *g, 0, x, v, state.id, x, v, state.id, w.order)
 
     @staticmethod
     def _exclusive_scan(k: KernelSet, count, start, tile_sums) -> None:
@@ -358,19 +411,20 @@ class CupyBackend:
         self._note(state, workspace)
         k = self._kernels(params)
         n, w, R = state.count, workspace, params.support_radius
+        x, _, rho, p = self._arrays(state)
         with self.device.context():
-            k("density_pressure", n, state.position, w.order, w.indirect, w.cell_start, n,
+            k("density_pressure", n, x, w.order, w.indirect, w.cell_start, n,
               *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass, params.stiffness,
-              params.rest_density, int(params.clamp_negative_pressure), *w.boundary_args, state.density,
-              state.pressure)
+              params.rest_density, int(params.clamp_negative_pressure), *w.boundary_args, rho, p)
 
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         self._note(state, workspace)
         k = self._kernels(params)
         n, w, R = state.count, workspace, params.support_radius
         g = params.gravity
+        x, v, rho, p = self._arrays(state)
         with self.device.context():
-            k("forces", n, state.position, state.velocity, state.density, state.pressure, w.order, w.indirect,
+            k("forces", n, x, v, rho, p, w.order, w.indirect,
               w.cell_start, n, *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass,
               params.viscosity * params.particle_mass, g[0], g[1], g[2], _pressure_form(params),
               *w.boundary_args, state.acceleration)
@@ -379,23 +433,25 @@ class CupyBackend:
         self._note(state)
         k = self._kernels()
         n = state.count
+        x, v, _, _ = self._arrays(state)
         with self.device.context():
-            k("integrate", 3 * n, state.position, state.velocity, state.acceleration, n, params.dt)
+            k("integrate", 3 * n, x, v, state.acceleration, n, params.dt)
 
     def collide(self, state: ParticleState, params: Parameters, terrain) -> None:
         self._note(state)
         k = self._kernels()
         n = state.count
+        x, v, _, _ = self._arrays(state)
         with self.device.context():
             if terrain is not None:
                 entry = self._terrains.get(id(terrain))
                 if entry is None or entry[0] is not terrain:
                     raise ValueError("collide() was given a terrain that upload_terrain() did not return")
                 nx, ny, oa, ob, sa, sb, axis_a, axis_b, up, minus_e, keep = entry[1]
-                k("collide_terrain", n, state.position, state.velocity, n, terrain.heights, terrain.normals,
+                k("collide_terrain", n, x, v, n, terrain.heights, terrain.normals,
                   nx, ny, oa, ob, sa, sb, axis_a, axis_b, up, minus_e, keep)
             lo, hi = params.domain_min, params.domain_max
-            k("collide_box", n, state.position, state.velocity, n, *lo, *hi, -params.wall_restitution)
+            k("collide_box", n, x, v, n, *lo, *hi, -params.wall_restitution)
 
     # --- protocol: many steps -----------------------------------------------------------------------------
 
@@ -480,7 +536,7 @@ class CupyBackend:
         with self.device.context():
             counts = xp.zeros(n, dtype=np.int32)
             rows = xp.full((n, max(capacity, 1)), -1, dtype=np.int32)
-            k("neighbour_list", n, state.position, workspace.order, workspace.indirect, workspace.cell_start, n,
+            k("neighbour_list", n, self._arrays(state)[0], workspace.order, workspace.indirect, workspace.cell_start, n,
               *self._grid_args(grid), radius * radius, capacity, counts, rows)
             return self.to_numpy(counts), self.to_numpy(rows)
 

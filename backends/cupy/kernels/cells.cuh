@@ -38,10 +38,24 @@ SPH_INLINE int cell_hash(T x, T y, T z, const GridSpec<T>& g) {
     return ix + g.nx * (iy + g.ny * iz);
 }
 
-// Calls body(j, dx, dy, dz, r2) for every particle j with r2 = |x_i - x_j|^2 < radius2 (i itself included),
-// in a fixed order: rows dz = -1, 0, 1 (outer), dy = -1, 0, 1, then the run of sorted slots in increasing
-// order. `pos` is (N, 3); slot k of the sorted table is particle order[k] when indirect, else k itself
+// Calls body(j, dx, dy, dz, r2, w) for every particle j with r2 = |x_i - x_j|^2 < radius2 (i itself
+// included), in a fixed order: rows dz = -1, 0, 1 (outer), dy = -1, 0, 1, then the run of sorted slots in
+// increasing order. `pos` is (N, SPH_STRIDE); w is its fourth column when packed (the density, or a boundary
+// particle's Psi), else 0. Slot k of the sorted table is particle order[k] when indirect, else k itself
 // (particle data already reordered by cell). MODE 1: direct, 2: indirect, 0: the `indirect` argument says.
+// Row j of a position array: x, y, z and (packed) the fourth column w.
+template <typename T>
+SPH_INLINE void load_candidate(const T* SPH_RESTRICT pos, int j, T& x, T& y, T& z, T& w) {
+#if SPH_PACKED
+    sph_load4(pos + 4 * j, x, y, z, w);
+#else
+    x = pos[3 * j];
+    y = pos[3 * j + 1];
+    z = pos[3 * j + 2];
+    w = T(0);
+#endif
+}
+
 template <int MODE, typename T, typename Body>
 SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
                                    const int* SPH_RESTRICT start, const GridSpec<T>& g, T xi, T yi, T zi,
@@ -67,11 +81,13 @@ SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RES
             end = start[base + x_hi + 1];
         }
         const int j = MODE == 1 ? k : (MODE == 2 ? order[k] : (indirect ? order[k] : k));
-        const T dx = xi - pos[3 * j];
-        const T dy = yi - pos[3 * j + 1];
-        const T dz = zi - pos[3 * j + 2];
+        T xj, yj, zj, wj;
+        load_candidate(pos, j, xj, yj, zj, wj);
+        const T dx = xi - xj;
+        const T dy = yi - yj;
+        const T dz = zi - zj;
         const T r2 = dx * dx + dy * dy + dz * dz;
-        if (r2 < radius2) body(j, dx, dy, dz, r2);
+        if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
         ++k;
     }
 #else
@@ -98,15 +114,48 @@ SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RES
             }
 #endif
             const int row = g.nx * (y + g.ny * z);
+#if SPH_X_WINDOW
+            // Inside each cell the particles are sorted by x (reorder_by_cell), and the cells of the run
+            // follow each other along x, so the whole run is sorted by x. Cell ix-1 is walked backwards from
+            // its end and cells ix..ix+1 forwards, each stopping at the first candidate with
+            // fl(dx)^2 >= radius2 on the far side: every later one is farther in x, and r2 >= fl(dx)^2 in
+            // floating point too, so exactly the same neighbours are found, about 2/3 of the candidates.
+            const int middle = start[row + ix];
+            if (x_lo < ix) {
+                const int first = start[row + x_lo];
+                for (int k = middle - 1; k >= first; --k) {
+                    const int j = MODE == 1 ? k : (MODE == 2 ? order[k] : (indirect ? order[k] : k));
+                    T xj, yj, zj, wj;
+                    load_candidate(pos, j, xj, yj, zj, wj);
+                    const T dx = xi - xj;
+                    const T dy = yi - yj;
+                    const T dz = zi - zj;
+                    const T dx2 = dx * dx;
+                    if (dx > T(0) && dx2 >= radius2) break;
+                    const T r2 = dx2 + dy * dy + dz * dz;
+                    if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
+                }
+            }
+            const int begin = middle;
+#else
             const int begin = start[row + x_lo];
+#endif
             const int end = start[row + x_hi + 1];
             for (int k = begin; k < end; ++k) {
                 const int j = MODE == 1 ? k : (MODE == 2 ? order[k] : (indirect ? order[k] : k));
-                const T dx = xi - pos[3 * j];
-                const T dy = yi - pos[3 * j + 1];
-                const T dz = zi - pos[3 * j + 2];
+                T xj, yj, zj, wj;
+                load_candidate(pos, j, xj, yj, zj, wj);
+                const T dx = xi - xj;
+                const T dy = yi - yj;
+                const T dz = zi - zj;
+#if SPH_X_WINDOW
+                const T dx2 = dx * dx;
+                if (dx < T(0) && dx2 >= radius2) break;
+                const T r2 = dx2 + dy * dy + dz * dz;
+#else
                 const T r2 = dx * dx + dy * dy + dz * dz;
-                if (r2 < radius2) body(j, dx, dy, dz, r2);
+#endif
+                if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
             }
         }
     }

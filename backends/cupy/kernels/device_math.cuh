@@ -15,6 +15,28 @@
 // SPH_DIRECT_LOOP 1: compile the neighbour loop twice, for reordered data (slot = row) and through `order`,
 //                so the common loop reads consecutive rows with no per-candidate branch; 0: one loop that
 //                tests the flag per candidate.
+// SPH_PACKED     1: position and density share one (N, 4) array (x, y, z, rho), velocity and pressure another
+//                (vx, vy, vz, P), and the boundary's positions carry Psi in w: a neighbour candidate is one
+//                16-byte load instead of three, a neighbour's velocity, density and pressure one more instead
+//                of five; 0: (N, 3) arrays and separate density and pressure.
+#ifndef SPH_PACKED
+#define SPH_PACKED 0
+#endif
+// Floats per row of the position and velocity arrays.
+#if SPH_PACKED
+#define SPH_STRIDE 4
+#else
+#define SPH_STRIDE 3
+#endif
+// Index of particle i's density (in the position array) or pressure (in the velocity array) when packed,
+// else of the separate (N,) arrays.
+#define SPH_FIELD(i) (SPH_PACKED ? SPH_STRIDE * (i) + 3 : (i))
+
+// SPH_X_WINDOW   1: particles sorted by x inside each cell, and each row run cut to |dx| < R (cells.cuh);
+//                0: sorted by previous row inside a cell, every candidate of the run visited.
+#ifndef SPH_X_WINDOW
+#define SPH_X_WINDOW 0
+#endif
 #ifndef SPH_PRUNE_ROWS
 #define SPH_PRUNE_ROWS 0
 #endif
@@ -46,6 +68,22 @@ SPH_INLINE float sph_floor(float x) { return std::floor(x); }
 SPH_INLINE double sph_floor(double x) { return std::floor(x); }
 SPH_INLINE float sph_exp(float x) { return std::exp(x); }
 SPH_INLINE double sph_exp(double x) { return std::exp(x); }
+#endif
+
+// Four consecutive values p[0..3] of a 16-byte aligned row: one vector load on the GPU (two for double).
+#ifdef __CUDACC__
+SPH_INLINE void sph_load4(const float* p, float& x, float& y, float& z, float& w) {
+    const float4 v = *reinterpret_cast<const float4*>(p);
+    x = v.x; y = v.y; z = v.z; w = v.w;
+}
+SPH_INLINE void sph_load4(const double* p, double& x, double& y, double& z, double& w) {
+    const double2 a = reinterpret_cast<const double2*>(p)[0];
+    const double2 b = reinterpret_cast<const double2*>(p)[1];
+    x = a.x; y = a.y; z = b.x; w = b.y;
+}
+#else
+template <typename T>
+SPH_INLINE void sph_load4(const T* p, T& x, T& y, T& z, T& w) { x = p[0]; y = p[1]; z = p[2]; w = p[3]; }
 #endif
 
 // a / b: exact, or the fast float32 division under SPH_FAST_MATH.

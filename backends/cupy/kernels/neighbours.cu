@@ -10,7 +10,8 @@
 //                       start[c] = table[c], start[C] = N
 //   4. reorder_by_cell: the slot order inside a cell is whatever the atomics gave; each particle's final
 //                       slot is start[c] + (number of particles of its cell with a smaller row), the stable
-//                       sort by (cell, previous row), the same on every run. It then gathers position,
+//                       sort by (cell, previous row), the same on every run (with SPH_X_WINDOW: by
+//                       (cell, x, previous row)). It then gathers position,
 //                       velocity and id into that order (or writes only `order`, slot -> row).
 //
 // No sum over neighbours uses atomics: those are gathers in a fixed order (cells.cuh). Hashes are computed
@@ -27,7 +28,7 @@ __global__ void hash_count(const T* SPH_RESTRICT pos, int n, GRID_PARAMS(T), int
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = GRID_SPEC;
-    atomicAdd(table + cell_hash(pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], grid) + 1, 1);
+    atomicAdd(table + cell_hash(pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], grid) + 1, 1);
 }
 
 template <typename T>
@@ -36,7 +37,7 @@ __global__ void scatter_to_cells(const T* SPH_RESTRICT pos, int n, GRID_PARAMS(T
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = GRID_SPEC;
-    const int c = cell_hash(pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], grid);
+    const int c = cell_hash(pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], grid);
     slots[atomicAdd(table + c + 1, 1)] = static_cast<int>(i);
 }
 
@@ -51,20 +52,36 @@ __global__ void reorder_by_cell(const int* SPH_RESTRICT slots, const int* SPH_RE
     if (s >= n) return;
     const GridSpec<T> grid = GRID_SPEC;
     const int i = slots[s];
-    const T x = pos[3 * i], y = pos[3 * i + 1], z = pos[3 * i + 2];
+    const T x = pos[SPH_STRIDE * i], y = pos[SPH_STRIDE * i + 1], z = pos[SPH_STRIDE * i + 2];
     const int c = cell_hash(x, y, z, grid);
     const int begin = start[c];
     const int end = start[c + 1];
     int rank = 0;
+#if SPH_X_WINDOW
+    // Sorted by (x, previous row) inside the cell: the order the x-window loop of cells.cuh relies on.
+    // A NaN x sorts as 3e38 (ties broken by row), so the ranks stay a permutation whatever the data.
+    const T key = x == x ? x : T(3.0e38);
+    for (int k = begin; k < end; ++k) {
+        const int other = slots[k];
+        const T x_other = pos[SPH_STRIDE * other];
+        const T key_other = x_other == x_other ? x_other : T(3.0e38);
+        rank += key_other < key || (key_other == key && other < i);
+    }
+#else
     for (int k = begin; k < end; ++k) rank += slots[k] < i;
+#endif
     const int d = begin + rank;
     if (gather) {
-        pos_out[3 * d] = x;
-        pos_out[3 * d + 1] = y;
-        pos_out[3 * d + 2] = z;
-        vel_out[3 * d] = vel[3 * i];
-        vel_out[3 * d + 1] = vel[3 * i + 1];
-        vel_out[3 * d + 2] = vel[3 * i + 2];
+        pos_out[SPH_STRIDE * d] = x;
+        pos_out[SPH_STRIDE * d + 1] = y;
+        pos_out[SPH_STRIDE * d + 2] = z;
+        vel_out[SPH_STRIDE * d] = vel[SPH_STRIDE * i];
+        vel_out[SPH_STRIDE * d + 1] = vel[SPH_STRIDE * i + 1];
+        vel_out[SPH_STRIDE * d + 2] = vel[SPH_STRIDE * i + 2];
+#if SPH_PACKED
+        pos_out[4 * d + 3] = pos[4 * i + 3];  // density and pressure move with their particle (stale until
+        vel_out[4 * d + 3] = vel[4 * i + 3];  // density_pressure rewrites them)
+#endif
         id_out[d] = id[i];
     } else {
         order[d] = i;
@@ -80,11 +97,11 @@ __global__ void neighbour_list(const T* SPH_RESTRICT pos, const int* SPH_RESTRIC
     if (i >= n) return;
     const GridSpec<T> grid = GRID_SPEC;
     int found = 0;
-    auto add = [&](int j, T, T, T, T) {
+    auto add = [&](int j, T, T, T, T, T) {
         if (found < capacity) rows[i * capacity + found] = j;
         ++found;
     };
-    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
+    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], radius2,
                            add);
     counts[i] = found;
 }

@@ -30,23 +30,23 @@ __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTR
     if (i >= n) return;
     const GridSpec<T> grid = GRID_SPEC;
     T sum = T(0);
-    auto add = [&](int, T, T, T, T r2) { sum += kernel_w<K>(sph_sqrt(r2), support_radius); };
-    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
-                           add);
+    const T xi = pos[SPH_STRIDE * i], yi = pos[SPH_STRIDE * i + 1], zi = pos[SPH_STRIDE * i + 2];
+    auto add = [&](int, T, T, T, T r2, T) { sum += kernel_w<K>(sph_sqrt(r2), support_radius); };
+    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
     T rho = mass * sum;
     if (boundary) {
         // The boundary's particles are sorted by cell once (slot = row): the direct loop over its table.
         T boundary_sum = T(0);
-        auto add_boundary = [&](int b, T, T, T, T r2) {
-            boundary_sum += bpsi[b] * kernel_w<K>(sph_sqrt(r2), support_radius);
+        // Packed, a boundary row is (x, y, z, Psi): Psi comes with the candidate's load.
+        auto add_boundary = [&](int b, T, T, T, T r2, T w) {
+            boundary_sum += (SPH_PACKED ? w : bpsi[b]) * kernel_w<K>(sph_sqrt(r2), support_radius);
         };
-        for_each_neighbour<1>(bpos, bstart, 0, bstart, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
-                              add_boundary);
+        for_each_neighbour<1>(bpos, bstart, 0, bstart, grid, xi, yi, zi, radius2, add_boundary);
         rho += boundary_sum;
     }
-    density[i] = rho;
+    density[SPH_FIELD(i)] = rho;
     const T p = stiffness * (rho - rest_density);
-    pressure[i] = clamp && p < T(0) ? T(0) : p;
+    pressure[SPH_FIELD(i)] = clamp && p < T(0) ? T(0) : p;
 }
 
 template <typename T, int K>
@@ -59,9 +59,10 @@ __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, con
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = GRID_SPEC;
-    const T vxi = vel[3 * i], vyi = vel[3 * i + 1], vzi = vel[3 * i + 2];
-    const T rho_i = density[i];
-    const T p_i = pressure[i];
+    const T vxi = vel[SPH_STRIDE * i], vyi = vel[SPH_STRIDE * i + 1], vzi = vel[SPH_STRIDE * i + 2];
+    const T rho_i = density[SPH_FIELD(i)];
+    const T p_i = pressure[SPH_FIELD(i)];
+    const T xi = pos[SPH_STRIDE * i], yi = pos[SPH_STRIDE * i + 1], zi = pos[SPH_STRIDE * i + 2];
     const T minus_mass = -mass;
 #if SPH_FAST_MATH
     const T inverse_rho_i = sph_div(T(1), rho_i);
@@ -71,10 +72,18 @@ __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, con
 #endif
     T ax = T(0), ay = T(0), az = T(0);
     // The branch on `monaghan` is the same for every thread of the launch: no divergence.
-    auto add = [&](int j, T dx, T dy, T dz, T r2) {
+    auto add = [&](int j, T dx, T dy, T dz, T r2, T w) {
                            const T r = sph_sqrt(r2);
+#if SPH_PACKED
+                           // rho_j came with the candidate's position; velocity and pressure in one load.
+                           const T rho_j = w;
+                           T vxj, vyj, vzj, p_j;
+                           sph_load4(vel + 4 * j, vxj, vyj, vzj, p_j);
+#else
                            const T rho_j = density[j];
                            const T p_j = pressure[j];
+                           const T vxj = vel[3 * j], vyj = vel[3 * j + 1], vzj = vel[3 * j + 2];
+#endif
                            const T grad_factor = kernel_grad_factor<K>(r, support_radius);
                            const T laplacian = kernel_laplacian_given<K>(r, support_radius, grad_factor);
 #if SPH_FAST_MATH
@@ -98,23 +107,21 @@ __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, con
                            const T pressure_coeff = minus_mass * pressure_term * grad_factor;
                            const T viscous_coeff = viscosity_mass / rho_ij * laplacian;
 #endif
-                           ax += pressure_coeff * dx + viscous_coeff * (vel[3 * j] - vxi);
-                           ay += pressure_coeff * dy + viscous_coeff * (vel[3 * j + 1] - vyi);
-                           az += pressure_coeff * dz + viscous_coeff * (vel[3 * j + 2] - vzi);
+                           ax += pressure_coeff * dx + viscous_coeff * (vxj - vxi);
+                           ay += pressure_coeff * dy + viscous_coeff * (vyj - vyi);
+                           az += pressure_coeff * dz + viscous_coeff * (vzj - vzi);
                        };
-    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
-                           add);
+    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
     if (boundary) {
         // Akinci's boundary pressure force at the fluid particle's own P_i / rho_i^2; no viscosity.
         T bx = T(0), by = T(0), bz = T(0);
-        auto add_boundary = [&](int b, T dx, T dy, T dz, T r2) {
-            const T weight = bpsi[b] * kernel_grad_factor<K>(sph_sqrt(r2), support_radius);
+        auto add_boundary = [&](int b, T dx, T dy, T dz, T r2, T w) {
+            const T weight = (SPH_PACKED ? w : bpsi[b]) * kernel_grad_factor<K>(sph_sqrt(r2), support_radius);
             bx += weight * dx;
             by += weight * dy;
             bz += weight * dz;
         };
-        for_each_neighbour<1>(bpos, bstart, 0, bstart, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2,
-                              add_boundary);
+        for_each_neighbour<1>(bpos, bstart, 0, bstart, grid, xi, yi, zi, radius2, add_boundary);
         ax -= p_over_rho2_i * bx;
         ay -= p_over_rho2_i * by;
         az -= p_over_rho2_i * bz;
@@ -130,9 +137,14 @@ __global__ void integrate(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH
                           T dt) {
     const long long k = SPH_THREAD_INDEX;
     if (k >= 3LL * n) return;
-    const T v = vel[k] + dt * acceleration[k];
-    vel[k] = v;
-    pos[k] = pos[k] + dt * v;
+#if SPH_PACKED
+    const long long e = k + k / 3;  // component k % 3 of row k / 3 in a 4-column array
+#else
+    const long long e = k;
+#endif
+    const T v = vel[e] + dt * acceleration[k];
+    vel[e] = v;
+    pos[e] = pos[e] + dt * v;
 }
 
 // Walls of the domain box, axis by axis: a particle past a wall moving outwards has v <- -e v; then x is
@@ -146,13 +158,13 @@ __global__ void collide_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, T l
     const T upper[3] = {upper_x, upper_y, upper_z};
 #pragma unroll
     for (int a = 0; a < 3; ++a) {
-        const T x = pos[3 * i + a];
-        const T v = vel[3 * i + a];
+        const T x = pos[SPH_STRIDE * i + a];
+        const T v = vel[SPH_STRIDE * i + a];
         const bool low = x < lower[a];
         const bool high = x > upper[a];
-        if ((low && v < T(0)) || (high && v > T(0))) vel[3 * i + a] = minus_e * v;
-        if (low) pos[3 * i + a] = lower[a];
-        else if (high) pos[3 * i + a] = upper[a];
+        if ((low && v < T(0)) || (high && v > T(0))) vel[SPH_STRIDE * i + a] = minus_e * v;
+        if (low) pos[SPH_STRIDE * i + a] = lower[a];
+        else if (high) pos[SPH_STRIDE * i + a] = upper[a];
     }
 }
 
@@ -180,13 +192,13 @@ __global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n,
     const long long p = SPH_THREAD_INDEX;
     if (p >= n) return;
     T t, s;
-    const int i = terrain_cell(pos[3 * p + axis_a], origin_a, spacing_a, nx, &t);
-    const int j = terrain_cell(pos[3 * p + axis_b], origin_b, spacing_b, ny, &s);
+    const int i = terrain_cell(pos[SPH_STRIDE * p + axis_a], origin_a, spacing_a, nx, &t);
+    const int j = terrain_cell(pos[SPH_STRIDE * p + axis_b], origin_b, spacing_b, ny, &s);
     const long long k00 = static_cast<long long>(j) * nx + i;
     const long long k10 = k00 + 1, k01 = k00 + nx, k11 = k00 + nx + 1;
     const T w00 = (T(1) - t) * (T(1) - s), w10 = t * (T(1) - s), w01 = (T(1) - t) * s, w11 = t * s;
     const T height = w00 * heights[k00] + w10 * heights[k10] + w01 * heights[k01] + w11 * heights[k11];
-    if (!(pos[3 * p + axis_up] < height)) return;
+    if (!(pos[SPH_STRIDE * p + axis_up] < height)) return;
     T normal[3];
 #pragma unroll
     for (int c = 0; c < 3; ++c) {
@@ -196,13 +208,13 @@ __global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n,
     const T length = sph_sqrt(normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2]);
 #pragma unroll
     for (int c = 0; c < 3; ++c) normal[c] = normal[c] / length;
-    pos[3 * p + axis_up] = height;
-    const T v[3] = {vel[3 * p], vel[3 * p + 1], vel[3 * p + 2]};
+    pos[SPH_STRIDE * p + axis_up] = height;
+    const T v[3] = {vel[SPH_STRIDE * p], vel[SPH_STRIDE * p + 1], vel[SPH_STRIDE * p + 2]};
     T v_n = v[0] * normal[0] + v[1] * normal[1] + v[2] * normal[2];
     T tangential[3];
 #pragma unroll
     for (int c = 0; c < 3; ++c) tangential[c] = v[c] - v_n * normal[c];
     if (v_n < T(0)) v_n = minus_e * v_n;
 #pragma unroll
-    for (int c = 0; c < 3; ++c) vel[3 * p + c] = keep * tangential[c] + v_n * normal[c];
+    for (int c = 0; c < 3; ++c) vel[SPH_STRIDE * p + c] = keep * tangential[c] + v_n * normal[c];
 }
