@@ -2,8 +2,8 @@
 
 Everything here post-processes a run folder written by ``sph run`` (any backend, any resolution): the frame
 series ``particles.vtu.series`` and the case file copied beside it as ``case.toml``. Nothing is re-run. The
-last section holds proposed solver changes as backend wrappers (``sph validate variant``), so that what they
-would change can be measured before anyone edits the solver.
+last section writes variants of a case with some keys set otherwise (``sph validate variant``), so that what
+each solver option changes can be measured on the same set-up.
 ``sph validate dam-break RUN_DIR`` and ``sph validate hydrostatic RUN_DIR`` (sph/commands/validate.py) write
 the tables, a summary and a plot; docs/validation.md shows the numbers measured with them.
 
@@ -575,211 +575,59 @@ def hydrostatic_summary(run, geometry, history, settled_from, water, d, p, rho, 
 
 
 # --------------------------------------------------------------------------------------------------------
-# Proposed solver changes, as backend wrappers, so that their effect can be measured before anyone changes
-# the solver (``sph validate variant``; docs/validation.md reports what they do). Not used by ``sph run``.
+# Variants of a case: the same case file with some keys set otherwise (``sph validate variant``), so that the
+# effect of one solver option (``fluid.pressure_force``, ``fluid.negative_pressure``, ``domain.boundary``)
+# can be measured on the same set-up. The physics is the solver's own; this only edits the case.
 
 
-def _on_backend_stream(backend):
-    """The backend's stream as the current one, where it has one (CuPy), so that an element-wise operation
-    added by a wrapper is ordered with the backend's kernels and lands in its captured CUDA graphs."""
-    import contextlib
+def _toml_value(text: str):
+    """The TOML value ``text`` (``"monaghan"``, ``0.3``, ``[0.0, 0.0, -9.81]``); a bare word is a string."""
+    import tomllib
 
-    device = getattr(backend, "device", None)
-    return device.context() if device is not None and hasattr(device, "context") else contextlib.nullcontext()
-
-
-class PressureClampBackend:
-    """Any backend with the EOS clamped at zero: P_i = max(0, k (rho_i - rho0)).
-
-    Why: a particle at a free surface or a wall of the box lacks part of its neighbourhood, so the summed
-    density (2) there is low (0.85 rho0 in the first layer of a lattice with R = 2 s) and (5) gives it a
-    tension of -0.15 k rho0 (-60 kPa at k = 400), pulling the layer into the bulk. The internal energy that
-    this EOS stores in such a particle, e(rho) - e(rho0) = k (ln(rho/rho0) + rho0/rho - 1) per kg, is ten times
-    the dam-break column's potential energy g H0 / 2 per kg at k = 400, and it is released as the layers
-    collapse. With the clamp, e is flat below rho0 and the surface carries no tension. Every other stage is
-    the wrapped backend's; the clamp is one element-wise operation of ``xp`` after its density stage, so it
-    runs unchanged inside a captured CUDA graph.
-    """
-
-    variant = "pressure-clamp"
-
-    def __init__(self, inner):
-        self.inner = inner
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def device_name(self) -> str:
-        return f"{self.inner.device_name()} + variant {self.variant} (P = max(0, k (rho - rho0)))"
-
-    def density_pressure(self, state, params, workspace) -> None:
-        self.inner.density_pressure(state, params, workspace)
-        with _on_backend_stream(self.inner):
-            self.inner.xp.maximum(state.pressure, 0.0, out=state.pressure)
+    try:
+        return tomllib.loads(f"value = {text}")["value"]
+    except tomllib.TOMLDecodeError:
+        return text
 
 
-def boundary_lattice(lower, upper, spacing: float, thickness: float) -> np.ndarray:
-    """(B, 3) positions of fixed boundary particles filling the shell of ``thickness`` outside the box.
+def case_text_with_settings(text: str, settings: dict[str, str]) -> str:
+    """The case file ``text`` with each dotted key ``section.key`` set to a TOML value (text): the line
+    ``key = ...`` of that section replaced, or a new line added under the section's header. Comments and
+    the other lines stay as they are, so the run folder's copy still explains the case."""
+    import re
 
-    Along each axis the points continue the fluid's lattice (s/2 inside each wall, spacing s) past the wall:
-    at wall - s/2 - n s and wall + s/2 + n s. A point is kept when it lies outside the box and closer than
-    ``thickness`` to it, so a fluid particle next to a wall sees the lattice that it would see in the bulk.
-    """
-    axes = []
-    for a in range(3):
-        layers = int(math.ceil(thickness / spacing))
-        inside = np.arange(lower[a] + 0.5 * spacing, upper[a], spacing)
-        below = lower[a] - 0.5 * spacing - spacing * np.arange(layers)
-        above = upper[a] + 0.5 * spacing + spacing * np.arange(layers)
-        axes.append(np.concatenate([below[::-1], inside, above]))
-    grid = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
-    lo, hi = np.asarray(lower), np.asarray(upper)
-    outside_by = np.maximum(lo - grid, 0.0) + np.maximum(grid - hi, 0.0)   # per-axis distance outside
-    distance = np.linalg.norm(outside_by, axis=1)
-    return grid[(distance > 0.0) & (distance < thickness)]
-
-
-class BoundaryParticleBackend:
-    """The NumPy backend with the box walls sampled by fixed boundary particles (after Akinci et al. 2012).
-
-    The walls become a shell of particles one support radius thick (:func:`boundary_lattice`), each with
-    the volume V_b = s^3 of the fluid lattice it continues, so its "mass" is Psi_b = rho0 V_b. Each fluid
-    particle i gains, over the boundary particles b within R,
-
-        rho_i += sum_b Psi_b W(r_ib)              (the missing part of the density sum (2)),
-        a_i   += -sum_b Psi_b f (P_i + P_b) / (2 rho_i^2) grad W_ib,
-
-    the fluid's own pair term with the boundary particle at the fluid particle's density; f = 1 for the
-    solver's (P_i + P_j)/2 force, f = 2 with ``full_gradient``. Two choices of P_b:
-
-    - ``mode="akinci"``: P_b = 0, i.e. a_i = -sum_b Psi_b (f P_i / 2) / rho_i^2 grad W_ib, the force of
-      Akinci et al. (their -Psi_b p_i / rho_i^2 grad W with the solver's effective pressure f P / 2). It is
-      the force that the boundary terms of the density sum imply for an energy-conserving scheme: fixed
-      particles then neither add nor remove energy.
-    - ``mode="hydrostatic"``: P_b = P_i + rho_i g . (x_b - x_i), the fluid's pressure carried to x_b with the
-      hydrostatic step (as Adami et al. 2012 extrapolate). On a column at rest the first layer then gets
-      exactly the bulk's force, so it needs no extra compression; the term in g is not the gradient of a
-      potential, so in a flow along the wall it can do work (measured in docs/validation.md).
-
-    Akinci et al. normalise V_b by the boundary's own density sum so that one layer can stand for the wall;
-    here a shell of full lattice layers makes the density at a wall exactly the bulk lattice's (0.99997 rho0
-    for R = 2 s, against 0.85 without) without that normalisation. The walls stay frictionless (no viscous
-    term), like the clamp, and the clamp/reflect collision still runs after the step. NumPy only (k-d tree).
-    """
-
-    variant = "boundary-particles"
-
-    def __init__(self, inner, case: Case, full_gradient: bool = False, mode: str = "akinci"):
-        from scipy.spatial import cKDTree
-
-        if inner.name != "numpy":
-            raise ValidationError("the boundary-particles variant runs on the NumPy backend only")
-        self.inner = inner
-        self.points = boundary_lattice(case.domain.min, case.domain.max, case.spacing,
-                                       case.fluid.support_radius)
-        self.psi = case.fluid.rest_density * case.spacing ** 3    # Psi_b, kg
-        self.factor = 2.0 if full_gradient else 1.0
-        if mode not in ("akinci", "hydrostatic"):
-            raise ValueError(f"unknown boundary pressure mode {mode!r}")
-        self.mode = mode
-        self.tree = cKDTree(self.points)
-        self._pairs = None
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def device_name(self) -> str:
-        return (f"{self.inner.device_name()} + variant {self.variant} "
-                f"({len(self.points)} fixed wall particles, {self.mode} wall pressure)")
-
-    def _boundary_pairs(self, position, radius):
-        from scipy.spatial import cKDTree
-
-        matrix = cKDTree(position).sparse_distance_matrix(self.tree, radius, output_type="coo_matrix")
-        i, b = matrix.row.astype(np.int64), matrix.col.astype(np.int64)
-        dx = position[i] - self.points[b]
-        return i, np.sqrt(np.einsum("ij,ij->i", dx, dx)), dx
-
-    def density_pressure(self, state, params, workspace) -> None:
-        from .kernels import get_kernel
-
-        self.inner.density_pressure(state, params, workspace)
-        kernel = get_kernel(params.kernel)
-        i, r, dx = self._pairs = self._boundary_pairs(state.position, params.support_radius)
-        state.density += self.psi * np.bincount(i, weights=kernel.w(r, params.support_radius),
-                                                minlength=state.count)
-        state.pressure[:] = params.stiffness * (state.density - params.rest_density)
-
-    def forces(self, state, params, workspace) -> None:
-        from .kernels import get_kernel
-
-        self.inner.forces(state, params, workspace)
-        i, r, dx = self._pairs
-        kernel = get_kernel(params.kernel)
-        rho, p = state.density[i], state.pressure[i]
-        if self.mode == "hydrostatic":
-            p_b = p - rho * (dx @ np.asarray(params.gravity))      # P_i + rho_i g . (x_b - x_i)
+    lines = text.splitlines()
+    for dotted, value in settings.items():
+        section, _, key = dotted.partition(".")
+        if not section or not key or "." in key or section == "body":
+            raise ValidationError(f"--set wants SECTION.KEY=VALUE for a key of [case], [fluid], [domain], "
+                                  f"[time], [output] or [terrain], got {dotted!r}")
+        value_text = value if _toml_value(value) != value or value.startswith('"') else f'"{value}"'
+        header = next((k for k, line in enumerate(lines) if re.match(rf"^\s*\[{re.escape(section)}\]", line)),
+                      None)
+        if header is None:
+            lines += ["", f"[{section}]", f"{key} = {value_text}"]
+            continue
+        stop = next((k for k in range(header + 1, len(lines)) if re.match(r"^\s*\[", lines[k])), len(lines))
+        found = [k for k in range(header + 1, stop) if re.match(rf"^\s*{re.escape(key)}\s*=", lines[k])]
+        if found:
+            lines[found[0]] = f"{key} = {value_text}   # set by sph validate variant"
         else:
-            p_b = 0.0
-        coeff = (-self.psi * self.factor * (p + p_b) / (2.0 * rho * rho)
-                 * kernel.grad_factor(r, params.support_radius))
-        for axis in range(3):
-            state.acceleration[:, axis] += np.bincount(i, weights=coeff * dx[:, axis], minlength=state.count)
+            lines.insert(header + 1, f"{key} = {value_text}   # set by sph validate variant")
+    return "\n".join(lines) + "\n"
 
 
-class FullGradientBackend:
-    """Any backend with the pressure force of Monaghan (1992), a_i = -sum_j m (P_i/rho_i^2 + P_j/rho_j^2) grad W_ij.
-
-    Why: the solver's force -sum_j m (P_i + P_j) / (2 rho_i rho_j) grad W_ij (Mueller et al. 2003) is half of
-    the SPH pressure gradient. With P linear in z on a lattice, sum_j V_j P_i grad W_ij vanishes and
-    sum_j V_j P_j grad W_ij = grad P, so the force is grad P / (2 rho) (0.51 grad P / rho measured on the R = 2 s
-    lattice): a column at rest then needs P = 2 rho0 g d, and the stiffness acts as k/2 (c = sqrt(k/2)).
-    For rho_i = rho_j the Monaghan form is the same pair term without the 1/2, so this wrapper doubles P for
-    the force stage and restores it after; it is one element-wise operation each way, for any backend.
-    """
-
-    variant = "full-gradient"
-
-    def __init__(self, inner):
-        self.inner = inner
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def device_name(self) -> str:
-        return f"{self.inner.device_name()} + variant {self.variant} (Monaghan pressure force)"
-
-    def forces(self, state, params, workspace) -> None:
-        xp = self.inner.xp
-        with _on_backend_stream(self.inner):
-            xp.multiply(state.pressure, 2.0, out=state.pressure)
-        self.inner.forces(state, params, workspace)
-        with _on_backend_stream(self.inner):
-            xp.multiply(state.pressure, 0.5, out=state.pressure)
-
-
-VARIANTS = {"pressure-clamp": PressureClampBackend, "boundary-particles": BoundaryParticleBackend,
-            "boundary-hydrostatic": BoundaryParticleBackend, "full-gradient": FullGradientBackend}
-
-
-def with_variants(backend, names, case: Case):
-    """``backend`` wrapped in the named variants: the full gradient innermost (so that it doubles the
-    fluid's pair term only; the boundary term takes its factor itself), then boundary particles, then the
-    clamp outermost (so that it sees the completed density)."""
-    names = set(names)
-    unknown = names - set(VARIANTS)
-    if unknown:
-        raise ValidationError(f"unknown variant(s) {sorted(unknown)}; expected: {', '.join(VARIANTS)}")
-    if "full-gradient" in names:
-        backend = FullGradientBackend(backend)
-    if "boundary-particles" in names and "boundary-hydrostatic" in names:
-        raise ValidationError("choose one of the variants boundary-particles and boundary-hydrostatic")
-    for name, mode in (("boundary-particles", "akinci"), ("boundary-hydrostatic", "hydrostatic")):
-        if name in names:
-            backend = BoundaryParticleBackend(backend, case, full_gradient="full-gradient" in names, mode=mode)
-    if "pressure-clamp" in names:
-        backend = PressureClampBackend(backend)
-    return backend
+def case_variant(case_path: Path, settings: dict[str, str], out_dir: Path) -> Case:
+    """Write ``case_path`` with ``settings`` applied as ``out_dir/case.toml`` and load it (relative paths
+    resolve against the original case's folder). Errors in a setting are the case loader's CaseError."""
+    case_path = Path(case_path)
+    if not case_path.is_file():
+        raise ValidationError(f"case file not found: {case_path}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    copy = out_dir / "case.toml"
+    copy.write_text(case_text_with_settings(case_path.read_text(encoding="utf-8"), settings), encoding="utf-8")
+    return load_case(copy, base=case_path.parent)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -23,8 +23,8 @@ from sph.io.vtk import write_frame
 from sph.run import run_case
 from sph.state import ParticleState
 from sph.validate import (
-    DamBreakGeometry, TankGeometry, boundary_lattice, free_surface, open_run, surge_front, validate_dam_break,
-    validate_hydrostatic, with_variants,
+    DamBreakGeometry, TankGeometry, case_text_with_settings, case_variant, free_surface, open_run, surge_front,
+    validate_dam_break, validate_hydrostatic,
 )
 
 REPO = Path(__file__).resolve().parent.parent
@@ -160,47 +160,22 @@ def test_free_surface_ignores_strays():
     assert free_surface(splashed, layers=20, spacing=s) == pytest.approx(0.1, abs=s / 50)
 
 
-def test_boundary_lattice_completes_the_density_at_the_walls():
-    """With the boundary-particle variant, a rest lattice in a closed box has the bulk's density in every
-    layer, walls and corners included (without it the first layer has 0.85 rho0)."""
+def test_pressure_force_options_on_a_lattice():
+    """On a rest lattice with P linear in z, the paper's Mueller force is 0.51 grad P / rho, half the SPH
+    gradient; Monaghan's form (``fluid.pressure_force = "monaghan"``, the shipped validation cases) gives
+    1.02 (the lattice's discretisation error). Neither stage changes P."""
     from sph.config import case_from_dict
     from sph.solver import Solver
 
-    document = {"fluid": {"spacing": 0.005, "stiffness": 100.0, "viscosity": 0.0, "support_radius": 0.01},
-                "body": [{"shape": "box", "min": [0.0, 0.0, 0.0], "max": [0.04, 0.03, 0.05]}],
-                "domain": {"min": [0.0, 0.0, 0.0], "max": [0.04, 0.03, 0.05]},
-                "time": {"dt": 1e-4, "end": 0.01}, "output": {"interval": 0.01}}
-    case = case_from_dict(document)
-    plain = Solver(case, get_backend("numpy"))
-    plain.refresh_fields()
-    assert plain.host_state().density.min() < 0.7 * 1000.0          # a corner: three walls missing
-    solver = Solver(case, with_variants(get_backend("numpy"), ["boundary-particles"], case))
-    solver.refresh_fields()
-    rho = solver.host_state().density
-    np.testing.assert_allclose(rho, 999.97, atol=0.01)
-    # The shell is one support radius thick and lies outside the box.
-    b = boundary_lattice(case.domain.min, case.domain.max, 0.005, 0.01)
-    outside = np.any((b < 0) | (b > np.array(case.domain.max)), axis=1)
-    assert outside.all() and len(b) > 0
-
-
-def test_full_gradient_variant_doubles_the_pressure_force_only():
-    """On a rest lattice with P linear in z the solver's force is 0.51 grad P / rho, half the SPH gradient;
-    the full-gradient variant gives 1.02 (the lattice's discretisation error) and leaves P as it was."""
-    from sph.config import case_from_dict
-    from sph.solver import Solver
-
-    document = {"fluid": {"spacing": 0.005, "stiffness": 100.0, "viscosity": 0.0, "support_radius": 0.01,
-                          "gravity": [0.0, 0.0, 0.0]},
-                "body": [{"shape": "box", "min": [0.0, 0.0, 0.0], "max": [0.08, 0.08, 0.08]}],
-                "domain": {"min": [0.0, 0.0, 0.0], "max": [0.08, 0.08, 0.08]},
-                "time": {"dt": 1e-4, "end": 0.01}, "output": {"interval": 0.01}}
-    case = case_from_dict(document)
-    ratios = []
-    for variants in ([], ["full-gradient"]):
-        backend = with_variants(get_backend("numpy"), variants, case)
-        solver = Solver(case, backend)
-        st, w, p = solver.state, solver.workspace, solver.params
+    ratios = {}
+    for form in ("muller", "monaghan"):
+        document = {"fluid": {"spacing": 0.005, "stiffness": 100.0, "viscosity": 0.0, "support_radius": 0.01,
+                              "gravity": [0.0, 0.0, 0.0], "pressure_force": form, "negative_pressure": "keep"},
+                    "body": [{"shape": "box", "min": [0.0, 0.0, 0.0], "max": [0.08, 0.08, 0.08]}],
+                    "domain": {"min": [0.0, 0.0, 0.0], "max": [0.08, 0.08, 0.08], "boundary": "reflect"},
+                    "time": {"dt": 1e-4, "end": 0.01}, "output": {"interval": 0.01}}
+        solver = Solver(case_from_dict(document), get_backend("numpy"))
+        backend, st, w, p = solver.backend, solver.state, solver.workspace, solver.params
         backend.build_grid(st, solver.grid, w)
         backend.density_pressure(st, p, w)
         G = 9810.0
@@ -209,9 +184,29 @@ def test_full_gradient_variant_doubles_the_pressure_force_only():
         backend.forces(st, p, w)
         np.testing.assert_array_equal(st.pressure, before)
         bulk = np.all((st.position > 0.025) & (st.position < 0.055), axis=1)
-        ratios.append(float(np.mean(st.acceleration[bulk, 2] * st.density[bulk] / G)))
-    assert ratios[0] == pytest.approx(0.51, abs=0.005)
-    assert ratios[1] == pytest.approx(2 * ratios[0], rel=1e-12)
+        ratios[form] = float(np.mean(st.acceleration[bulk, 2] * st.density[bulk] / G))
+    assert ratios["muller"] == pytest.approx(0.51, abs=0.005)
+    assert ratios["monaghan"] == pytest.approx(2 * ratios["muller"], rel=1e-3)
+
+
+def test_case_variant_sets_keys_and_keeps_the_rest(tmp_path):
+    """``sph validate variant --set``: the edited case has the new values, every other key as before, and
+    a bad value is the loader's message naming the key."""
+    from sph.errors import CaseError
+
+    shipped = REPO / "cases" / "dam_break.toml"
+    case = case_variant(shipped, {"domain.boundary": "reflect", "fluid.pressure_force": '"muller"',
+                                  "time.end": "0.05", "fluid.gravity": "[0.0, 0.0, 0.0]"}, tmp_path / "v")
+    original = load_case(shipped)
+    assert (case.domain.boundary, case.fluid.pressure_force, case.time.end, case.fluid.gravity) == (
+        "reflect", "muller", 0.05, (0.0, 0.0, 0.0))
+    assert case.fluid.negative_pressure == original.fluid.negative_pressure == "clamp"
+    assert case.bodies == original.bodies and case.domain.max == original.domain.max
+    assert (tmp_path / "v" / "case.toml").is_file()
+    text = case_text_with_settings("[fluid]\nstiffness = 1.0\n", {"time.dt": "1e-4"})
+    assert "[time]\ndt = 1e-4" in text
+    with pytest.raises(CaseError, match="domain.boundary"):
+        case_variant(shipped, {"domain.boundary": "mirror"}, tmp_path / "w")
 
 
 def test_plots_are_written_and_a_missing_matplotlib_is_one_clear_error(tmp_path, monkeypatch, capsys):
@@ -238,12 +233,14 @@ def test_validate_reports_a_folder_that_is_not_a_run(tmp_path, capsys):
 # ---------------------------------------------------------------------------------------------------------
 # Small versions of the shipped cases, run on the NumPy backend.
 #
-# The shipped solver has no boundary particles, a pressure force that is half the SPH gradient and no
-# pressure clamp (docs/validation.md measures each). Where it misses a physical bound, the test says so
-# with a strict xfail: it turns into a failure, to be removed, once the solver is fixed. The same bounds are
-# checked on the proposed variants (sph/validate.py), which meet them.
+# The shipped validation cases name Monaghan's pressure force, the clamp of negative pressures and boundary
+# particles on the walls. Each is held to physical bounds; the same case with the paper's forms (Mueller's
+# force, which is half the pressure gradient, the unclamped EOS and bare walls) or with bare walls alone is
+# run beside it where it shows what the option fixes: those tests assert that the bound is missed, so that
+# the bounds are seen to discriminate. One strict xfail records the problem that remains.
 
-PROPOSED = ["boundary-particles", "full-gradient", "pressure-clamp"]
+PAPER = {"fluid.pressure_force": "muller", "fluid.negative_pressure": "keep", "domain.boundary": "reflect"}
+REFLECT = {"domain.boundary": "reflect"}
 
 
 def small_case_file(folder: Path, shipped: str, values: dict[str, str]) -> Path:
@@ -261,11 +258,11 @@ def small_case_file(folder: Path, shipped: str, values: dict[str, str]) -> Path:
     return path
 
 
-def run_small(folder: Path, case_file: Path, variants=()) -> Path:
-    case = load_case(case_file)
-    backend = with_variants(get_backend("numpy", "float64"), variants, case)
-    out = folder / ("run_" + ("_".join(variants) or "shipped"))
-    run_case(case, backend, out, progress=False)
+def run_small(folder: Path, case_file: Path, name: str, settings=None) -> Path:
+    """Run ``case_file`` (with ``settings`` applied, as ``sph validate variant --set`` does) into folder/name."""
+    out = folder / name
+    case = case_variant(case_file, settings, out) if settings else load_case(case_file)
+    run_case(case, get_backend("numpy", "float64"), out, progress=False)
     return out
 
 
@@ -278,37 +275,37 @@ DAM_SMALL = {"spacing": "0.00714375", "support_radius": "0.0142875", "dt": "8.5e
 def dam_small(tmp_path_factory):
     folder = tmp_path_factory.mktemp("dam")
     case_file = small_case_file(folder, "dam_break.toml", DAM_SMALL)
-    return {name: validate_dam_break(open_run(run_small(folder, case_file, variants))).summary
-            for name, variants in (("shipped", ()), ("proposed", PROPOSED))}
+    return {name: validate_dam_break(open_run(run_small(folder, case_file, name, settings))).summary
+            for name, settings in (("shipped", None), ("paper", PAPER))}
 
 
 def test_small_dam_break_front_is_below_ritter_and_moving(dam_small):
-    """The shipped solver at a/8: the front stays below Ritter's shallow-water front Z = 1 + 2T (a solver that
-    creates energy crosses it) and has passed Z = 2 by T = 2 (3.83 measured; too weak a pressure force, 0.1 x,
-    gives 1.9; mu = 5 Pa s gives 1.75)."""
+    """The shipped case at a/8: the front stays below Ritter's shallow-water front Z = 1 + 2T (a solver that
+    creates energy crosses it) and has passed Z = 2 by T = 2 (Z(2) = 3.11 measured; the paper's forms give
+    3.84, driven by the energy their tension releases)."""
     s = dam_small["shipped"]
     assert s["max_Z_minus_ritter"] <= 0.05
-    assert 2.0 <= s["Z_at_T"]["2"] <= 5.0
+    assert 2.6 <= s["Z_at_T"]["2"] <= 3.6
 
 
-@pytest.mark.xfail(strict=True, reason="no pressure clamp: the tension of the free-surface layers (P = -0.15 k "
-                   "rho0) releases several times the column's potential energy (docs/validation.md)")
 def test_small_dam_break_kinetic_energy_stays_below_the_released_potential_energy(dam_small):
-    assert dam_small["shipped"]["energy_excess_max_over_column_PE"] <= 0.15
+    """Walls and viscosity only remove energy, so the kinetic energy can never exceed the potential energy
+    released. With the paper's forms the tension of the free-surface layers (P = -0.15 k rho0) releases 5.2 x
+    the column's potential energy; the shipped case keeps the excess below 0.3 of it (0.14 measured; the
+    strict xfail below holds it to 0.05)."""
+    assert dam_small["paper"]["energy_excess_max_over_column_PE"] > 1.0
+    assert dam_small["shipped"]["energy_excess_max_over_column_PE"] < 0.3
 
 
-def test_small_dam_break_with_the_proposed_changes(dam_small):
-    """Boundary particles (Akinci's force), the full pressure gradient and the clamp: the kinetic energy never
-    exceeds the potential energy released (within 5 % of the column's potential energy; 0 measured), the
-    front stays below Ritter, and Z(T = 2) = 2.47 as measured at this resolution (2.55 at a/20)."""
-    s = dam_small["proposed"]
-    assert s["energy_excess_max_over_column_PE"] <= 0.05
-    assert s["max_Z_minus_ritter"] <= 0.05
-    assert 2.2 <= s["Z_at_T"]["2"] <= 2.9
+@pytest.mark.xfail(strict=True, reason="the boundary volumes V_b = 1 / sum_b' W_bb' of a shell of full lattice "
+                   "layers come out s^3 / 0.85, so the wall layers start at 1.026 rho0 (1.05 at edges) and "
+                   "store 0.026 k rho0 of pressure; at a/8 half the particles are in a wall layer and the "
+                   "release is 0.14 of the column's potential energy (docs/validation.md)")
+def test_small_dam_break_energy_bound_is_met_within_five_percent(dam_small):
+    assert dam_small["shipped"]["energy_excess_max_over_column_PE"] <= 0.05
 
 
 # 30 x 30 mm tank, 80 mm of water at s = 5 mm: 6 x 6 x 16 = 576 particles, settled over 0.3 s.
-
 
 
 @pytest.fixture(scope="module")
@@ -324,63 +321,61 @@ def tank_small(tmp_path_factory):
     case_file = folder / "hydrostatic.toml"
     case_file.write_text(text)
     results = {}
-    for name, variants, margin in (("shipped", (), None), ("proposed", PROPOSED, 0.0)):
-        run = open_run(run_small(folder, case_file, variants))
-        results[name] = validate_hydrostatic(run, side_margin=margin).summary
+    for name, settings in (("shipped", None), ("reflect", REFLECT)):
+        run = open_run(run_small(folder, case_file, name, settings))
+        results[name] = validate_hydrostatic(run, side_margin=0.0).summary
     return results
 
 
 def test_small_tank_kinetic_energy_decays(tank_small):
+    assert tank_small["shipped"]["kinetic_energy_final_over_peak"] < 0.1
+
+
+def test_small_tank_pressure_and_density_follow_the_hydrostatic_profile(tank_small):
+    """2R below the surface and above the floor, the side-wall layers included (the tank is only 6 particles
+    wide): the pressure slope within 15 % of rho0 g (1.12 measured; the paper's Mueller force needs 1.96),
+    the mean pressure error within 15 % of rho0 g H (+9.8 %), the density on the EOS profile within 0.2 %
+    (+0.08 %) and the floor layer's density within 1 % of the exact profile (1.0035). The full tank
+    (docs/validation.md) gives a slope of 0.990."""
     s = tank_small["shipped"]
-    assert s["kinetic_energy_final_over_peak"] < 0.05
+    assert s["pressure_slope_over_rho0_g"] == pytest.approx(1.0, abs=0.15)
+    assert abs(s["pressure_error_mean_over_rho0gH"]) < 0.15
+    assert abs(s["density_error_mean_over_rho0"]) < 0.002
+    assert s["floor_layer_density_over_exact"] == pytest.approx(1.0, abs=0.01)
 
 
-@pytest.mark.xfail(strict=True, reason="box walls without boundary particles: the wall and surface layers "
-                   "pack until their deficient density sum reaches rho0; the column sinks by a third")
 def test_small_tank_surface_stays_where_the_eos_puts_it(tank_small):
-    s = tank_small["shipped"]
-    expected = 0.08 - s["surface_sink_expected_m"]
-    assert abs(s["surface_settled_mean_m"] - expected) < 0.2 * s["spacing_m"]
+    """With boundary particles the surface settles within s/2 of where the EOS compression puts it
+    (0.28 s above it measured: the walls' extra pressure holds the fluid off them); with bare walls the wall
+    and surface layers pack until their deficient density sums reach rho0 and the column sinks by more than
+    a spacing (5.9 s)."""
+    for name in ("shipped", "reflect"):
+        s = tank_small[name]
+        offset = (s["surface_settled_mean_m"] - (0.08 - s["surface_sink_expected_m"])) / s["spacing_m"]
+        if name == "shipped":
+            assert abs(offset) < 0.5
+        else:
+            assert offset < -1.0
 
 
-@pytest.mark.xfail(strict=True, reason="the pressure force (P_i + P_j)/2 is half the SPH gradient: the floor "
-                   "carries about 2 rho0 g d (docs/validation.md)")
+@pytest.mark.xfail(strict=True, reason="the boundary volumes V_b = 1 / sum_b' W_bb' of a shell of full lattice "
+                   "layers come out s^3 / 0.85, so a fluid particle at rest beside a wall sums 1.026 rho0 and the "
+                   "first layer carries about 1.5 x the exact pressure (1.2 in the full tank) (docs/validation.md)")
 def test_small_tank_floor_pressure_is_the_weight_of_the_water(tank_small):
     assert tank_small["shipped"]["floor_layer_pressure_over_exact"] == pytest.approx(1.0, abs=0.1)
 
 
-def test_small_tank_with_the_proposed_changes(tank_small):
-    """Boundary particles (Akinci's force), the full gradient and the clamp: pressure slope within 5 % of
-    rho0 g (1.001 measured), density on the EOS profile, the floor layer's density within 1 % (1.003), the
-    surface within s/2 of where the EOS compression puts it (s/4 measured) and the kinetic energy decaying."""
-    s = tank_small["proposed"]
-    assert s["pressure_slope_over_rho0_g"] == pytest.approx(1.0, abs=0.05)
-    assert abs(s["pressure_error_mean_over_rho0gH"]) < 0.04
-    assert abs(s["density_error_mean_over_rho0"]) < 0.002
-    assert s["floor_layer_density_over_exact"] == pytest.approx(1.0, abs=0.01)
-    expected = 0.08 - s["surface_sink_expected_m"]
-    assert abs(s["surface_settled_mean_m"] - expected) < 0.5 * s["spacing_m"]
-    assert s["kinetic_energy_final_over_peak"] < 0.3
-
-
-@pytest.mark.xfail(strict=True, reason="Akinci's wall force is the energy-conserving one, half the push of a "
-                   "mirrored fluid layer: the first layer compresses and carries 1.4-1.8 x the exact pressure "
-                   "(the boundary-hydrostatic variant fixes it but does work on a flow; docs/validation.md)")
-def test_small_tank_floor_pressure_with_the_proposed_changes(tank_small):
-    assert tank_small["proposed"]["floor_layer_pressure_over_exact"] == pytest.approx(1.0, abs=0.1)
-
-
-def test_element_wise_variants_agree_on_every_backend(backend_name, tmp_path):
-    """The clamp and the full gradient wrap any backend (on the GPU they land in its CUDA graphs): 400 steps of
-    the small dam break (past the 27 ms in which the column falls the s/2 between its lowest layer and the
+def test_pressure_options_agree_on_every_backend(backend_name, tmp_path):
+    """Monaghan's force and the clamp on every backend (the GPU's kernel flags): 400 steps of the small dam
+    break with bare walls (past the 27 ms in which the column falls the s/2 between its lowest layer and the
     floor) agree with the NumPy reference, and no pressure is negative."""
     from sph.solver import Solver
 
-    case = load_case(small_case_file(tmp_path, "dam_break.toml", DAM_SMALL))
-    variants = ["pressure-clamp", "full-gradient"]
+    case = load_case(small_case_file(tmp_path, "dam_break.toml", {**DAM_SMALL, "boundary": '"reflect"'}))
+    assert (case.fluid.pressure_force, case.fluid.negative_pressure) == ("monaghan", "clamp")
     states = []
     for name in ("numpy", backend_name):
-        solver = Solver(case, with_variants(get_backend(name, "float64"), variants, case))
+        solver = Solver(case, get_backend(name, "float64"))
         solver.advance(400)
         solver.refresh_fields()
         states.append(solver.host_state().sorted_by_id())

@@ -3,6 +3,8 @@ solutions no one here wrote (sph/validate.py says which, and how).
 
 Each reads the frames and the case.toml of a run folder written by ``sph run`` on any backend, writes CSV
 tables and a JSON summary into ``RUN_DIR/validation`` (or ``--out``) and a PNG plot unless ``--no-plot``.
+``sph validate variant CASE --set SECTION.KEY=VALUE ... --out DIR`` runs a case with some keys set otherwise
+(one solver option against another on the same set-up).
 """
 
 from __future__ import annotations
@@ -46,16 +48,15 @@ def add_arguments(parser) -> None:
     tank.set_defaults(validation_main=_hydrostatic)
 
     variant = sub.add_parser(
-        "variant", help="run a case with a proposed solver change, to measure it (docs/validation.md)",
-        description="Run a case like 'sph run', with a proposed change wrapped around the backend's stages; "
-                    "the run folder can then be validated like any other.")
+        "variant", help="run a case with some keys set otherwise, to measure one solver option "
+                        "(docs/validation.md)",
+        description="Run a case like 'sph run', with keys of the case file set otherwise (--set); the edited "
+                    "case is written into the output folder as case.toml, and the run folder can then be "
+                    "validated like any other. Example: --set domain.boundary=reflect "
+                    "--set fluid.pressure_force=muller --set fluid.negative_pressure=keep (the paper's form).")
     variant.add_argument("case", type=Path, help="the case file (TOML)")
-    variant.add_argument("--variant", required=True, action="append",
-                         choices=("pressure-clamp", "boundary-particles", "boundary-hydrostatic", "full-gradient"),
-                         help="pressure-clamp: P = max(0, k (rho - rho0)); boundary-particles: the box walls as "
-                         "fixed particles with Akinci's pressure force (NumPy only); boundary-hydrostatic: the "
-                         "same with the wall pressure extrapolated hydrostatically; full-gradient: Monaghan's "
-                         "pressure force, without the 1/2 of (P_i + P_j)/2; may repeat")
+    variant.add_argument("--set", dest="settings", required=True, action="append", metavar="SECTION.KEY=VALUE",
+                         help="a key of the case set to a TOML value (a bare word is a string); may repeat")
     variant.add_argument("--backend", choices=("auto", "numpy", "cupy"), default="auto")
     variant.add_argument("--dtype", choices=("float32", "float64"), default=None)
     variant.add_argument("--out", type=Path, required=True, help="output folder")
@@ -83,13 +84,18 @@ def _variant(args) -> int:
 
     from backends import get_backend
 
-    from ..config import load_case
     from ..run import run_case, summary_text
-    from ..validate import with_variants
+    from ..validate import case_variant
 
-    case = load_case(args.case)
-    backend = with_variants(get_backend(args.backend, args.dtype), args.variant, case)
-    summary = run_case(case, backend, args.out, t_end=args.t_end, progress=sys.stderr.isatty())
+    settings = {}
+    for item in args.settings:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise SphError(f"--set wants SECTION.KEY=VALUE, got {item!r}")
+        settings[key.strip()] = value.strip()
+    case = case_variant(args.case, settings, args.out)
+    summary = run_case(case, get_backend(args.backend, args.dtype), args.out, t_end=args.t_end,
+                       progress=sys.stderr.isatty())
     print(summary_text(summary))
     return 0
 
