@@ -114,8 +114,9 @@ def test_program_text_inlines_each_header_once():
 # The neighbour search against brute force.
 
 
-@pytest.mark.parametrize("layout", [{}, {"packed": True}, {"x_window": True}, {"x_window": True, "packed": True}],
-                         ids=["plain", "packed", "x-window", "x-window-packed"])
+@pytest.mark.parametrize("layout", [{}, {"packed": True}, {"x_window": True}, {"x_window": True, "packed": True},
+                                    {"compact": True}, {"compact": True, "x_window": True, "packed": True}],
+                         ids=["plain", "packed", "x-window", "x-window-packed", "compact", "compact-x-window-packed"])
 @pytest.mark.parametrize("reorder", [True, False])
 def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
     """Random points with clusters, points on cell faces and on the far corner: every row's neighbour set
@@ -238,9 +239,10 @@ def test_each_stage_on_identical_inputs(make_backend, cases_dir, dtype):
 
 @pytest.mark.parametrize("options", [{}, {"fast_math": False, "flat_runs": False, "reorder": False},
                                      {"packed": True}, {"packed": True, "reorder": False},
-                                     {"x_window": True}, {"x_window": True, "packed": True, "reorder": False}],
+                                     {"x_window": True}, {"x_window": True, "packed": True, "reorder": False},
+                                     {"compact": True, "packed": True, "x_window": True}],
                          ids=["default", "exact-nested-unordered", "packed", "packed-unordered", "x-window",
-                              "x-window-packed-unordered"])
+                              "x-window-packed-unordered", "compact-packed-x-window"])
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_one_step_and_n_steps_within_bounds(make_backend, cases_dir, dtype, options):
     """sph compare's check: after 1 and after 30 steps, every quantity within its bound."""
@@ -376,7 +378,8 @@ def test_runs_are_repeatable(make_backend, cases_dir):
 
 
 @pytest.mark.parametrize("option", [{"flat_runs": True}, {"prune_rows": True}, {"direct_loop": True},
-                                    {"block": 64}, {"packed": True}, {"x_window": True}],
+                                    {"block": 64}, {"packed": True}, {"x_window": True}, {"compact": True},
+                                    {"compact": True, "block": 1024}],
                          ids=lambda o: next(iter(o)))
 def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
     """Row pruning, the loop's shape and the block size visit the same neighbours in the same order: the
@@ -395,7 +398,8 @@ def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
         finals.append(by_id(backend, solver.state))
     # The x window visits the same neighbours in another order (sorted by x inside each cell): other sums.
     if ("x_window" in option or
-            ("direct_loop" in option or "packed" in option) and "emulated" not in backend.device_name()):
+            ("direct_loop" in option or "packed" in option or "compact" in option)
+            and "emulated" not in backend.device_name()):
         probe = Solver(case, NumpyBackend("float32"), state=host)
         probe.advance(1)
         bounds = one_step_bounds(probe, "float32", host.velocity).after(steps)
@@ -422,7 +426,8 @@ def _boundary_case(cases_dir, name="hydrostatic.toml"):
     return with_changes(case, fluid=fluid, domain=dataclasses.replace(case.domain, boundary="particles"))
 
 
-@pytest.mark.parametrize("layout", [{}, {"packed": True, "x_window": True}], ids=["plain", "packed-x-window"])
+@pytest.mark.parametrize("layout", [{}, {"packed": True, "x_window": True, "compact": True}],
+                         ids=["plain", "packed-x-window-compact"])
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_boundary_particles_within_bounds(make_backend, cases_dir, dtype, layout):
     """The hydrostatic tank lined with boundary particles, stirred so that fluid particles press on every wall:

@@ -167,7 +167,7 @@ class CupyBackend:
     def __init__(self, dtype: str = "float32", *, reorder: bool = True, graphs: bool = True,
                  fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = False,
                  direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
-                 device=None):
+                 compact: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -185,8 +185,9 @@ class CupyBackend:
         self.direct_loop = bool(direct_loop)
         self.packed = bool(packed)
         self.x_window = bool(x_window)
-        if self.x_window and self.flat_runs:
-            raise ValueError("x_window works on the nested row loops: not with flat_runs")
+        self.compact = bool(compact)
+        if (self.x_window or self.compact) and self.flat_runs:
+            raise ValueError("x_window and compact work on the nested row loops: not with flat_runs")
         if int(block) not in (32, 64, 128, 256, 512, 1024):
             raise ValueError(f"block must be a power of two from 32 to 1024, got {block}")
         self.block = int(block)
@@ -204,7 +205,7 @@ class CupyBackend:
     def options(self) -> dict:
         return {"reorder": self.reorder, "graphs": self.graphs, "fast_math": self.fast_math,
                 "flat_runs": self.flat_runs, "prune_rows": self.prune_rows, "direct_loop": self.direct_loop,
-                "block": self.block, "packed": self.packed, "x_window": self.x_window}
+                "block": self.block, "packed": self.packed, "x_window": self.x_window, "compact": self.compact}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -351,7 +352,9 @@ class CupyBackend:
         kernels = self._kernel_sets.get(kernel_id)
         if kernels is None:
             defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs, "SPH_PACKED": self.packed,
-                       "SPH_X_WINDOW": self.x_window,
+                       "SPH_X_WINDOW": self.x_window, "SPH_COMPACT": self.compact, "SPH_BLOCK": self.block,
+                       # 48 KiB of static shared memory at most: 32 rows per thread up to 384 threads
+                       "SPH_COMPACT_CAPACITY": min(32, 12288 // self.block),
                        "SPH_PRUNE_ROWS": self.prune_rows, "SPH_DIRECT_LOOP": self.direct_loop}
             kernels = self._kernel_sets[kernel_id] = KernelSet(self.device, self.dtype, kernel_id, defines,
                                                                self.block)
@@ -435,7 +438,7 @@ class CupyBackend:
         n = state.count
         x, v, _, _ = self._arrays(state)
         with self.device.context():
-            k("integrate", 3 * n, x, v, state.acceleration, n, params.dt)
+            k("integrate", n if self.packed else 3 * n, x, v, state.acceleration, n, params.dt)
 
     def collide(self, state: ParticleState, params: Parameters, terrain) -> None:
         self._note(state)

@@ -36,6 +36,7 @@ static sph_dim3 threadIdx, blockIdx, blockDim, gridDim;
 #define __global__
 #define __device__
 #define __forceinline__ inline
+#define __shared__ static
 static inline int atomicAdd(int* address, int value) { int old = *address; *address += value; return old; }
 static inline int atomicSub(int* address, int value) { int old = *address; *address -= value; return old; }
 static inline float __fdividef(float a, float b) { return a / b; }

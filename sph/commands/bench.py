@@ -29,13 +29,14 @@ def add_arguments(parser) -> None:
                         help="case to scale (default cases/sphere_on_terrain.toml, else sphere_in_box.toml)")
     parser.add_argument("--seconds", type=float, default=1.0, help="stepping time to measure per count (s)")
     parser.add_argument("--option", action="append", default=[], metavar="NAME=0|1",
-                        help="GPU backend option (reorder, graphs, fast_math, flat_runs, prune_rows, direct_loop, packed, x_window =0|1; "
+                        help="GPU backend option (reorder, graphs, fast_math, flat_runs, prune_rows, direct_loop, packed, x_window, compact =0|1; "
                              "block=THREADS), to measure one optimisation at a time")
     parser.add_argument("--json", type=Path, default=None, help="write the records as JSON")
     parser.add_argument("--plot", type=Path, default=None, help="write iterations/s against particles (PNG)")
 
 
-OPTIONS = ("reorder", "graphs", "fast_math", "flat_runs", "prune_rows", "direct_loop", "packed", "x_window", "block")  # CupyBackend's
+OPTIONS = ("reorder", "graphs", "fast_math", "flat_runs", "prune_rows", "direct_loop", "packed", "x_window", "compact",
+           "block")  # CupyBackend's
 
 
 def _options(items) -> dict:

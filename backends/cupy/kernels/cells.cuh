@@ -56,6 +56,16 @@ SPH_INLINE void load_candidate(const T* SPH_RESTRICT pos, int j, T& x, T& y, T& 
 #endif
 }
 
+#if SPH_COMPACT
+// The neighbours found by one thread, buffered before the pair terms run: [SPH_COMPACT_CAPACITY][SPH_BLOCK]
+// ints of shared memory, entry q of thread t at q * SPH_BLOCK + t (so a warp's 32 threads always hit 32
+// different banks, whatever their own q). One array for the whole program (a plain function's static).
+SPH_INLINE int* compact_buffer() {
+    __shared__ int buffer[SPH_COMPACT_CAPACITY * SPH_BLOCK];
+    return buffer;
+}
+#endif
+
 template <int MODE, typename T, typename Body>
 SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
                                    const int* SPH_RESTRICT start, const GridSpec<T>& g, T xi, T yi, T zi,
@@ -100,6 +110,36 @@ SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RES
     const T below_z = zi - (g.origin_z + T(iz) * g.cell_size), above_z = g.origin_z + T(iz + 1) * g.cell_size - zi;
     const T prune2 = radius2 * T(1.0001);
 #endif
+#if SPH_COMPACT
+    // Two phases: the candidate loop only notes each neighbour's row; the pair terms (body) then run over
+    // the ~26 noted rows, where the threads of a warp are nearly all busy, instead of inside the candidate
+    // loop, where a warp steps through body whenever any of its 32 threads has a neighbour (about 1 in 5
+    // candidates is one, so body ran for nearly every candidate with few threads active). Same neighbours,
+    // same order; position and r2 are recomputed by the same expressions.
+    int* const buffer = compact_buffer();
+    const int lane = static_cast<int>(threadIdx.x);
+    int buffered = 0;
+    auto flush = [&]() {
+        for (int q = 0; q < buffered; ++q) {
+            const int j = buffer[q * SPH_BLOCK + lane];
+            T xj, yj, zj, wj;
+            load_candidate(pos, j, xj, yj, zj, wj);
+            const T dx = xi - xj;
+            const T dy = yi - yj;
+            const T dz = zi - zj;
+            const T dx2 = dx * dx;
+            const T r2 = dx2 + dy * dy + dz * dz;
+            body(j, dx, dy, dz, r2, wj);
+        }
+        buffered = 0;
+    };
+    auto accept = [&](int j, T, T, T, T, T) {
+        buffer[buffered * SPH_BLOCK + lane] = j;
+        if (++buffered == SPH_COMPACT_CAPACITY) flush();
+    };
+#else
+    auto& accept = body;
+#endif
     for (int oz = -1; oz <= 1; ++oz) {
         const int z = iz + oz;
         if (z < 0 || z >= g.nz) continue;
@@ -133,7 +173,7 @@ SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RES
                     const T dx2 = dx * dx;
                     if (dx > T(0) && dx2 >= radius2) break;
                     const T r2 = dx2 + dy * dy + dz * dz;
-                    if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
+                    if (r2 < radius2) accept(j, dx, dy, dz, r2, wj);
                 }
             }
             const int begin = middle;
@@ -153,12 +193,16 @@ SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RES
                 if (dx < T(0) && dx2 >= radius2) break;
                 const T r2 = dx2 + dy * dy + dz * dz;
 #else
-                const T r2 = dx * dx + dy * dy + dz * dz;
+                const T dx2 = dx * dx;
+                const T r2 = dx2 + dy * dy + dz * dz;
 #endif
-                if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
+                if (r2 < radius2) accept(j, dx, dy, dz, r2, wj);
             }
         }
     }
+#if SPH_COMPACT
+    flush();
+#endif
 #endif
 }
 

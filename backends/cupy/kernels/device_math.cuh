@@ -37,6 +37,18 @@
 #ifndef SPH_X_WINDOW
 #define SPH_X_WINDOW 0
 #endif
+// SPH_COMPACT    1: the neighbour loop notes the rows of the neighbours in shared memory and runs the pair
+//                terms over them afterwards (cells.cuh), SPH_COMPACT_CAPACITY at a time; SPH_BLOCK is the
+//                launch's threads per block. 0: the pair terms run inside the candidate loop.
+#ifndef SPH_COMPACT
+#define SPH_COMPACT 0
+#endif
+#ifndef SPH_COMPACT_CAPACITY
+#define SPH_COMPACT_CAPACITY 32
+#endif
+#ifndef SPH_BLOCK
+#define SPH_BLOCK 256
+#endif
 #ifndef SPH_PRUNE_ROWS
 #define SPH_PRUNE_ROWS 0
 #endif
@@ -70,7 +82,8 @@ SPH_INLINE float sph_exp(float x) { return std::exp(x); }
 SPH_INLINE double sph_exp(double x) { return std::exp(x); }
 #endif
 
-// Four consecutive values p[0..3] of a 16-byte aligned row: one vector load on the GPU (two for double).
+// Four consecutive values p[0..3] of a 16-byte aligned row: one vector load or store on the GPU (two for
+// double).
 #ifdef __CUDACC__
 SPH_INLINE void sph_load4(const float* p, float& x, float& y, float& z, float& w) {
     const float4 v = *reinterpret_cast<const float4*>(p);
@@ -81,9 +94,22 @@ SPH_INLINE void sph_load4(const double* p, double& x, double& y, double& z, doub
     const double2 b = reinterpret_cast<const double2*>(p)[1];
     x = a.x; y = a.y; z = b.x; w = b.y;
 }
+SPH_INLINE void sph_store4(float* p, float x, float y, float z, float w) {
+    float4 v;
+    v.x = x; v.y = y; v.z = z; v.w = w;
+    *reinterpret_cast<float4*>(p) = v;
+}
+SPH_INLINE void sph_store4(double* p, double x, double y, double z, double w) {
+    double2 a, b;
+    a.x = x; a.y = y; b.x = z; b.y = w;
+    reinterpret_cast<double2*>(p)[0] = a;
+    reinterpret_cast<double2*>(p)[1] = b;
+}
 #else
 template <typename T>
 SPH_INLINE void sph_load4(const T* p, T& x, T& y, T& z, T& w) { x = p[0]; y = p[1]; z = p[2]; w = p[3]; }
+template <typename T>
+SPH_INLINE void sph_store4(T* p, T x, T y, T z, T w) { p[0] = x; p[1] = y; p[2] = z; p[3] = w; }
 #endif
 
 // a / b: exact, or the fast float32 division under SPH_FAST_MATH.

@@ -72,15 +72,21 @@ __global__ void reorder_by_cell(const int* SPH_RESTRICT slots, const int* SPH_RE
 #endif
     const int d = begin + rank;
     if (gather) {
-        pos_out[SPH_STRIDE * d] = x;
-        pos_out[SPH_STRIDE * d + 1] = y;
-        pos_out[SPH_STRIDE * d + 2] = z;
-        vel_out[SPH_STRIDE * d] = vel[SPH_STRIDE * i];
-        vel_out[SPH_STRIDE * d + 1] = vel[SPH_STRIDE * i + 1];
-        vel_out[SPH_STRIDE * d + 2] = vel[SPH_STRIDE * i + 2];
 #if SPH_PACKED
-        pos_out[4 * d + 3] = pos[4 * i + 3];  // density and pressure move with their particle (stale until
-        vel_out[4 * d + 3] = vel[4 * i + 3];  // density_pressure rewrites them)
+        // Whole rows, one vector load and store each: density and pressure move with their particle (stale
+        // until density_pressure rewrites them).
+        T a, b, e, f;
+        sph_load4(pos + 4 * i, a, b, e, f);
+        sph_store4(pos_out + 4 * d, a, b, e, f);
+        sph_load4(vel + 4 * i, a, b, e, f);
+        sph_store4(vel_out + 4 * d, a, b, e, f);
+#else
+        pos_out[3 * d] = x;
+        pos_out[3 * d + 1] = y;
+        pos_out[3 * d + 2] = z;
+        vel_out[3 * d] = vel[3 * i];
+        vel_out[3 * d + 1] = vel[3 * i + 1];
+        vel_out[3 * d + 2] = vel[3 * i + 2];
 #endif
         id_out[d] = id[i];
     } else {

@@ -136,15 +136,24 @@ template <typename T>
 __global__ void integrate(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH_RESTRICT acceleration, int n,
                           T dt) {
     const long long k = SPH_THREAD_INDEX;
-    if (k >= 3LL * n) return;
 #if SPH_PACKED
-    const long long e = k + k / 3;  // component k % 3 of row k / 3 in a 4-column array
+    // One thread per particle (n threads): its two rows as vector loads and stores, columns 3 kept.
+    if (k >= n) return;
+    T vx, vy, vz, p, x, y, z, rho;
+    sph_load4(vel + 4 * k, vx, vy, vz, p);
+    sph_load4(pos + 4 * k, x, y, z, rho);
+    vx = vx + dt * acceleration[3 * k];
+    vy = vy + dt * acceleration[3 * k + 1];
+    vz = vz + dt * acceleration[3 * k + 2];
+    sph_store4(vel + 4 * k, vx, vy, vz, p);
+    sph_store4(pos + 4 * k, x + dt * vx, y + dt * vy, z + dt * vz, rho);
 #else
-    const long long e = k;
+    // One thread per component (3 n threads).
+    if (k >= 3LL * n) return;
+    const T v = vel[k] + dt * acceleration[k];
+    vel[k] = v;
+    pos[k] = pos[k] + dt * v;
 #endif
-    const T v = vel[e] + dt * acceleration[k];
-    vel[e] = v;
-    pos[e] = pos[e] + dt * v;
 }
 
 // Walls of the domain box, axis by axis: a particle past a wall moving outwards has v <- -e v; then x is
