@@ -95,12 +95,12 @@ class FluidConfig:
     )
     gravity: Vector3 = spec((0.0, 0.0, -9.81), unit="m/s^2", doc="body acceleration", check=finite_vector)
     pressure_force: str = spec(
-        "muller", check=one_of(*PRESSURE_FORCES),
+        "monaghan", check=one_of(*PRESSURE_FORCES),
         doc="'monaghan': -m (P_i/rho_i^2 + P_j/rho_j^2) grad W, the full pressure gradient; 'muller': "
             "-m (P_i + P_j)/(2 rho_i rho_j) grad W, the paper's reading, half the gradient (docs/method.md)",
     )
     negative_pressure: str = spec(
-        "keep", check=one_of(*NEGATIVE_PRESSURE),
+        "clamp", check=one_of(*NEGATIVE_PRESSURE),
         doc="'clamp': P = max(0, k (rho - rho0)); 'keep': the paper's EOS (5), whose tension at free "
             "surfaces and walls can tear the fluid apart (docs/validation.md)",
     )

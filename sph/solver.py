@@ -47,8 +47,8 @@ class Parameters:
     domain_min: tuple[float, float, float]  # m
     domain_max: tuple[float, float, float]  # m
     wall_restitution: float     # fraction of normal speed kept at the walls
-    pressure_force: str = "muller"          # "muller" or "monaghan" (see backends/numpy_ref.py forces)
-    clamp_negative_pressure: bool = False   # P = max(0, k (rho - rho0)) when True
+    pressure_force: str = "monaghan"        # "monaghan" or "muller" (see backends/numpy_ref.py forces)
+    clamp_negative_pressure: bool = True    # P = max(0, k (rho - rho0)) when True
 
     @classmethod
     def from_case(cls, case: Case) -> "Parameters":

@@ -37,6 +37,7 @@ def test_run_writes_frames_that_read_back(tmp_path):
     np.testing.assert_allclose([float(d.get("timestep")) for d in datasets], times)
 
     n = summary["particles"]
+    clamped_somewhere = False
     for entry in series["files"]:
         mesh = meshio.read(run / entry["name"])
         assert mesh.points.shape == (n, 3)
@@ -45,7 +46,11 @@ def test_run_writes_frames_that_read_back(tmp_path):
         assert mesh.point_data["velocity"].shape == (n, 3)
         np.testing.assert_array_equal(np.sort(mesh.point_data["id"]), np.arange(n))
         rho = mesh.point_data["density"]
-        np.testing.assert_allclose(mesh.point_data["pressure"], 16.0 * (rho - 1000.0), rtol=1e-5, atol=1e-3)
+        # The default EOS clamps negative pressures: P = max(0, k (rho - rho0)).
+        expected = np.maximum(16.0 * (rho - 1000.0), 0.0)
+        np.testing.assert_allclose(mesh.point_data["pressure"], expected, rtol=1e-5, atol=1e-3)
+        clamped_somewhere = bool(np.any(rho < 1000.0)) or clamped_somewhere
+    assert clamped_somewhere  # the surface layer is below rho0: the clamp's branch was exercised
     first = meshio.read(run / series["files"][0]["name"])
     np.testing.assert_allclose(first.point_data["velocity"][:, 0], 0.1)
 

@@ -340,9 +340,13 @@ def test_signal_to_sph_run_writes_final_frame_and_checkpoint(tmp_path, signal_nu
 
 
 def test_blow_up_names_step_time_and_particles_and_keeps_the_last_good_state(tmp_path, capsys):
-    """dt ten times the Courant limit (allowed explicitly): the block explodes within a few steps."""
+    """dt ten times the Courant limit (allowed explicitly): the block explodes within a few steps.
+
+    The paper's forms (Mueller's pressure force, unclamped EOS) make the explosion fast and sure."""
     case_file = write_case(tmp_path / "blow.toml", {"time": {"dt": 0.005, "end": 0.5,
                                                              "ignore_stability_limits": True},
+                                                    "fluid": {"pressure_force": "muller",
+                                                              "negative_pressure": "keep"},
                                                     "output": {"interval": 0.005}})
     run = tmp_path / "run"
     code = cli.main(["run", str(case_file), "--backend", "numpy", "--out", str(run), "--no-progress"])
