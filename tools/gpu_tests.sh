@@ -2,9 +2,10 @@
 # Run the GPU tests on a machine with a CUDA GPU and CuPy (docs/gpu.md), and optionally the measurements.
 #
 #   tools/gpu_tests.sh                  the whole test suite, where the GPU tests then run instead of skipping
-#   tools/gpu_tests.sh --measure DIR    also sph compare (both shipped cases, float32 and float64) and
+#   tools/gpu_tests.sh --measure DIR    also sph compare (every shipped case, float32 and float64) and
 #                                       sph bench (float32, the counts), writing compare.log,
-#                                       bench.log, bench.json and bench.png into DIR
+#                                       bench.log, bench.json and bench.png into DIR (SPH_GPU_TESTS_BENCH=0:
+#                                       without the bench)
 #
 # Python packages the machine lacks (meshio, for instance) travel as wheels in .whl/ beside this checkout
 # (fetch them with: pip download --no-deps --only-binary=:all: -d .whl meshio); they are installed into
@@ -30,11 +31,12 @@ status=0
 python3 -m pytest -q -rs -p no:cacheprovider tests "$@" || status=1
 
 if [[ -n "$measure" ]]; then
-  for case in sphere_in_box sphere_on_terrain; do
+  for case in cases/*.toml; do
     for dtype in float32 float64; do
-      python3 -m sph compare "cases/$case.toml" --steps 100 --dtype "$dtype" 2>&1 | tee -a "$measure/compare.log" || status=1
+      python3 -m sph compare "$case" --steps 100 --dtype "$dtype" 2>&1 | tee -a "$measure/compare.log" || status=1
     done
   done
+  [[ "${SPH_GPU_TESTS_BENCH:-1}" == 0 ]] && exit $status   # SPH_GPU_TESTS_BENCH=0: tests and compare only
   python3 -m sph bench --backend cupy --particles 1e4,3e4,1e5,3e5,1e6,4e6,1.6e7 --json "$measure/bench.json" \
     --plot "$measure/bench.png" 2>&1 | tee "$measure/bench.log" || status=1
 fi
