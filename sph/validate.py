@@ -623,11 +623,22 @@ def case_variant(case_path: Path, settings: dict[str, str], out_dir: Path) -> Ca
     case_path = Path(case_path)
     if not case_path.is_file():
         raise ValidationError(f"case file not found: {case_path}")
+    from .errors import CaseError
+
+    text = case_text_with_settings(case_path.read_text(encoding="utf-8"), settings)
     out_dir = Path(out_dir)
+    made = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
     copy = out_dir / "case.toml"
-    copy.write_text(case_text_with_settings(case_path.read_text(encoding="utf-8"), settings), encoding="utf-8")
-    return load_case(copy, base=case_path.parent)
+    copy.write_text(text, encoding="utf-8")
+    try:
+        return load_case(copy, base=case_path.parent)
+    except CaseError as error:   # leave no half-made run folder behind a rejected setting
+        copy.unlink()
+        if made:
+            out_dir.rmdir()
+        raise CaseError(f"{case_path} with --set {', '.join(f'{k}={v}' for k, v in settings.items())}: "
+                        f"{str(error).split(': ', 1)[-1]}") from None
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -207,6 +207,20 @@ def test_case_variant_sets_keys_and_keeps_the_rest(tmp_path):
     assert "[time]\ndt = 1e-4" in text
     with pytest.raises(CaseError, match="domain.boundary"):
         case_variant(shipped, {"domain.boundary": "mirror"}, tmp_path / "w")
+    assert not (tmp_path / "w").exists()
+
+
+def test_variant_command_runs_the_edited_case(tmp_path, capsys):
+    """``sph validate variant`` through the command line: the run folder holds the edited case, and a bad
+    --set is one message with a non-zero exit."""
+    out = tmp_path / "tank_bare"
+    assert cli_main(["validate", "variant", str(REPO / "cases" / "hydrostatic.toml"), "--set",
+                     "domain.boundary=reflect", "--t-end", "0.0025", "--backend", "numpy", "--out", str(out)]) == 0
+    assert load_case(out / "case.toml").domain.boundary == "reflect"
+    assert json.loads((out / "summary.json").read_text())
+    assert cli_main(["validate", "variant", str(REPO / "cases" / "hydrostatic.toml"), "--set", "domain.walls=1",
+                     "--out", str(tmp_path / "bad")]) != 0
+    assert "unknown key 'domain.walls'" in capsys.readouterr().err
 
 
 def test_plots_are_written_and_a_missing_matplotlib_is_one_clear_error(tmp_path, monkeypatch, capsys):
