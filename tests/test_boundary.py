@@ -272,3 +272,29 @@ def test_reflect_mode_builds_no_boundary():
     b = build_boundary(tank_case())
     assert isinstance(b, BoundaryParticles) and b.position.dtype == np.float64 and b.count == len(b.psi)
     assert math.isclose(float(b.psi.mean()) / (RHO0 * S ** 3), 1.1, rel_tol=0.1)
+
+
+def test_a_flat_terrain_completes_the_density_like_a_wall():
+    """A flat terrain 20 mm above the domain's floor with the fluid lattice resting on it: the first layer
+    above the terrain sums what the first layer beside a box wall sums (1.026 rho0), against 0.85 rho0 with
+    the terrain collision alone."""
+    from sph.terrain import terrain_from_heights
+
+    heights = np.full((9, 11), 0.02)
+    terrain = terrain_from_heights(heights, origin=(0.0, 0.0), spacing=(0.004, 0.00375))   # 40 x 30 mm
+    densities = {}
+    for mode in ("reflect", "particles"):
+        case = tank_case(lower=(0.0, 0.0, 0.0), upper=(0.04, 0.03, 0.07), body_upper=(0.04, 0.03, 0.07),
+                         boundary=mode)
+        body = dataclasses.replace(case.bodies[0], min=(0.0, 0.0, 0.02))
+        case = dataclasses.replace(case, bodies=(body,))
+        solver = Solver(case, get_backend("numpy"), terrain=terrain)
+        solver.refresh_fields()
+        state = solver.host_state()
+        x = state.position
+        first = (np.abs(x[:, 2] - (0.02 + 0.5 * S)) < 1e-9) & np.all(
+            (x[:, :2] > 1.5 * S) & (x[:, :2] < [0.04 - 1.5 * S, 0.03 - 1.5 * S]), axis=1)
+        assert first.any()
+        densities[mode] = state.density[first]
+    assert densities["reflect"] == pytest.approx(850.0, abs=1.0)
+    assert densities["particles"] == pytest.approx(1026.0, abs=2.0)
