@@ -114,7 +114,8 @@ def test_program_text_inlines_each_header_once():
 # The neighbour search against brute force.
 
 
-@pytest.mark.parametrize("layout", [{}, {"packed": True}, {"x_window": True}, {"x_window": True, "packed": True},
+@pytest.mark.parametrize("layout", [{"packed": False, "x_window": False}, {"packed": True, "x_window": False},
+                                    {"packed": False, "x_window": True}, {"x_window": True, "packed": True},
                                     {"compact": True}, {"compact": True, "x_window": True, "packed": True}],
                          ids=["plain", "packed", "x-window", "x-window-packed", "compact", "compact-x-window-packed"])
 @pytest.mark.parametrize("reorder", [True, False])
@@ -157,7 +158,7 @@ def test_cell_table_and_order_are_a_stable_sort(make_backend):
     """After build_grid without reorder, ``order`` is the stable sort of the rows by cell hash and
     ``cell_start`` the first slot of every cell (start[C] = N)."""
     case = small_case_with_dense_domain()
-    backend = make_backend("float32", reorder=False)
+    backend = make_backend("float32", reorder=False, x_window=False)
     solver = Solver(case, backend, state=stirred(case))
     backend.build_grid(solver.state, solver.grid, solver.workspace)
     from backends.numpy_ref import cell_coordinates, cell_hash
@@ -168,6 +169,21 @@ def test_cell_table_and_order_are_a_stable_sort(make_backend):
     counts = np.bincount(hashes, minlength=solver.grid.cell_count)
     start = np.concatenate([[0], np.cumsum(counts)])
     np.testing.assert_array_equal(backend.to_numpy(solver.workspace.cell_start), start)
+
+
+def test_x_window_sorts_each_cell_by_x(make_backend):
+    """With x_window (the default), ``order`` sorts the rows by (cell hash, x, row), and cell_start is
+    unchanged."""
+    case = small_case_with_dense_domain()
+    backend = make_backend("float32", reorder=False, x_window=True)
+    solver = Solver(case, backend, state=stirred(case))
+    backend.build_grid(solver.state, solver.grid, solver.workspace)
+    from backends.numpy_ref import cell_coordinates, cell_hash
+
+    x = backend.to_numpy(solver.state.position)
+    hashes = cell_hash(cell_coordinates(x, solver.grid), solver.grid)
+    expected = np.lexsort((np.arange(len(x)), x[:, 0], hashes))
+    np.testing.assert_array_equal(backend.to_numpy(solver.workspace.order), expected)
 
 
 def small_case_with_dense_domain():
@@ -378,7 +394,7 @@ def test_runs_are_repeatable(make_backend, cases_dir):
 
 
 @pytest.mark.parametrize("option", [{"flat_runs": True}, {"prune_rows": True}, {"direct_loop": True},
-                                    {"block": 64}, {"packed": True}, {"x_window": True}, {"compact": True},
+                                    {"block": 64}, {"packed": False}, {"x_window": False}, {"compact": True},
                                     {"compact": True, "block": 1024}],
                          ids=lambda o: next(iter(o)))
 def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
@@ -396,8 +412,9 @@ def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
         solver = Solver(case, backend, state=host)
         solver.advance(steps)
         finals.append(by_id(backend, solver.state))
-    # The x window visits the same neighbours in another order (sorted by x inside each cell): other sums.
-    if ("x_window" in option or
+    # The x window (on by default, off with flat_runs) visits the same neighbours in another order (sorted by
+    # x inside each cell): other sums, the same within rounding.
+    if ("x_window" in option or "flat_runs" in option or
             ("direct_loop" in option or "packed" in option or "compact" in option)
             and "emulated" not in backend.device_name()):
         probe = Solver(case, NumpyBackend("float32"), state=host)
@@ -496,7 +513,7 @@ def test_too_many_particles_is_one_clear_error(make_backend):
     backend = make_backend("float32")
     grid = Grid.for_domain((0, 0, 0), (1, 1, 1), 0.1)
     params = Parameters(0.001, 1000.0, 1.0, 0.0, 0.1, "cubic_spline", (0, 0, 0), 1e-4, (0, 0, 0), (1, 1, 1), 0.5)
-    with pytest.raises(SphError, match="int32: at most 715 827 882 particles"):
+    with pytest.raises(SphError, match="int32: at most 536 870 911 particles"):  # packed: 4 N < 2^31
         backend.allocate(800_000_000, grid, params)
     huge = Grid((0.0, 0.0, 0.0), 1e-4, (2000, 2000, 1000))
     with pytest.raises(SphError, match="grid cells"):

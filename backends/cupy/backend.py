@@ -27,7 +27,15 @@ Options (keyword arguments, for measuring one optimisation at a time, docs/perfo
 ``fast_math`` (reciprocal multiplies and fast float32 division in the pair terms; float64 always divides
 exactly), ``flat_runs`` (one loop over the nine row runs instead of nested loops), ``prune_rows`` (skip
 corner rows of cells beyond R), ``direct_loop`` (a neighbour loop specialised for reordered data), ``block``
-(threads per block of the per-particle kernels). device_math.cuh says what each compile-time one changes.
+(threads per block of the per-particle kernels), ``packed`` (default on: position and density one (N, 4)
+array, velocity and pressure another; the state's arrays are column views of them), ``x_window`` (default
+on, except with flat_runs: particles sorted by x inside each cell and each row run cut to |dx| < R),
+``compact`` (two-phase neighbour loop through shared memory). device_math.cuh says what each compile-time
+one changes; docs/performance.md measures them.
+
+Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
+host and uploaded with their own static cell table; the SPH kernels add their density and pressure-force
+terms (sph.cu).
 """
 
 from __future__ import annotations
@@ -57,8 +65,10 @@ class Workspace:
                  during build_grid)
     tile_sums:   (tiles,) int32, scan scratch
     spare_*:     the second set of position (N, 3), velocity (N, 3) and id (N,) buffers of the reorder
+                 ((N, 4) with packed: position + density, velocity + pressure)
     indirect:    0 when particle data are in cell order (slot = row), 1 when rows are reached through order
-    boundary_position: (B, 3) fixed boundary particles sorted by cell (sph/boundary.py), m
+    boundary_position: (B, 3) fixed boundary particles sorted by cell (sph/boundary.py), m; (B, 4) with
+                       packed, Psi in the fourth column
     boundary_psi:      (B,) their Psi_b = rho0 V_b in the same order, kg
     boundary_start:    (C+1,) int32, first slot of each cell in that order; boundary_start[C] = B
     boundary_count:    B (0 without boundary particles: the three arrays are then one-element placeholders
@@ -166,7 +176,7 @@ class CupyBackend:
 
     def __init__(self, dtype: str = "float32", *, reorder: bool = True, graphs: bool = True,
                  fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = False,
-                 direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
+                 direct_loop: bool = False, block: int = 256, packed: bool = True, x_window: bool | None = None,
                  compact: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
@@ -184,7 +194,8 @@ class CupyBackend:
         self.prune_rows = bool(prune_rows)
         self.direct_loop = bool(direct_loop)
         self.packed = bool(packed)
-        self.x_window = bool(x_window)
+        # x_window is on by default, except with flat_runs (it needs the nested row loops).
+        self.x_window = (not self.flat_runs) if x_window is None else bool(x_window)
         self.compact = bool(compact)
         if (self.x_window or self.compact) and self.flat_runs:
             raise ValueError("x_window and compact work on the nested row loops: not with flat_runs")
