@@ -33,8 +33,9 @@ energy-conserving scheme (fixed particles neither add nor remove energy). No vis
 
 Note on a multi-layer shell: each layer of a flat wall lacks one neighbouring layer of the boundary's own
 lattice (the fluid side, or beyond the outer layer), so its volume comes out V_b = s^3 / 0.85 = 1.18 s^3 for
-R = 2 s (tests/test_boundary.py measures it), and a fluid particle resting at s/2 from the wall sums
-1.03 rho0 rather than 0.85 rho0 (measured in docs/validation.md).
+R = 2 s (tests/test_boundary.py measures it), and a fluid particle resting at s/2 from the wall would sum
+1.03 rho0; the volume is therefore capped at s^3, the space each sample of the shell stands for
+(:func:`make_boundary`).
 """
 
 from __future__ import annotations
@@ -169,9 +170,17 @@ def boundary_volumes(points: np.ndarray, support_radius: float, kernel_name: str
 
 def make_boundary(points: np.ndarray, spacing: float, support_radius: float, kernel_name: str,
                   rest_density: float) -> BoundaryParticles:
-    """Merge points closer than s/2 and give each its Psi_b = rho0 V_b."""
+    """Merge points closer than s/2 and give each its Psi_b = rho0 V_b, V_b = min(s^3, 1 / sum_k W_bk).
+
+    Akinci's normalisation 1 / sum_k W_bk shrinks the volume where samples crowd (edges and corners of the
+    box, where two faces' lattices meet, the terrain's layers near the box floor). On a flat wall it
+    over-estimates: a shell layer lacks the neighbours on its fluid side, so it gives 1.18 s^3 and a fluid
+    particle resting beside the wall sums 1.026 rho0, which stores pressure in the wall layers
+    (docs/validation.md). Every sample of the shell and of the terrain's sheared columns stands for exactly
+    s^3 of space, so that is the cap."""
     points = merge_close_points(np.asarray(points, dtype=np.float64), 0.5 * spacing)
-    psi = rest_density * boundary_volumes(points, support_radius, kernel_name)
+    volumes = np.minimum(boundary_volumes(points, support_radius, kernel_name), spacing**3)
+    psi = rest_density * volumes
     return BoundaryParticles(position=points, psi=psi)
 
 

@@ -111,34 +111,37 @@ def direct_volume(point, others, kernel, radius):
 
 
 def test_flat_wall_volumes():
-    """Psi_b = rho0 / sum_k W(x_b - x_k) (self included), checked against a direct sum over the boundary. A
-    wall three layers thick (R = 2 s): the middle layer has a whole lattice neighbourhood, so its Psi_b is
-    rho0 s^3 within 0.1 % (the lattice sum of the cubic spline at R = 2 s is 0.99997 / s^3); the two outer
-    layers each lack one neighbouring layer and come out at rho0 s^3 / 0.85 (1.176, within 1 %)."""
+    """Akinci's V_b = 1 / sum_k W(x_b - x_k) (self included), checked against a direct sum, then capped at s^3.
+    A wall three layers thick (R = 2 s): the middle layer has a whole lattice neighbourhood, so its raw volume
+    is s^3 within 0.1 % (the lattice sum of the cubic spline at R = 2 s is 0.99997 / s^3); the two outer
+    layers each lack one neighbouring layer and come out at s^3 / 0.85 (1.176, within 1 %), which the cap
+    brings back to s^3, the space each sample stands for."""
     kernel = get_kernel("cubic_spline")
     wall = lattice((-0.05, -0.05, -3 * S), (0.05, 0.05, 0.0), S)     # 20 x 20 x 3
     boundary = make_boundary(wall, S, R, "cubic_spline", RHO0)
     centre = np.all(np.abs(boundary.position[:, :2]) < 0.02, axis=1)
     for k, expected in ((0, 1 / 0.85), (1, 1.0), (2, 1 / 0.85)):
         layer = centre & np.isclose(boundary.position[:, 2], -(k + 0.5) * S)
-        psi = boundary.psi[layer] / (RHO0 * S ** 3)
-        assert psi == pytest.approx(expected, rel=0.01 if k != 1 else 0.001)
         b = np.flatnonzero(layer)[0]
-        assert boundary.psi[b] == pytest.approx(RHO0 * direct_volume(boundary.position[b], boundary.position,
-                                                                     kernel, R), rel=1e-12)
+        raw = direct_volume(boundary.position[b], boundary.position, kernel, R) / S ** 3
+        assert raw == pytest.approx(expected, rel=0.01 if k != 1 else 0.001)
+        psi = boundary.psi[layer] / (RHO0 * S ** 3)
+        assert psi == pytest.approx(min(raw, 1.0), rel=1e-12)
 
 
 def test_denser_corner_points_get_smaller_volumes():
-    """Where points crowd (an edge of a box of uneven size), V_b shrinks so that the boundary's own density
-    sum sum_k Psi_k W_bk is rho0 at every boundary particle."""
+    """Where points crowd (an edge of a box of uneven size), V_b shrinks below s^3 so that the boundary's own
+    density sum V_b sum_k W_bk is 1 there; elsewhere the volume is the cap s^3."""
     case = tank_case(upper=(0.022, 0.03, 0.05))
     b = build_boundary(case)
     kernel = get_kernel("cubic_spline")
-    for index in np.random.default_rng(2).choice(b.count, 50, replace=False):
+    cap = RHO0 * S ** 3
+    crowded = np.flatnonzero(b.psi < cap * (1 - 1e-12))
+    assert len(crowded) > 50
+    for index in np.random.default_rng(2).choice(crowded, 50, replace=False):
         r = np.linalg.norm(b.position - b.position[index], axis=1)
-        # sum_k V_k W_bk is not 1 (V_k differs from V_b) but V_b sum_k W_bk is, by construction
         assert b.psi[index] / RHO0 * kernel.w(r, R).sum() == pytest.approx(1.0, rel=1e-12)
-    assert b.psi.min() < 0.95 * RHO0 * S ** 3 < RHO0 * S ** 3 / 0.85 < b.psi.max()
+    assert b.psi.min() < 0.95 * cap and b.psi.max() == pytest.approx(cap, rel=1e-12)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -166,8 +169,8 @@ def test_fluid_boundary_pairs_match_brute_force():
 
 def test_density_next_to_the_walls_is_completed():
     """A rest lattice filling the box: without boundary particles a particle in the first layer sums
-    0.850 rho0 (a corner 0.607 rho0); with them every particle is within 5 % of rho0. The excess at the
-    walls (1.026 rho0 beside one wall) comes from the shell's volumes V_b = s^3 / 0.85 (test_flat_wall_volumes)."""
+    0.850 rho0 (a corner 0.607 rho0); with them every particle is within 5 % of rho0, and one beside a flat
+    wall sums what the interior does (0.99997 rho0), as the shell's volumes are s^3 (test_flat_wall_volumes)."""
     results = {}
     for mode in ("reflect", "particles"):
         solver = Solver(tank_case(boundary=mode), get_backend("numpy"))
@@ -179,7 +182,7 @@ def test_density_next_to_the_walls_is_completed():
                                                                                                    0.03 - 1.5 * S]), axis=1)
     assert floor_only.any()
     assert plain.density[floor_only] == pytest.approx(850.0, abs=1.0)
-    assert lined.density[floor_only] == pytest.approx(1026.0, abs=2.0)
+    assert lined.density[floor_only] == pytest.approx(999.97, abs=0.05)
     assert plain.density.min() < 0.61 * RHO0
     assert np.all(np.abs(lined.density / RHO0 - 1.0) < 0.05)
     bulk = np.all((x > R) & (x < np.array([0.04, 0.03, 0.05]) - R), axis=1)
@@ -191,6 +194,7 @@ def test_boundary_force_is_akinci_pressure_term():
     for one particle next to a corner; zero where P = 0."""
     case = tank_case(body_upper=(0.02, 0.015, 0.02))
     on = Solver(case, get_backend("numpy"))
+    on.state.position *= 0.97                                        # compressed towards the corner: P > 0
     on.refresh_fields()
     st, w = on.state, on.workspace
     kernel = get_kernel("cubic_spline")
@@ -297,4 +301,4 @@ def test_a_flat_terrain_completes_the_density_like_a_wall():
         assert first.any()
         densities[mode] = state.density[first]
     assert densities["reflect"] == pytest.approx(850.0, abs=1.0)
-    assert densities["particles"] == pytest.approx(1026.0, abs=2.0)
+    assert densities["particles"] == pytest.approx(999.97, abs=0.05)
