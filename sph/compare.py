@@ -133,8 +133,12 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
     # P / k: rho - rho0, or max(0, rho - rho0) under the clamp (1-Lipschitz, so |dP| <= k |d rho| still).
     excess = p / params.stiffness if params.stiffness else rho - params.rest_density
     tiny = np.finfo(np.float64).tiny
-    amp_l2 = float(np.linalg.norm(rho)) / max(float(np.linalg.norm(excess)), tiny)
-    amp_max = float(np.max(np.abs(rho))) / max(float(np.max(np.abs(excess))), tiny)
+    excess_l2, excess_max = float(np.linalg.norm(excess)), float(np.max(np.abs(excess)))
+    # Every pressure zero (all clamped): relative_errors then measures in Pa (scale 1), so the bound is the
+    # absolute k |d rho| <= k eps rho.
+    amp_l2 = float(np.linalg.norm(rho)) / excess_l2 if excess_l2 > 0 else params.stiffness * float(np.linalg.norm(rho))
+    amp_max = (float(np.max(np.abs(rho))) / excess_max if excess_max > 0
+               else params.stiffness * float(np.max(np.abs(rho))))
     l2["pressure"] = l2["density"] * amp_l2 + 2 * u
     mx["pressure"] = mx["density"] * amp_max + 2 * u
 
