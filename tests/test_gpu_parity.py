@@ -513,7 +513,7 @@ def test_too_many_particles_is_one_clear_error(make_backend):
     backend = make_backend("float32")
     grid = Grid.for_domain((0, 0, 0), (1, 1, 1), 0.1)
     params = Parameters(0.001, 1000.0, 1.0, 0.0, 0.1, "cubic_spline", (0, 0, 0), 1e-4, (0, 0, 0), (1, 1, 1), 0.5)
-    with pytest.raises(SphError, match="int32: at most 536 870 911 particles"):  # packed: 4 N < 2^31
+    with pytest.raises(SphError, match="int32: at most 715 827 882 particles"):  # unpacked: 3 N < 2^31
         backend.allocate(800_000_000, grid, params)
     huge = Grid((0.0, 0.0, 0.0), 1e-4, (2000, 2000, 1000))
     with pytest.raises(SphError, match="grid cells"):

@@ -27,9 +27,11 @@ Options (keyword arguments, for measuring one optimisation at a time, docs/perfo
 ``fast_math`` (reciprocal multiplies and fast float32 division in the pair terms; float64 always divides
 exactly), ``flat_runs`` (one loop over the nine row runs instead of nested loops), ``prune_rows`` (skip
 corner rows of cells beyond R), ``direct_loop`` (a neighbour loop specialised for reordered data), ``block``
-(threads per block of the per-particle kernels), ``packed`` (default on: position and density one (N, 4)
-array, velocity and pressure another; the state's arrays are column views of them), ``x_window`` (default
-on, except with flat_runs: particles sorted by x inside each cell and each row run cut to |dx| < R),
+(threads per block of the per-particle kernels), ``packed`` (off by default: position and density one (N, 4)
+array, velocity and pressure another; the state's arrays are column views of them; +5 % at 1e6-4e6 for
+8 bytes per particle), ``x_window`` (off by default: particles sorted by x inside each cell and each row
+run cut to |dx| < R). The defaults are the configuration the whole GPU test suite ran with, within the
+120-byte-per-particle budget (docs/performance.md);
 ``compact`` (two-phase neighbour loop through shared memory). device_math.cuh says what each compile-time
 one changes; docs/performance.md measures them.
 
@@ -176,7 +178,7 @@ class CupyBackend:
 
     def __init__(self, dtype: str = "float32", *, reorder: bool = True, graphs: bool = True,
                  fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = False,
-                 direct_loop: bool = False, block: int = 256, packed: bool = True, x_window: bool | None = None,
+                 direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
                  compact: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
@@ -194,8 +196,7 @@ class CupyBackend:
         self.prune_rows = bool(prune_rows)
         self.direct_loop = bool(direct_loop)
         self.packed = bool(packed)
-        # x_window is on by default, except with flat_runs (it needs the nested row loops).
-        self.x_window = (not self.flat_runs) if x_window is None else bool(x_window)
+        self.x_window = bool(x_window)
         self.compact = bool(compact)
         if (self.x_window or self.compact) and self.flat_runs:
             raise ValueError("x_window and compact work on the nested row loops: not with flat_runs")
