@@ -93,6 +93,60 @@ def build_cell_table(position: np.ndarray, grid: Grid) -> CellTable:
 HALF_ROWS = np.array([(0, 0), (1, 0), (-1, 1), (0, 1), (1, 1)])
 
 
+def _row_runs(cells: np.ndarray, grid: Grid, table: CellTable, row_offsets: np.ndarray):
+    """The runs of the sorted table that hold cells ix-1..ix+1 of the rows (iy + dy, iz + dz) around each cell.
+
+    ``cells`` (N, 3) are cell coordinates, ``row_offsets`` (R, 2) the (dy, dz) of the rows. Returns begin, end
+    (N, R): the first and one-past-last sorted entry of each run, and valid (N, R): the row lies in the grid.
+    """
+    nx, ny, nz = grid.dims
+    row_y = cells[:, None, 1] + row_offsets[None, :, 0]
+    row_z = cells[:, None, 2] + row_offsets[None, :, 1]
+    valid = (row_y >= 0) & (row_y < ny) & (row_z >= 0) & (row_z < nz)
+    x_lo = np.maximum(cells[:, 0] - 1, 0)[:, None]
+    x_hi = np.minimum(cells[:, 0] + 1, nx - 1)[:, None]
+    row_base = nx * (row_y + ny * row_z)
+    begin = table.first[np.searchsorted(table.cells, row_base + x_lo, side="left")]
+    end = table.first[np.searchsorted(table.cells, row_base + x_hi, side="right")]
+    return begin, end, valid
+
+
+def _candidate_chunks(begin: np.ndarray, counts: np.ndarray):
+    """Yield (s_i, s_j): every candidate pair of a query i and a table entry s_j in the runs
+    [begin, begin + counts) of i's rows, in chunks of about CANDIDATES_PER_CHUNK, so memory stays bounded.
+    ``begin`` and ``counts`` are (N, R)."""
+    n, rows = counts.shape
+    per_particle = counts.sum(axis=1)
+    counts, begin = counts.ravel(), begin.ravel()
+    start = 0
+    while start < n:
+        budget = np.cumsum(per_particle[start:])
+        stop = start + max(1, int(np.searchsorted(budget, CANDIDATES_PER_CHUNK, side="right")))
+        c = counts[rows * start:rows * stop]
+        s_i = np.repeat(np.repeat(np.arange(start, stop), rows), c)
+        s_j = np.repeat(begin[rows * start:rows * stop] - (np.cumsum(c) - c), c) + np.arange(int(c.sum()))
+        yield s_i, s_j
+        start = stop
+
+
+def _close_pairs(chunks, query_x, table_x, radius: float, query_index, table_index):
+    """Keep the candidate pairs closer than ``radius``; returns (i, j, r, dx) with i = query_index[s_i],
+    j = table_index[s_j], dx = x_i - x_j. ``query_x`` and ``table_x`` are lists of three coordinate arrays."""
+    radius2 = radius * radius
+    pieces = []
+    for s_i, s_j in chunks:
+        d = [query_x[axis][s_i] - table_x[axis][s_j] for axis in range(3)]
+        r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+        keep = np.flatnonzero(r2 < radius2)
+        pieces.append((query_index[s_i[keep]], table_index[s_j[keep]], np.sqrt(r2[keep]),
+                       np.stack([component[keep] for component in d], axis=1)))
+    if not pieces:
+        dtype = query_x[0].dtype
+        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, dtype), np.empty((0, 3), dtype)
+    i, j, r, dx = (np.concatenate(parts) for parts in zip(*pieces))
+    return i, j, r, dx
+
+
 def half_neighbour_pairs(position: np.ndarray, grid: Grid, table: CellTable, radius: float):
     """Each unordered pair {i, j}, i != j, with |x_i - x_j| < radius, once, through the 27 surrounding cells.
 
@@ -101,42 +155,13 @@ def half_neighbour_pairs(position: np.ndarray, grid: Grid, table: CellTable, rad
     so each row is one run [begin, end) of the sorted table.
     """
     n = len(position)
-    nx, ny, nz = grid.dims
-    rows = len(HALF_ROWS)
     order = table.order
     cells = cell_coordinates(position, grid)[order]                  # (N, 3), sorted order
-    row_y = cells[:, None, 1] + HALF_ROWS[None, :, 0]                # (N, rows)
-    row_z = cells[:, None, 2] + HALF_ROWS[None, :, 1]
-    valid = (row_y < ny) & (row_y >= 0) & (row_z < nz)
-    x_lo = np.maximum(cells[:, 0] - 1, 0)[:, None]
-    x_hi = np.minimum(cells[:, 0] + 1, nx - 1)[:, None]
-    row_base = nx * (row_y + ny * row_z)
-    begin = table.first[np.searchsorted(table.cells, row_base + x_lo, side="left")]
-    end = table.first[np.searchsorted(table.cells, row_base + x_hi, side="right")]
+    begin, end, valid = _row_runs(cells, grid, table, HALF_ROWS)
     begin[:, 0] = np.maximum(begin[:, 0], np.arange(1, n + 1))      # own row: later partners only
     counts = np.where(valid, np.maximum(end - begin, 0), 0)
-    per_particle = counts.sum(axis=1)
-    counts, begin = counts.ravel(), begin.ravel()
-
     sorted_x = [np.ascontiguousarray(position[order, axis]) for axis in range(3)]
-    radius2 = radius * radius
-    pieces = []
-    start = 0
-    while start < n:  # chunks of particles bound the memory of the candidate list
-        budget = np.cumsum(per_particle[start:])
-        stop = start + max(1, int(np.searchsorted(budget, CANDIDATES_PER_CHUNK, side="right")))
-        c = counts[rows * start:rows * stop]
-        total = int(c.sum())
-        s_i = np.repeat(np.repeat(np.arange(start, stop), rows), c)
-        s_j = np.repeat(begin[rows * start:rows * stop] - (np.cumsum(c) - c), c) + np.arange(total)
-        d = [sorted_x[axis][s_i] - sorted_x[axis][s_j] for axis in range(3)]
-        r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-        keep = np.flatnonzero(r2 < radius2)
-        pieces.append((order[s_i[keep]], order[s_j[keep]], np.sqrt(r2[keep]),
-                       np.stack([component[keep] for component in d], axis=1)))
-        start = stop
-    i, j, r, dx = (np.concatenate(parts) for parts in zip(*pieces))
-    return i, j, r, dx
+    return _close_pairs(_candidate_chunks(begin, counts), sorted_x, sorted_x, radius, order, order)
 
 
 # All nine rows (dy, dz) around a cell: the search of another particle set (the boundary), where no pair
@@ -152,45 +177,12 @@ def cross_pairs(position: np.ndarray, grid: Grid, other: np.ndarray, table: Cell
     int64 indices into ``position`` and ``other``, r (Q,) distances in m, dx (Q, 3) = x_i - x_b.
     ``radius`` must not exceed the cell size.
     """
-    n = len(position)
-    nx, ny, nz = grid.dims
-    rows = len(ALL_ROWS)
-    cells = cell_coordinates(position, grid)                         # (N, 3)
-    row_y = cells[:, None, 1] + ALL_ROWS[None, :, 0]                 # (N, 9)
-    row_z = cells[:, None, 2] + ALL_ROWS[None, :, 1]
-    valid = (row_y >= 0) & (row_y < ny) & (row_z >= 0) & (row_z < nz)
-    x_lo = np.maximum(cells[:, 0] - 1, 0)[:, None]
-    x_hi = np.minimum(cells[:, 0] + 1, nx - 1)[:, None]
-    row_base = nx * (row_y + ny * row_z)
-    begin = table.first[np.searchsorted(table.cells, row_base + x_lo, side="left")]
-    end = table.first[np.searchsorted(table.cells, row_base + x_hi, side="right")]
+    begin, end, valid = _row_runs(cell_coordinates(position, grid), grid, table, ALL_ROWS)
     counts = np.where(valid, np.maximum(end - begin, 0), 0)
-    per_particle = counts.sum(axis=1)
-    counts, begin = counts.ravel(), begin.ravel()
-
-    order = table.order
-    other_x = [np.ascontiguousarray(other[order, axis]) for axis in range(3)]
-    radius2 = radius * radius
-    pieces = []
-    start = 0
-    while start < n:  # chunks of particles bound the memory of the candidate list
-        budget = np.cumsum(per_particle[start:])
-        stop = start + max(1, int(np.searchsorted(budget, CANDIDATES_PER_CHUNK, side="right")))
-        c = counts[rows * start:rows * stop]
-        total = int(c.sum())
-        s_i = np.repeat(np.repeat(np.arange(start, stop), rows), c)
-        s_b = np.repeat(begin[rows * start:rows * stop] - (np.cumsum(c) - c), c) + np.arange(total)
-        d = [position[s_i, axis] - other_x[axis][s_b] for axis in range(3)]
-        r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-        keep = np.flatnonzero(r2 < radius2)
-        pieces.append((s_i[keep], order[s_b[keep]], np.sqrt(r2[keep]),
-                       np.stack([component[keep] for component in d], axis=1)))
-        start = stop
-    if not pieces:
-        return (np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, position.dtype),
-                np.empty((0, 3), position.dtype))
-    i, b, r, dx = (np.concatenate(parts) for parts in zip(*pieces))
-    return i, b, r, dx
+    query_x = [position[:, axis] for axis in range(3)]
+    other_x = [np.ascontiguousarray(other[table.order, axis]) for axis in range(3)]
+    return _close_pairs(_candidate_chunks(begin, counts), query_x, other_x, radius,
+                        np.arange(len(position)), table.order)
 
 
 def neighbour_pairs(position: np.ndarray, grid: Grid, table: CellTable, radius: float):
