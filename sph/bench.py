@@ -305,8 +305,8 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
 
 def real_time_counts(records: list[dict], rates=REAL_TIME_RATES) -> dict[str, dict]:
     """For each rate, the largest particle count at that iteration rate, by log-log interpolation of the
-    measured curve between the two counts around it; 'at_least' when even the largest count measured runs
-    faster, 'below_smallest' when the smallest runs slower."""
+    measured curve between the two counts around it; 'at least' when even the largest count measured runs
+    faster, 'below the smallest' when the smallest runs slower."""
     points = sorted((r["particles"], r["steps_per_second"]) for r in records)
     result = {}
     for rate in rates:
@@ -315,10 +315,10 @@ def real_time_counts(records: list[dict], rates=REAL_TIME_RATES) -> dict[str, di
             result[key] = {"particles": None, "how": "no measurement"}
             continue
         if points[-1][1] >= rate:
-            result[key] = {"particles": points[-1][0], "how": "at_least (the largest count measured)"}
+            result[key] = {"particles": points[-1][0], "how": "at least: even the largest count measured runs faster"}
             continue
         if points[0][1] < rate:
-            result[key] = {"particles": None, "how": f"below_smallest ({points[0][0]} particles run slower)"}
+            result[key] = {"particles": None, "how": f"below the smallest count measured ({points[0][0]:,} particles run slower)"}
             continue
         for (n0, r0), (n1, r1) in zip(points, points[1:]):
             if r0 >= rate > r1:

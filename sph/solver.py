@@ -119,6 +119,8 @@ class Solver:
 
             terrain = load_terrain(case.terrain)
         self.host_terrain = terrain
+        if state is None and terrain is not None:
+            _check_bodies_above_terrain(case, host, terrain)
         self.boundary = build_boundary(case, terrain)
         self.state = backend.upload(host)
         if self.boundary is None:
@@ -162,6 +164,21 @@ class Solver:
     def diagnostics(self) -> dict:
         """Totals and extremes of the current state, computed on the device; one small transfer."""
         return diagnostics(self.state, self.params, self.backend)
+
+
+def _check_bodies_above_terrain(case: Case, host: ParticleState, terrain) -> None:
+    """Refuse a case whose seeded bodies start under the terrain's surface (they would be snapped onto it
+    all at one height, at many times the rest density)."""
+    from .errors import CaseError
+    from .seeding import body_positions
+    from .terrain import below_surface
+
+    for index, body in enumerate(case.bodies):
+        points = body_positions(body, case.spacing)
+        under = int(np.count_nonzero(below_surface(np, points, terrain)))
+        if under:
+            raise CaseError(f"'body[{index}]' starts under the terrain: {under} of its {len(points)} particles "
+                            "are below the surface; raise the body or lower the terrain")
 
 
 def diagnostics(state: ParticleState, params: Parameters, backend) -> dict:

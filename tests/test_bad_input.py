@@ -227,7 +227,7 @@ def test_resume_of_a_folder_that_cannot_be_resumed(tmp_path, capsys):
     checkpoint = run / "checkpoint.npz"
     checkpoint.write_bytes(checkpoint.read_bytes()[:200])  # truncated, as by a full disk
     code, err = run_cli(capsys, "--resume", str(run))
-    assert_one_error(code, err, "checkpoint.npz is not a readable checkpoint")
+    assert_one_error(code, err, "checkpoint.npz is damaged or not a checkpoint")
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -71,7 +71,7 @@ def test_real_time_interpolation():
     assert result["60"]["particles"] == pytest.approx(5e4, rel=1e-6)
     assert "interpolated" in result["30"]["how"]
     fast = real_time_counts([{"particles": 10, "steps_per_second": 1e4}])
-    assert fast["30"]["particles"] == 10 and "at_least" in fast["30"]["how"]
+    assert fast["30"]["particles"] == 10 and "at least" in fast["30"]["how"]
     slow = real_time_counts([{"particles": 10, "steps_per_second": 1.0}])
     assert slow["30"]["particles"] is None
 

@@ -178,10 +178,11 @@ def test_checkpoint_round_trip_is_exact(tmp_path, dtype):
 def test_damaged_checkpoints_are_refused_with_a_message(tmp_path):
     path = tmp_path / "checkpoint.npz"
     np.savez(path, position=np.array([{"a": 1}], dtype=object))  # a pickled object: never loaded
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(CheckpointError, match=r"is damaged or not a checkpoint \(it holds Python objects\); "
+                                              r"start the run again"):
         read_checkpoint(path)
     path.write_bytes(b"PK\x03\x04 truncated")
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(CheckpointError, match="is damaged or not a checkpoint"):
         read_checkpoint(path)
     np.savez(path, position=np.zeros((3, 3)))
     with pytest.raises(CheckpointError, match="missing"):

@@ -427,3 +427,22 @@ def test_short_run_of_the_shipped_case_stays_above_the_surface(tmp_path):
     assert clearance.min() >= 0.0
     assert np.sum(clearance < 0.002) > 20  # it did land
     assert read_terrain_vts(tmp_path / "terrain.vts")["dims"] == (256, 256, 1)
+
+
+def test_a_body_seeded_under_the_terrain_is_refused(tmp_path):
+    """A sphere lowered into the shipped landscape would be snapped onto the surface at many times the rest
+    density: the solver refuses it, naming the body."""
+    import dataclasses
+
+    from backends import get_backend
+    from sph.config import load_case
+    from sph.errors import CaseError
+    from sph.solver import Solver
+
+    from conftest import CASES
+
+    case = load_case(CASES / "sphere_on_terrain.toml")
+    sphere = case.bodies[0]
+    lowered = dataclasses.replace(sphere, center=(sphere.center[0], sphere.center[1], 0.13))
+    with pytest.raises(CaseError, match=r"'body\[0\]' starts under the terrain: \d+ of its 10251 particles"):
+        Solver(dataclasses.replace(case, bodies=(lowered,)), get_backend("numpy"))

@@ -24,7 +24,10 @@ This page is generated from `sph/config.py` by `python tools/case_docs.py`; a te
 Across keys:
 - exactly one of `fluid.particle_mass` and `fluid.spacing` is given; m = rho0 * spacing^3 links them;
 - every body lies inside the domain box and holds at least one particle at that spacing;
-- `output.interval` >= `time.dt`;
+- `output.interval` >= `time.dt`; the run writes a frame every round(interval / dt) steps and ends after
+  round(end / dt) steps (or `--steps`), so an interval or end that is not a whole number of steps is rounded
+  to the nearest one (the frame times in the `.pvd` are the exact step times);
+- with a terrain, no body may start under its surface;
 - `time.dt` must not exceed the stability limits below unless `time.ignore_stability_limits = true`:
   with h_s = support_radius / r (r = 2 for `cubic_spline` and `muller`, 3 for `gaussian`),
   c = sqrt(stiffness), nu = viscosity / rest_density:

@@ -124,8 +124,10 @@ def read_checkpoint(path: str | Path) -> Checkpoint:
         with np.load(path, allow_pickle=False) as data:
             contents = {name: data[name] for name in data.files}
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
-        # ValueError includes "Object arrays cannot be loaded when allow_pickle=False".
-        raise CheckpointError(f"{path} is not a readable checkpoint: {error}") from None
+        # numpy's own text for a pickled array advises loading it unsafely: not advice to pass on.
+        reason = "it holds Python objects" if "allow_pickle" in str(error) else str(error)
+        raise CheckpointError(f"{path} is damaged or not a checkpoint ({reason}); start the run again "
+                              "without --resume") from None
     try:
         return _from_arrays(contents)
     except (KeyError, ValueError, TypeError) as error:
