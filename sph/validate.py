@@ -599,9 +599,11 @@ def case_text_with_settings(text: str, settings: dict[str, str]) -> str:
     lines = text.splitlines()
     for dotted, value in settings.items():
         section, _, key = dotted.partition(".")
-        if not section or not key or "." in key or section == "body":
+        from .config import SECTIONS
+
+        if section not in SECTIONS or not key or "." in key:
             raise ValidationError(f"--set wants SECTION.KEY=VALUE for a key of [case], [fluid], [domain], "
-                                  f"[time], [output] or [terrain], got {dotted!r}")
+                                  f"[time], [output] or [terrain] (bodies cannot be set), got {dotted!r}")
         value_text = value if _toml_value(value) != value or value.startswith('"') else f'"{value}"'
         header = next((k for k, line in enumerate(lines) if re.match(rf"^\s*\[{re.escape(section)}\]", line)),
                       None)

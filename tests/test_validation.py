@@ -221,6 +221,9 @@ def test_variant_command_runs_the_edited_case(tmp_path, capsys):
     assert cli_main(["validate", "variant", str(REPO / "cases" / "hydrostatic.toml"), "--set", "domain.walls=1",
                      "--out", str(tmp_path / "bad")]) != 0
     assert "unknown key 'domain.walls'" in capsys.readouterr().err
+    assert cli_main(["validate", "variant", str(REPO / "cases" / "hydrostatic.toml"), "--set",
+                     "body[0].min=[0, 0, 0]", "--out", str(tmp_path / "bad_body")]) == 2
+    assert "bodies cannot be set" in capsys.readouterr().err
 
 
 def test_plots_are_written_and_a_missing_matplotlib_is_one_clear_error(tmp_path, monkeypatch, capsys):
