@@ -288,6 +288,8 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
         "support_radius": scaled.fluid.support_radius,
         "spacing": scaled.spacing,
         "cells": solver.grid.cell_count,
+        "table_cell_size": (backend.table_grid(w).cell_size if hasattr(backend, "table_grid")
+                            else solver.grid.cell_size),
         "window_steps": window,
         "windows_timed": len(times),
         "ms_per_step": median / window * 1e3,

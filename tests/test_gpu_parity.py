@@ -114,14 +114,25 @@ def test_program_text_inlines_each_header_once():
 # The neighbour search against brute force.
 
 
-@pytest.mark.parametrize("layout", [{"packed": False, "x_window": False}, {"packed": True, "x_window": False},
-                                    {"packed": False, "x_window": True}, {"x_window": True, "packed": True},
-                                    {"compact": True}, {"compact": True, "x_window": True, "packed": True}],
-                         ids=["plain", "packed", "x-window", "x-window-packed", "compact", "compact-x-window-packed"])
+@pytest.mark.parametrize("layout", [{}, {"packed": True}, {"run_list": False}, {"block": 1024},
+                                    {"subdivision": 1}, {"subdivision": 3},
+                                    {"subdivision": 4, "packed": True}, {"table_cells": 0.5},
+                                    {"fluid_grid": False}, {"fluid_grid": False, "packed": True},
+                                    {"fluid_grid": False, "x_window": True},
+                                    {"fluid_grid": False, "x_window": True, "packed": True},
+                                    {"fluid_grid": False, "compact": True},
+                                    {"fluid_grid": False, "compact": True, "x_window": True, "packed": True}],
+                         ids=["fluid-grid", "fluid-grid-packed", "fluid-grid-nested", "fluid-grid-block-1024",
+                              "fluid-grid-cells-R", "fluid-grid-cells-R/3",
+                              "fluid-grid-cells-R/4-packed", "fluid-grid-small-table", "domain-grid",
+                              "domain-grid-packed", "x-window", "x-window-packed", "compact",
+                              "compact-x-window-packed"])
 @pytest.mark.parametrize("reorder", [True, False])
 def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
     """Random points with clusters, points on cell faces and on the far corner: every row's neighbour set
-    (itself included) equals an O(N^2)-free exact KD-tree query, in float64 so that no distance ties R."""
+    (itself included) equals an O(N^2)-free exact KD-tree query, in float64 so that no distance ties R.
+    For the fluid's grid (cells of R / subdivision over the particles' box, coarser when the table is
+    small), also at radii other than the cell size's multiple."""
     rng = np.random.default_rng(1)
     lower, upper, radius = np.zeros(3), np.array([0.2, 0.13, 0.1]), 0.02
     n = 3000
@@ -140,33 +151,56 @@ def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
                         tuple(upper), 0.5)
     workspace = backend.allocate(n, grid, params)
     backend.build_grid(state, grid, workspace)
-    counts, rows = backend.neighbour_lists(state, grid, workspace, capacity=256)
     ids = backend.to_numpy(state.id)
     position = backend.to_numpy(state.position)
     assert sorted(ids.tolist()) == list(range(n))
     np.testing.assert_array_equal(position, x[ids])  # the reorder moved whole rows
     tree = cKDTree(x)
-    expected = tree.query_ball_point(x, radius - 1e-12)
-    assert counts.max() <= 256
-    for row in range(n):
-        found = ids[rows[row, :counts[row]]]
-        assert len(set(found.tolist())) == counts[row], "a neighbour was visited twice"
-        assert set(found.tolist()) == set(expected[ids[row]]), f"row {row} (particle {ids[row]})"
+    radii = [radius] if not backend.fluid_grid else [radius, 0.7 * radius, 1.6 * radius]
+    for probe in radii:
+        counts, rows = backend.neighbour_lists(state, grid, workspace, radius=probe - 1e-12, capacity=1024)
+        expected = tree.query_ball_point(x, probe - 1e-12)
+        assert counts.max() <= 1024
+        for row in range(n):
+            found = ids[rows[row, :counts[row]]]
+            assert len(set(found.tolist())) == counts[row], "a neighbour was visited twice"
+            assert set(found.tolist()) == set(expected[ids[row]]), f"radius {probe}: row {row} (particle {ids[row]})"
+    if backend.fluid_grid:
+        table = backend.table_grid(workspace)
+        # The fluid's grid spans the points' box (clipped to the domain) with cells of R / subdivision,
+        # unless the table's cells are too few: then coarser, and within the table.
+        assert table.cell_count <= workspace.capacity
+        np.testing.assert_allclose(table.origin, x.min(axis=0), rtol=0, atol=1e-6)
+        cells_needed = np.prod(np.floor((x.max(axis=0) - x.min(axis=0)) / (radius / backend.subdivision)) + 1)
+        if cells_needed <= workspace.capacity:
+            assert table.cell_size == pytest.approx(radius / backend.subdivision, rel=1e-12)
+        else:
+            assert table.cell_size > radius / backend.subdivision
 
 
-def test_cell_table_and_order_are_a_stable_sort(make_backend):
+@pytest.mark.parametrize("fluid_grid", [True, False], ids=["fluid-grid", "domain-grid"])
+def test_cell_table_and_order_are_a_stable_sort(make_backend, fluid_grid):
     """After build_grid without reorder, ``order`` is the stable sort of the rows by cell hash and
-    ``cell_start`` the first slot of every cell (start[C] = N)."""
+    ``cell_start`` the first slot of every cell (start[C] = N; with the fluid's grid, N up to the table's
+    capacity). The hash is the reference's (backends.numpy_ref) on the table's grid."""
     case = small_case_with_dense_domain()
-    backend = make_backend("float32", reorder=False, x_window=False)
+    backend = make_backend("float32", reorder=False, fluid_grid=fluid_grid)
     solver = Solver(case, backend, state=stirred(case))
     backend.build_grid(solver.state, solver.grid, solver.workspace)
     from backends.numpy_ref import cell_coordinates, cell_hash
 
     x = backend.to_numpy(solver.state.position)
-    hashes = cell_hash(cell_coordinates(x, solver.grid), solver.grid)
+    grid = backend.table_grid(solver.workspace)
+    if fluid_grid:
+        assert grid.cell_size == pytest.approx(solver.grid.cell_size / 2, rel=1e-6)
+        assert grid.cell_count < solver.grid.cell_count * 8
+    else:
+        assert grid.dims == solver.grid.dims and grid.cell_size == pytest.approx(solver.grid.cell_size, rel=1e-7)
+        np.testing.assert_allclose(grid.origin, solver.grid.origin, rtol=1e-7)
+    grid = dataclasses.replace(grid, origin=tuple(np.float32(grid.origin)), cell_size=np.float32(grid.cell_size))
+    hashes = cell_hash(cell_coordinates(x, grid), grid)
     np.testing.assert_array_equal(backend.to_numpy(solver.workspace.order), np.argsort(hashes, kind="stable"))
-    counts = np.bincount(hashes, minlength=solver.grid.cell_count)
+    counts = np.bincount(hashes, minlength=solver.workspace.capacity)
     start = np.concatenate([[0], np.cumsum(counts)])
     np.testing.assert_array_equal(backend.to_numpy(solver.workspace.cell_start), start)
 
@@ -175,7 +209,7 @@ def test_x_window_sorts_each_cell_by_x(make_backend):
     """With x_window (the default), ``order`` sorts the rows by (cell hash, x, row), and cell_start is
     unchanged."""
     case = small_case_with_dense_domain()
-    backend = make_backend("float32", reorder=False, x_window=True)
+    backend = make_backend("float32", reorder=False, x_window=True, fluid_grid=False)
     solver = Solver(case, backend, state=stirred(case))
     backend.build_grid(solver.state, solver.grid, solver.workspace)
     from backends.numpy_ref import cell_coordinates, cell_hash
@@ -253,11 +287,15 @@ def test_each_stage_on_identical_inputs(make_backend, cases_dir, dtype):
 # Whole steps.
 
 
-@pytest.mark.parametrize("options", [{}, {"fast_math": False, "flat_runs": False, "reorder": False},
-                                     {"packed": True}, {"packed": True, "reorder": False},
-                                     {"x_window": True}, {"x_window": True, "packed": True, "reorder": False},
-                                     {"compact": True, "packed": True, "x_window": True}],
-                         ids=["default", "exact-nested-unordered", "packed", "packed-unordered", "x-window",
+@pytest.mark.parametrize("options", [{}, {"fast_math": False, "reorder": False},
+                                     {"packed": True}, {"packed": True, "reorder": False}, {"subdivision": 1},
+                                     {"fluid_grid": False},
+                                     {"fluid_grid": False, "fast_math": False, "reorder": False},
+                                     {"fluid_grid": False, "x_window": True},
+                                     {"fluid_grid": False, "x_window": True, "packed": True, "reorder": False},
+                                     {"fluid_grid": False, "compact": True, "packed": True, "x_window": True}],
+                         ids=["default", "exact-unordered", "packed", "packed-unordered", "cells-R",
+                              "domain-grid", "domain-grid-exact-unordered", "x-window",
                               "x-window-packed-unordered", "compact-packed-x-window"])
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_one_step_and_n_steps_within_bounds(make_backend, cases_dir, dtype, options):
@@ -394,9 +432,12 @@ def test_runs_are_repeatable(make_backend, cases_dir):
 
 
 @pytest.mark.parametrize("option", [{"flat_runs": True}, {"prune_rows": True}, {"direct_loop": True},
-                                    {"block": 64}, {"packed": False}, {"x_window": False}, {"compact": True},
-                                    {"compact": True, "block": 1024}],
-                         ids=lambda o: next(iter(o)))
+                                    {"block": 64}, {"packed": True}, {"x_window": True}, {"compact": True},
+                                    {"compact": True, "block": 1024}, {"fluid_grid": True},
+                                    {"fluid_grid": True, "block": 64}, {"fluid_grid": True, "packed": True},
+                                    {"fluid_grid": True, "table_cells": 0.5}, {"fluid_grid": True, "run_list": False},
+                                    {"fluid_grid": True, "block": 1024}],
+                         ids=lambda o: "-".join(f"{k}={v}" for k, v in o.items()))
 def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
     """Row pruning, the loop's shape and the block size visit the same neighbours in the same order: the
     results equal the default's bit for bit. The specialised direct loop is other machine code, in which
@@ -407,14 +448,16 @@ def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
     host = stirred(case, seed=6)
     steps = 6
     finals = []
-    for options in ({}, option):
+    # Against the 27-cell loop over the domain's grid: the fluid's grid finds the same neighbours in
+    # another order.
+    for options in ({"fluid_grid": False}, {"fluid_grid": False, **option}):
         backend = make_backend("float32", **options)
         solver = Solver(case, backend, state=host)
         solver.advance(steps)
         finals.append(by_id(backend, solver.state))
     # The x window (on by default, off with flat_runs) visits the same neighbours in another order (sorted by
     # x inside each cell): other sums, the same within rounding.
-    if ("x_window" in option or "flat_runs" in option or
+    if ("x_window" in option or "flat_runs" in option or "fluid_grid" in option or
             ("direct_loop" in option or "packed" in option or "compact" in option)
             and "emulated" not in backend.device_name()):
         probe = Solver(case, NumpyBackend("float32"), state=host)
@@ -443,8 +486,9 @@ def _boundary_case(cases_dir, name="hydrostatic.toml"):
     return with_changes(case, fluid=fluid, domain=dataclasses.replace(case.domain, boundary="particles"))
 
 
-@pytest.mark.parametrize("layout", [{}, {"packed": True, "x_window": True, "compact": True}],
-                         ids=["plain", "packed-x-window-compact"])
+@pytest.mark.parametrize("layout", [{}, {"packed": True},
+                                    {"fluid_grid": False, "packed": True, "x_window": True, "compact": True}],
+                         ids=["plain", "packed", "domain-grid-packed-x-window-compact"])
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_boundary_particles_within_bounds(make_backend, cases_dir, dtype, layout):
     """The hydrostatic tank lined with boundary particles, stirred so that fluid particles press on every wall:
@@ -518,3 +562,27 @@ def test_too_many_particles_is_one_clear_error(make_backend):
     huge = Grid((0.0, 0.0, 0.0), 1e-4, (2000, 2000, 1000))
     with pytest.raises(SphError, match="grid cells"):
         backend.allocate(10, huge, params)
+
+
+def test_run_list_walks_the_nested_loops_candidates_in_their_order(make_backend, cases_dir):
+    """The fluid grid's two-phase loop (runs noted in shared memory, then walked flat) visits the nested
+    loop's candidates in the same order: bit for bit the same sums in the emulation, and within sph
+    compare's bounds on the GPU (other machine code, where a multiply-add may be fused differently)."""
+    case = small_case(cases_dir, "sphere_on_terrain.toml")
+    host = stirred(case, seed=9)
+    steps = 6
+    finals = []
+    for run_list in (False, True):
+        backend = make_backend("float32", run_list=run_list)
+        solver = Solver(case, backend, state=host)
+        solver.advance(steps)
+        finals.append(by_id(backend, solver.state))
+    if "emulated" in backend.device_name():
+        for name in ParticleState.ARRAYS:
+            np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
+        return
+    probe = Solver(case, NumpyBackend("float32"), state=host)
+    probe.advance(1)
+    bounds = one_step_bounds(probe, "float32", host.velocity).after(steps)
+    for name in ("density", "pressure", "acceleration", "position", "velocity"):
+        assert_within(getattr(finals[1], name), getattr(finals[0], name), bounds.l2[name], bounds.max[name], name)

@@ -75,6 +75,14 @@ class Workspace:
     boundary_start:    (C+1,) int32, first slot of each cell in that order; boundary_start[C] = B
     boundary_count:    B (0 without boundary particles: the three arrays are then one-element placeholders
                        that the kernels never read)
+    grid_box:    (7,) the fluid's grid as the kernels read it (cells.cuh load_grid): origin (m), cell size
+                 (m), nx, ny, nz; with fluid_grid rewritten on the device every step by fit_grid, else the
+                 domain's grid, written once
+    bounds:      (6,) int32, the particles' box as float keys (neighbours.cu bounding_box), fluid_grid only
+    capacity:    cells the table holds (cell_start has capacity + 1 entries): the domain grid's cell count,
+                 or with fluid_grid max(table_cells x N, 4096)
+    fit_cell:    smallest cell of the fluid's grid, R / subdivision (m)
+    domain_box:  (lower, upper) of the domain (m), which the fluid's grid is clipped to
     """
 
     count: int
@@ -91,6 +99,11 @@ class Workspace:
     boundary_psi: Any = None
     boundary_start: Any = None
     boundary_count: int = 0
+    grid_box: Any = None
+    bounds: Any = None
+    capacity: int = 0
+    fit_cell: float = 0.0
+    domain_box: tuple = ()
 
     @property
     def boundary_args(self) -> tuple:
@@ -179,7 +192,8 @@ class CupyBackend:
     def __init__(self, dtype: str = "float32", *, reorder: bool = True, graphs: bool = True,
                  fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = False,
                  direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
-                 compact: bool = False, device=None):
+                 compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
+                 run_list: bool = True, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -200,6 +214,19 @@ class CupyBackend:
         self.compact = bool(compact)
         if (self.x_window or self.compact) and self.flat_runs:
             raise ValueError("x_window and compact work on the nested row loops: not with flat_runs")
+        self.fluid_grid = bool(fluid_grid)
+        loop_options = [name for name in ("flat_runs", "prune_rows", "direct_loop", "x_window", "compact")
+                        if getattr(self, name)]
+        if self.fluid_grid and loop_options:
+            raise ValueError(f"{', '.join(loop_options)}: options of the 27-cell loop over the domain's grid, "
+                             "not of the fluid grid's pruned loop (pass fluid_grid=False)")
+        if int(subdivision) not in (1, 2, 3, 4):
+            raise ValueError(f"subdivision must be 1, 2, 3 or 4 cells per support radius, got {subdivision}")
+        self.subdivision = int(subdivision)
+        if not float(table_cells) >= 0.5:
+            raise ValueError(f"table_cells must be at least 0.5 cells per particle, got {table_cells}")
+        self.table_cells = float(table_cells)
+        self.run_list = bool(run_list) and self.fluid_grid
         if int(block) not in (32, 64, 128, 256, 512, 1024):
             raise ValueError(f"block must be a power of two from 32 to 1024, got {block}")
         self.block = int(block)
@@ -217,7 +244,9 @@ class CupyBackend:
     def options(self) -> dict:
         return {"reorder": self.reorder, "graphs": self.graphs, "fast_math": self.fast_math,
                 "flat_runs": self.flat_runs, "prune_rows": self.prune_rows, "direct_loop": self.direct_loop,
-                "block": self.block, "packed": self.packed, "x_window": self.x_window, "compact": self.compact}
+                "block": self.block, "packed": self.packed, "x_window": self.x_window, "compact": self.compact,
+                "fluid_grid": self.fluid_grid, "subdivision": self.subdivision, "table_cells": self.table_cells,
+                "run_list": self.run_list}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -289,7 +318,10 @@ class CupyBackend:
         cells = grid.cell_count
         limit = MAX_PARTICLES_PACKED if self.packed else MAX_PARTICLES
         check_index_range(count, cells, limit)
-        tiles = -(-(cells + 1) // loader.SCAN_TILE)
+        # The fluid's table: the domain's grid, or with fluid_grid a table of `capacity` cells that fit_grid
+        # lays over the particles' box every step (cells of R / subdivision while they fit, larger after).
+        capacity = min(max(int(self.table_cells * count), 4096), MAX_CELLS) if self.fluid_grid else cells
+        tiles = -(-(capacity + 1) // loader.SCAN_TILE)
         self._kernel_id = loader.KERNEL_IDS[params.kernel]
         self._kernels(params).load()  # compile now, not inside a graph capture
         with self.device.context():
@@ -297,10 +329,17 @@ class CupyBackend:
                 count=count, grid=grid,
                 slots=xp.zeros(count, dtype=np.int32),
                 order=xp.zeros(1 if self.reorder else count, dtype=np.int32),
-                cell_start=xp.zeros(cells + 1, dtype=np.int32),
+                cell_start=xp.zeros(capacity + 1, dtype=np.int32),
                 tile_sums=xp.zeros(tiles, dtype=np.int32),
                 indirect=0 if self.reorder else 1,
+                grid_box=xp.array(np.array([*grid.origin, grid.cell_size, *grid.dims], dtype=self.dtype)),
+                bounds=xp.zeros(6, dtype=np.int32),
+                capacity=capacity,
+                fit_cell=params.support_radius / self.subdivision,
+                domain_box=(tuple(params.domain_min), tuple(params.domain_max)),
             )
+            if self.fluid_grid:
+                self._kernels()("clear_bounds", 1, workspace.bounds)
             if self.reorder:
                 columns = 4 if self.packed else 3
                 workspace.spare_position = xp.zeros((count, columns), dtype=self.dtype)
@@ -364,6 +403,10 @@ class CupyBackend:
         kernels = self._kernel_sets.get(kernel_id)
         if kernels is None:
             defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs, "SPH_PACKED": self.packed,
+                       "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
+                       # 2 ints per run and thread, within 48 KiB of static shared memory per block: 16 runs
+                       # (32 KiB) up to 256 threads per block, 6 at 1024
+                       "SPH_RUN_CAPACITY": min(16, 6144 // self.block),
                        "SPH_X_WINDOW": self.x_window, "SPH_COMPACT": self.compact, "SPH_BLOCK": self.block,
                        # 48 KiB of static shared memory at most: 32 rows per thread up to 384 threads
                        "SPH_COMPACT_CAPACITY": min(32, 12288 // self.block),
@@ -389,16 +432,24 @@ class CupyBackend:
         self._note(state, workspace)
         k = self._kernels()
         n, w = state.count, workspace
-        g = self._grid_args(grid)
+        if not self.fluid_grid and grid != w.grid:
+            raise ValueError("build_grid() was given another grid than allocate()")
+        g = w.grid_box
         table = w.cell_start
         x, v, _, _ = self._arrays(state)
         with self.device.context():
+            if self.fluid_grid:
+                # The particles' box, then the grid over it: both on the device, so a captured graph refits
+                # the grid at every replayed step. A grid-stride loop of at most 2^18 threads.
+                k("bounding_box", min(n, 1 << 18), x, n, w.bounds)
+                lower, upper = w.domain_box
+                k("fit_grid", 1, w.bounds, *lower, *upper, w.fit_cell, w.capacity, g)
             k("fill_int", table.shape[0], table, table.shape[0], 0)
-            k("hash_count", n, x, n, *g, table)
+            k("hash_count", n, x, n, g, table)
             self._exclusive_scan(k, table, table, w.tile_sums)
-            k("scatter_to_cells", n, x, n, *g, table, w.slots)
+            k("scatter_to_cells", n, x, n, g, table, w.slots)
             if self.reorder:
-                k("reorder_by_cell", n, w.slots, table, n, *g, 1, x, v, state.id,
+                k("reorder_by_cell", n, w.slots, table, n, g, 1, x, v, state.id,
                   w.spare_position, w.spare_velocity, w.spare_id, w.order)
                 if self.packed:
                     x4, v4 = w.spare_position, w.spare_velocity
@@ -410,7 +461,7 @@ class CupyBackend:
                     state.velocity, w.spare_velocity = w.spare_velocity, state.velocity
                 state.id, w.spare_id = w.spare_id, state.id
             else:
-                k("reorder_by_cell", n, w.slots, table, n, *g, 0, x, v, state.id, x, v, state.id, w.order)
+                k("reorder_by_cell", n, w.slots, table, n, g, 0, x, v, state.id, x, v, state.id, w.order)
 
     @staticmethod
     def _exclusive_scan(k: KernelSet, count, start, tile_sums) -> None:
@@ -428,7 +479,7 @@ class CupyBackend:
         n, w, R = state.count, workspace, params.support_radius
         x, _, rho, p = self._arrays(state)
         with self.device.context():
-            k("density_pressure", n, x, w.order, w.indirect, w.cell_start, n,
+            k("density_pressure", n, x, w.order, w.indirect, w.cell_start, n, w.grid_box,
               *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass, params.stiffness,
               params.rest_density, int(params.clamp_negative_pressure), *w.boundary_args, rho, p)
 
@@ -440,7 +491,7 @@ class CupyBackend:
         x, v, rho, p = self._arrays(state)
         with self.device.context():
             k("forces", n, x, v, rho, p, w.order, w.indirect,
-              w.cell_start, n, *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass,
+              w.cell_start, n, w.grid_box, *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass,
               params.viscosity * params.particle_mass, g[0], g[1], g[2], _pressure_form(params),
               *w.boundary_args, state.acceleration)
 
@@ -541,19 +592,28 @@ class CupyBackend:
 
     def neighbour_lists(self, state: ParticleState, grid: Grid, workspace: Workspace, radius: float | None = None,
                         capacity: int = 64):
-        """Neighbours of every row (itself included) within ``radius`` (default: the cell size), from the
-        cell table of the last ``build_grid``: host arrays counts (N,) and rows (N, capacity), -1 padded;
-        rows index the state's current rows."""
+        """Neighbours of every row (itself included) within ``radius`` (default: the cell size of ``grid``,
+        the support radius), from the cell table of the last ``build_grid``: host arrays counts (N,) and rows
+        (N, capacity), -1 padded; rows index the state's current rows. Without fluid_grid ``radius`` may not
+        exceed the cell size (the 27 cells hold no farther neighbour)."""
         n = state.count
         radius = grid.cell_size if radius is None else radius
+        if not self.fluid_grid and radius > grid.cell_size:
+            raise ValueError(f"radius {radius} exceeds the cell size {grid.cell_size} of the 27-cell search")
         xp = self.xp
         k = self._kernels()
         with self.device.context():
             counts = xp.zeros(n, dtype=np.int32)
             rows = xp.full((n, max(capacity, 1)), -1, dtype=np.int32)
             k("neighbour_list", n, self._arrays(state)[0], workspace.order, workspace.indirect, workspace.cell_start, n,
-              *self._grid_args(grid), radius * radius, capacity, counts, rows)
+              workspace.grid_box, radius * radius, capacity, counts, rows)
             return self.to_numpy(counts), self.to_numpy(rows)
+
+    def table_grid(self, workspace: Workspace) -> Grid:
+        """The grid of the fluid's cell table as the last ``build_grid`` left it (with fluid_grid, the one
+        fit_grid laid over the particles; else the domain's)."""
+        box = self.to_numpy(workspace.grid_box).astype(np.float64)
+        return Grid(tuple(float(v) for v in box[:3]), float(box[3]), tuple(int(v) for v in box[4:7]))
 
     def mean_neighbours(self, state: ParticleState, grid: Grid, workspace: Workspace) -> float:
         """Mean number of neighbours per particle within the support radius, itself not counted."""

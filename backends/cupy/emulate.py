@@ -31,6 +31,7 @@ from . import loader
 PRELUDE = r"""
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 struct sph_dim3 { unsigned int x, y, z; };
 static sph_dim3 threadIdx, blockIdx, blockDim, gridDim;
 #define __global__
@@ -39,6 +40,8 @@ static sph_dim3 threadIdx, blockIdx, blockDim, gridDim;
 #define __shared__ static
 static inline int atomicAdd(int* address, int value) { int old = *address; *address += value; return old; }
 static inline int atomicSub(int* address, int value) { int old = *address; *address -= value; return old; }
+static inline int atomicMin(int* address, int value) { int old = *address; if (value < old) *address = value; return old; }
+static inline int atomicMax(int* address, int value) { int old = *address; if (value > old) *address = value; return old; }
 static inline float __fdividef(float a, float b) { return a / b; }
 """
 

@@ -20,7 +20,9 @@ from importlib import resources
 
 import numpy as np
 
-# The seven scalars of GRID_PARAMS(T) in cells.cuh: origin x, y, z (m), cell size (m), nx, ny, nz.
+# The seven scalars of GRID_PARAMS(T) in cells.cuh: origin x, y, z (m), cell size (m), nx, ny, nz (the
+# domain's grid, which the boundary's static table uses). The fluid's grid is a "T*" array of the same seven
+# values in device memory (cells.cuh load_grid), written by fit_grid every step or once by the host.
 GRID = ("T", "T", "T", "T", "i", "i", "i")
 
 # The boundary particles' arguments of the SPH kernels: positions (B, 3) and Psi (B,) sorted by cell, their
@@ -30,18 +32,21 @@ BOUNDARY = ("T*", "T*", "i*", "i")
 # Kernel name -> (source file, template parameters, parameter tokens).
 SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "fill_int": ("neighbours.cu", (), ("i*", "i", "i")),
-    "hash_count": ("neighbours.cu", ("T",), ("T*", "i", *GRID, "i*")),
-    "scatter_to_cells": ("neighbours.cu", ("T",), ("T*", "i", *GRID, "i*", "i*")),
+    "hash_count": ("neighbours.cu", ("T",), ("T*", "i", "T*", "i*")),
+    "scatter_to_cells": ("neighbours.cu", ("T",), ("T*", "i", "T*", "i*", "i*")),
     "reorder_by_cell": ("neighbours.cu", ("T",),
-                        ("i*", "i*", "i", *GRID, "i", "T*", "T*", "i*", "T*", "T*", "i*", "i*")),
-    "neighbour_list": ("neighbours.cu", ("T",), ("T*", "i*", "i", "i*", "i", *GRID, "T", "i", "i*", "i*")),
+                        ("i*", "i*", "i", "T*", "i", "T*", "T*", "i*", "T*", "T*", "i*", "i*")),
+    "neighbour_list": ("neighbours.cu", ("T",), ("T*", "i*", "i", "i*", "i", "T*", "T", "i", "i*", "i*")),
+    "bounding_box": ("neighbours.cu", ("T",), ("T*", "i", "i*")),
+    "clear_bounds": ("neighbours.cu", (), ("i*",)),
+    "fit_grid": ("neighbours.cu", ("T",), ("i*", "T", "T", "T", "T", "T", "T", "T", "i", "T*")),
     "scan_tile_sums": ("scan.cu", (), ("i*", "i", "i*")),
     "scan_tile_offsets": ("scan.cu", (), ("i*", "i")),
     "scan_tiles": ("scan.cu", (), ("i*", "i", "i*", "i*")),
     "density_pressure": ("sph.cu", ("T", "K"),
-                         ("T*", "i*", "i", "i*", "i", *GRID, "T", "T", "T", "T", "T", "i", *BOUNDARY, "T*", "T*")),
+                         ("T*", "i*", "i", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "i", *BOUNDARY, "T*", "T*")),
     "forces": ("sph.cu", ("T", "K"),
-               ("T*", "T*", "T*", "T*", "i*", "i", "i*", "i", *GRID, "T", "T", "T", "T", "T", "T", "T", "i", *BOUNDARY,
+               ("T*", "T*", "T*", "T*", "i*", "i", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "T", "T", "i", *BOUNDARY,
                 "T*")),
     "integrate": ("sph.cu", ("T",), ("T*", "T*", "T*", "i", "T")),
     "collide_box": ("sph.cu", ("T",), ("T*", "T*", "i", "T", "T", "T", "T", "T", "T", "T")),

@@ -28,25 +28,34 @@ def add_arguments(parser) -> None:
     parser.add_argument("--case", type=Path, default=None,
                         help="case to scale (default cases/sphere_on_terrain.toml, else sphere_in_box.toml)")
     parser.add_argument("--seconds", type=float, default=1.0, help="stepping time to measure per count (s)")
-    parser.add_argument("--option", action="append", default=[], metavar="NAME=0|1",
-                        help="GPU backend option (reorder, graphs, fast_math, flat_runs, prune_rows, direct_loop, packed, x_window, compact =0|1; "
-                             "block=THREADS), to measure one optimisation at a time")
+    parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                        help="GPU backend option, to measure one optimisation at a time: "
+                             + ", ".join(SWITCHES) + " =0|1; block=THREADS, subdivision=1..4 (cells per support "
+                             "radius of the fluid grid), table_cells=CELLS (per particle)")
     parser.add_argument("--json", type=Path, default=None, help="write the records as JSON")
     parser.add_argument("--plot", type=Path, default=None, help="write iterations/s against particles (PNG)")
 
 
-OPTIONS = ("reorder", "graphs", "fast_math", "flat_runs", "prune_rows", "direct_loop", "packed", "x_window", "compact",
-           "block")  # CupyBackend's
+SWITCHES = ("reorder", "graphs", "fast_math", "fluid_grid", "run_list", "packed", "flat_runs", "prune_rows", "direct_loop",
+            "x_window", "compact")  # CupyBackend's on/off options
+NUMBERS = {"block": int, "subdivision": int, "table_cells": float}  # and its numeric ones
 
 
 def _options(items) -> dict:
     options = {}
     for item in items:
         name, _, value = item.partition("=")
-        if name not in OPTIONS or not value.isdigit() or (name != "block" and value not in ("0", "1")):
-            raise SphError(f"--option {item}: expected NAME=0 or NAME=1 with NAME one of " + ", ".join(OPTIONS[:-1])
-                           + ", or block=THREADS")
-        options[name] = int(value) if name == "block" else value == "1"
+        try:
+            if name in SWITCHES and value in ("0", "1"):
+                options[name] = value == "1"
+                continue
+            if name in NUMBERS:
+                options[name] = NUMBERS[name](value)
+                continue
+        except ValueError:
+            pass
+        raise SphError(f"--option {item}: expected NAME=0 or NAME=1 with NAME one of {', '.join(SWITCHES)}, or "
+                       "block=THREADS, subdivision=K or table_cells=CELLS")
     return options
 
 
@@ -58,7 +67,10 @@ def main(args) -> int:
     if options:
         if backend.name != "cupy":
             raise SphError("--option applies to the cupy backend only")
-        backend = type(backend)(str(backend.dtype), **options)
+        try:
+            backend = type(backend)(str(backend.dtype), **options)
+        except ValueError as error:
+            raise SphError(f"--option: {error}") from None
     if args.particles is not None:
         counts = parse_counts(args.particles)
     else:

@@ -14,10 +14,20 @@ struct GridSpec {
     int nx, ny, nz;                  // cells along each axis
 };
 
-// Kernels take the grid as seven scalars (CuPy passes scalars and arrays, not structs) and rebuild it.
+// Kernels take a grid fixed for the whole run (the domain's, which the boundary particles' static table
+// uses) as seven scalars (CuPy passes scalars and arrays, not structs) and rebuild it.
 #define GRID_PARAMS(T) T grid_origin_x, T grid_origin_y, T grid_origin_z, T grid_cell_size, int grid_nx, \
     int grid_ny, int grid_nz
 #define GRID_SPEC {grid_origin_x, grid_origin_y, grid_origin_z, grid_cell_size, grid_nx, grid_ny, grid_nz}
+
+// The fluid's grid is read from device memory, where fit_grid (neighbours.cu) writes it every step (or the
+// host once, for the domain's grid): 7 values of the state's float type, origin x, y, z (m), cell size (m),
+// nx, ny, nz (whole numbers, at most 2^24 each, so exact in float32).
+template <typename T>
+SPH_INLINE GridSpec<T> load_grid(const T* SPH_RESTRICT box) {
+    return {box[0], box[1], box[2], box[3], static_cast<int>(box[4]), static_cast<int>(box[5]),
+            static_cast<int>(box[6])};
+}
 
 // Cell index along one axis, as backends.numpy_ref.cell_coordinates computes it: floor((x - o) / cell)
 // in the state's float type, clamped into the grid (a particle on the far wall is in the last cell).
@@ -206,6 +216,136 @@ SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RES
 #endif
 }
 
+// Cell coordinate of a fractional cell position f = (x - origin) / cell, clamped into 0..cells-1 as
+// cell_coordinate clamps (NaN -> 0).
+template <typename T>
+SPH_INLINE int clamped_cell(T f, int cells) {
+    if (!(f >= T(0))) return 0;
+    if (f >= T(cells - 1)) return cells - 1;
+    return static_cast<int>(sph_floor(f));
+}
+
+// Distance, in cells, from the fractional position f to cell k of an axis of `cells` cells. The first and
+// the last cell reach to infinity on their outer side: cell_coordinate clamps the particles beyond the grid
+// into them.
+template <typename T>
+SPH_INLINE T cell_gap(T f, int k, int cells) {
+    if (k > 0 && f < T(k)) return T(k) - f;
+    if (k < cells - 1 && f > T(k + 1)) return f - T(k + 1);
+    return T(0);
+}
+
+// The neighbour loop over the fluid's grid (SPH_FLUID_GRID), whose cells may be smaller than R (R / 2 by
+// default, fit_grid): every row of cells (y, z) within reach, and in each row only the run of cells that
+// the sphere of radius R about the particle reaches. In cell units, with f = (x - origin) / cell per axis:
+// a row at gaps g_y, g_z from the particle holds a neighbour only if g_y^2 + g_z^2 < rho^2, rho = R / cell,
+// and then only in the cells of floor(f_x - w) .. floor(f_x + w), w = sqrt(rho^2 - g_y^2 - g_z^2): the
+// cells whose box lies within R. With cells of R / 2 the candidates examined are about 2.5 times the
+// neighbours (5 times with cells of R and 27 cells; docs/performance.md). rho carries a margin (1e-5
+// relative, 1e-3 cell absolute) far above the rounding of f, so no pair with fl(r^2) < R^2 is pruned; the
+// distance test decides as everywhere. Fixed order: z rows (outer), y rows, then the run's sorted slots.
+// Candidate in sorted slot k (row order[k] when indirect): body(j, dx, dy, dz, r2, w) if r2 < radius2.
+template <int MODE, typename T, typename Body>
+SPH_INLINE void visit_candidate(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect, int k, T xi,
+                                T yi, T zi, T radius2, Body& body) {
+    const int j = MODE == 1 ? k : (MODE == 2 ? order[k] : (indirect ? order[k] : k));
+    T xj, yj, zj, wj;
+    load_candidate(pos, j, xj, yj, zj, wj);
+    const T dx = xi - xj;
+    const T dy = yi - yj;
+    const T dz = zi - zj;
+    const T r2 = dx * dx + dy * dy + dz * dz;
+    if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
+}
+
+#if SPH_RUN_LIST
+// The runs of one thread, noted before their candidates are walked: begin and end slots, entry q of thread t
+// at q * SPH_BLOCK + t (a warp's 32 threads hit 32 banks), SPH_RUN_CAPACITY runs at a time.
+SPH_INLINE int* run_buffer() {
+    __shared__ int buffer[2 * SPH_RUN_CAPACITY * SPH_BLOCK];
+    return buffer;
+}
+#endif
+
+// Walks `count` noted runs (run_buffer) as one flat loop over their candidates, in order: a warp steps
+// through its threads' candidate lists together, waiting only for the thread with the most candidates, not
+// at every run for the one with the longest run (the runs of cells of R / 2 hold ~3 candidates each, and
+// 32 threads' runs differ).
+template <int MODE, typename T, typename Body>
+SPH_INLINE void walk_runs(const int* SPH_RESTRICT runs, int count, const T* SPH_RESTRICT pos,
+                          const int* SPH_RESTRICT order, int indirect, T xi, T yi, T zi, T radius2, Body& body) {
+    const int lane = static_cast<int>(threadIdx.x);
+    int noted = 0, k = 0, end = 0;
+    for (;;) {
+        if (k >= end) {  // the next run (every noted run holds a candidate)
+            if (noted >= count) return;
+            k = runs[noted * SPH_BLOCK + lane];
+            end = runs[(SPH_RUN_CAPACITY + noted) * SPH_BLOCK + lane];
+            ++noted;
+        }
+        visit_candidate<MODE>(pos, order, indirect, k, xi, yi, zi, radius2, body);
+        ++k;
+    }
+}
+
+template <int MODE, typename T, typename Body>
+SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
+                                          const int* SPH_RESTRICT start, const GridSpec<T>& g, T xi, T yi, T zi,
+                                          T radius2, Body body) {
+    const T fx = (xi - g.origin_x) / g.cell_size;
+    const T fy = (yi - g.origin_y) / g.cell_size;
+    const T fz = (zi - g.origin_z) / g.cell_size;
+    const T reach = sph_sqrt(radius2) / g.cell_size * T(1.00001) + T(0.001);
+    const T reach2 = reach * reach;
+    const int z_lo = clamped_cell(fz - reach, g.nz), z_hi = clamped_cell(fz + reach, g.nz);
+    const int y_lo = clamped_cell(fy - reach, g.ny), y_hi = clamped_cell(fy + reach, g.ny);
+#if SPH_RUN_LIST
+    // Two phases: the runs of the rows within reach are noted first (their start-table loads independent of
+    // any candidate), then walked as one loop (walk_runs). The buffer is emptied when, before a slab of
+    // rows, some thread of the warp might not have room for the slab: all threads of the warp then walk
+    // together. Same candidates, same order as the nested loop below.
+    int* const runs = run_buffer();
+    const int lane = static_cast<int>(threadIdx.x);
+    const int slab = y_hi - y_lo + 1;
+    int count = 0;
+#endif
+    for (int z = z_lo; z <= z_hi; ++z) {
+        const T gap_z = cell_gap(fz, z, g.nz);
+        const T left_z = reach2 - gap_z * gap_z;
+#if SPH_RUN_LIST
+        if (sph_any(count + slab > SPH_RUN_CAPACITY)) {
+            walk_runs<MODE>(runs, count, pos, order, indirect, xi, yi, zi, radius2, body);
+            count = 0;
+        }
+#endif
+        for (int y = y_lo; y <= y_hi; ++y) {
+            const T gap_y = cell_gap(fy, y, g.ny);
+            const T half_width2 = left_z - gap_y * gap_y;
+            if (!(half_width2 > T(0))) continue;
+            const T half_width = sph_sqrt(half_width2);
+            const int row = g.nx * (y + g.ny * z);
+            const int begin = start[row + clamped_cell(fx - half_width, g.nx)];
+            const int end = start[row + clamped_cell(fx + half_width, g.nx) + 1];
+#if SPH_RUN_LIST
+            if (begin < end) {
+                if (count == SPH_RUN_CAPACITY) {  // a slab longer than the buffer (a radius beyond 2 cells)
+                    walk_runs<MODE>(runs, count, pos, order, indirect, xi, yi, zi, radius2, body);
+                    count = 0;
+                }
+                runs[count * SPH_BLOCK + lane] = begin;
+                runs[(SPH_RUN_CAPACITY + count) * SPH_BLOCK + lane] = end;
+                ++count;
+            }
+#else
+            for (int k = begin; k < end; ++k) visit_candidate<MODE>(pos, order, indirect, k, xi, yi, zi, radius2, body);
+#endif
+        }
+    }
+#if SPH_RUN_LIST
+    walk_runs<MODE>(runs, count, pos, order, indirect, xi, yi, zi, radius2, body);
+#endif
+}
+
 // The loop as the kernels call it: specialised for direct and indirect rows (SPH_DIRECT_LOOP), or one loop.
 #if SPH_DIRECT_LOOP
 #define SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, body)               \
@@ -216,4 +356,13 @@ SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RES
 #else
 #define SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, body) \
     for_each_neighbour<0>(pos, order, indirect, start, grid, x, y, z, radius2, body)
+#endif
+
+// The loop over the fluid's own table: the pruned loop on the fluid's grid (SPH_FLUID_GRID), or the nine row
+// runs of the 27 cells of R above.
+#if SPH_FLUID_GRID
+#define SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, body) \
+    for_each_neighbour_pruned<0>(pos, order, indirect, start, grid, x, y, z, radius2, body)
+#else
+#define SPH_FOR_EACH_FLUID_NEIGHBOUR SPH_FOR_EACH_NEIGHBOUR
 #endif

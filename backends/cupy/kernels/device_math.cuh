@@ -61,6 +61,21 @@
 #ifndef SPH_FLAT_RUNS
 #define SPH_FLAT_RUNS 0
 #endif
+// SPH_FLUID_GRID 1: the fluid's own grid, fitted to the particles' bounding box every step with cells of
+//                R / subdivision (neighbours.cu fit_grid), and the neighbour loop that visits only the cells
+//                within R (cells.cuh for_each_neighbour_pruned); 0: the domain's grid of cells R, 27 cells.
+#ifndef SPH_FLUID_GRID
+#define SPH_FLUID_GRID 0
+#endif
+// SPH_RUN_LIST   1: the fluid grid's loop notes each row's run of candidates in shared memory first, up to
+//                SPH_RUN_CAPACITY at a time, and walks them as one flat loop (cells.cuh walk_runs); 0: nested
+//                loops, each row's run walked as it is found.
+#ifndef SPH_RUN_LIST
+#define SPH_RUN_LIST 0
+#endif
+#ifndef SPH_RUN_CAPACITY
+#define SPH_RUN_CAPACITY 16
+#endif
 
 #ifdef __CUDACC__
 #define SPH_INLINE __device__ __forceinline__
@@ -71,6 +86,9 @@ SPH_INLINE float sph_floor(float x) { return floorf(x); }
 SPH_INLINE double sph_floor(double x) { return floor(x); }
 SPH_INLINE float sph_exp(float x) { return expf(x); }
 SPH_INLINE double sph_exp(double x) { return exp(x); }
+SPH_INLINE double sph_cbrt(double x) { return cbrt(x); }
+SPH_INLINE int sph_float_as_int(float x) { return __float_as_int(x); }
+SPH_INLINE float sph_int_as_float(int x) { return __int_as_float(x); }
 #else
 #define SPH_INLINE static inline
 #define SPH_RESTRICT __restrict
@@ -80,6 +98,9 @@ SPH_INLINE float sph_floor(float x) { return std::floor(x); }
 SPH_INLINE double sph_floor(double x) { return std::floor(x); }
 SPH_INLINE float sph_exp(float x) { return std::exp(x); }
 SPH_INLINE double sph_exp(double x) { return std::exp(x); }
+SPH_INLINE double sph_cbrt(double x) { return std::cbrt(x); }
+SPH_INLINE int sph_float_as_int(float x) { int i; std::memcpy(&i, &x, sizeof i); return i; }
+SPH_INLINE float sph_int_as_float(int i) { float x; std::memcpy(&x, &i, sizeof x); return x; }
 #endif
 
 // Four consecutive values p[0..3] of a 16-byte aligned row: one vector load or store on the GPU (two for
@@ -134,6 +155,14 @@ template <typename T>
 SPH_INLINE T sph_max(T a, T b) { return a > b ? a : b; }
 template <typename T>
 SPH_INLINE T sph_min(T a, T b) { return a < b ? a : b; }
+
+// True for every thread of the warp (those active here) when `predicate` is true for any of them: a decision
+// the warp takes together. Emulated threads run one at a time, each deciding for itself.
+#ifdef __CUDACC__
+SPH_INLINE bool sph_any(bool predicate) { return __any_sync(__activemask(), predicate); }
+#else
+SPH_INLINE bool sph_any(bool predicate) { return predicate; }
+#endif
 
 // Index of the thread over a 1-D launch.
 #define SPH_THREAD_INDEX (static_cast<long long>(blockIdx.x) * blockDim.x + threadIdx.x)

@@ -2,6 +2,11 @@
 // of cells. The sort is a counting sort over the dense grid of C cells, in one int32 array `table` of C + 1
 // entries, and made deterministic:
 //
+//  -2. bounding_box:    (SPH_FLUID_GRID) the box of the particles' positions, as ordered int keys (atomics)
+//  -1. fit_grid:        (SPH_FLUID_GRID) the fluid's grid over that box: cells of R / subdivision, larger
+//                       when that many would not fit the table; written to `grid_box` in device memory,
+//                       which every later kernel of the step reads (without it, grid_box holds the
+//                       domain's grid of cells R, written once by the host)
 //   0. fill_int:        table = 0
 //   1. hash_count:      table[hash(x_i) + 1] += 1 (atomic): table[c + 1] = particles in cell c
 //   2. exclusive scan:  in place (scan.cu), so table[c + 1] = first slot of cell c, table[0] = 0
@@ -18,25 +23,120 @@
 // again where needed rather than stored (4 bytes per particle less).
 #include "cells.cuh"
 
+// Ordered int keys of floats: for any two non-NaN floats, a < b exactly when float_key(a) < float_key(b), so
+// atomicMin and atomicMax on the keys take minima and maxima of floats (in any order: the result is the
+// same on every run).
+SPH_INLINE int float_key(float value) {
+    const int bits = sph_float_as_int(value);
+    return bits >= 0 ? bits : bits ^ 0x7fffffff;
+}
+SPH_INLINE float key_float(int key) { return sph_int_as_float(key >= 0 ? key : key ^ 0x7fffffff); }
+
+#define SPH_FLOAT_MAX 3.402823466e38f
+
+// bounds[0..2] = min over particles of x, y, z, bounds[3..5] = max, as float keys (rounded to float: the box
+// need not be exact, cell_coordinate clamps whatever lies outside the grid into its edge cells). NaN
+// coordinates are skipped. Grid-stride loop over any number of threads; fit_grid resets `bounds` after use.
+template <typename T>
+__global__ void bounding_box(const T* SPH_RESTRICT pos, int n, int* SPH_RESTRICT bounds) {
+    float lower[3] = {SPH_FLOAT_MAX, SPH_FLOAT_MAX, SPH_FLOAT_MAX};
+    float upper[3] = {-SPH_FLOAT_MAX, -SPH_FLOAT_MAX, -SPH_FLOAT_MAX};
+    const long long stride = static_cast<long long>(gridDim.x) * blockDim.x;
+    for (long long i = SPH_THREAD_INDEX; i < n; i += stride) {
+#pragma unroll
+        for (int a = 0; a < 3; ++a) {
+            const float x = static_cast<float>(pos[SPH_STRIDE * i + a]);
+            if (x < lower[a]) lower[a] = x;  // NaN fails both tests
+            if (x > upper[a]) upper[a] = x;
+        }
+    }
+#ifdef __CUDACC__
+    // A warp's minimum and maximum first (butterfly shuffles), then one atomic per warp and bound.
+#pragma unroll
+    for (int a = 0; a < 3; ++a) {
+        for (int offset = 16; offset > 0; offset >>= 1) {
+            lower[a] = fminf(lower[a], __shfl_xor_sync(0xffffffffu, lower[a], offset));
+            upper[a] = fmaxf(upper[a], __shfl_xor_sync(0xffffffffu, upper[a], offset));
+        }
+    }
+    if ((threadIdx.x & 31) != 0) return;
+#endif
+    for (int a = 0; a < 3; ++a) {
+        atomicMin(bounds + a, float_key(lower[a]));
+        atomicMax(bounds + 3 + a, float_key(upper[a]));
+    }
+}
+
+// Sets `bounds` to the empty box (min +FLT_MAX, max -FLT_MAX), as bounding_box expects it.
+SPH_INLINE void reset_bounds(int* bounds) {
+    for (int a = 0; a < 3; ++a) {
+        bounds[a] = float_key(SPH_FLOAT_MAX);
+        bounds[3 + a] = float_key(-SPH_FLOAT_MAX);
+    }
+}
+
+__global__ void clear_bounds(int* SPH_RESTRICT bounds) {
+    if (SPH_THREAD_INDEX == 0) reset_bounds(bounds);
+}
+
+// One thread: the fluid's grid over the particles' box (clipped to the domain box [lower, upper]) with cells
+// of `cell_size` (R / subdivision), enlarged by steps of at least 1 % until nx ny nz <= capacity cells and
+// each axis has at most 2^24 (the table has capacity + 1 entries). Writes grid_box (load_grid's layout) and
+// resets `bounds` for the next step. No particle with a finite position: one cell at the domain's corner.
+template <typename T>
+__global__ void fit_grid(int* SPH_RESTRICT bounds, T lower_x, T lower_y, T lower_z, T upper_x, T upper_y, T upper_z,
+                         T cell_size, int capacity, T* SPH_RESTRICT grid_box) {
+    if (SPH_THREAD_INDEX != 0) return;
+    const double domain_lower[3] = {double(lower_x), double(lower_y), double(lower_z)};
+    const double domain_upper[3] = {double(upper_x), double(upper_y), double(upper_z)};
+    double lower[3], extent[3];
+    for (int a = 0; a < 3; ++a) {
+        double lo = key_float(bounds[a]), hi = key_float(bounds[3 + a]);
+        if (!(lo <= hi)) lo = hi = domain_lower[a];           // no finite coordinate
+        lo = lo < domain_lower[a] ? domain_lower[a] : (lo > domain_upper[a] ? domain_upper[a] : lo);
+        hi = hi > domain_upper[a] ? domain_upper[a] : (hi < lo ? lo : hi);
+        lower[a] = lo;
+        extent[a] = hi - lo;
+    }
+    reset_bounds(bounds);
+    double cell = double(cell_size);
+    double dims[3];
+    for (int attempt = 0; attempt < 200; ++attempt) {
+        double cells = 1.0;
+        bool fits = true;
+        for (int a = 0; a < 3; ++a) {
+            dims[a] = sph_floor(extent[a] / cell) + 1.0;
+            fits = fits && dims[a] <= 16777216.0;
+            cells *= dims[a];
+        }
+        if (fits && cells <= double(capacity)) break;
+        const double grow = sph_cbrt(cells / double(capacity));
+        cell *= grow > 1.01 ? grow : 1.01;
+    }
+    for (int a = 0; a < 3; ++a) grid_box[a] = T(lower[a]);
+    grid_box[3] = T(cell);
+    for (int a = 0; a < 3; ++a) grid_box[4 + a] = T(dims[a]);
+}
+
 __global__ void fill_int(int* SPH_RESTRICT values, int n, int value) {
     const long long k = SPH_THREAD_INDEX;
     if (k < n) values[k] = value;
 }
 
 template <typename T>
-__global__ void hash_count(const T* SPH_RESTRICT pos, int n, GRID_PARAMS(T), int* SPH_RESTRICT table) {
+__global__ void hash_count(const T* SPH_RESTRICT pos, int n, const T* SPH_RESTRICT grid_box, int* SPH_RESTRICT table) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
-    const GridSpec<T> grid = GRID_SPEC;
+    const GridSpec<T> grid = load_grid(grid_box);
     atomicAdd(table + cell_hash(pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], grid) + 1, 1);
 }
 
 template <typename T>
-__global__ void scatter_to_cells(const T* SPH_RESTRICT pos, int n, GRID_PARAMS(T), int* SPH_RESTRICT table,
-                                 int* SPH_RESTRICT slots) {
+__global__ void scatter_to_cells(const T* SPH_RESTRICT pos, int n, const T* SPH_RESTRICT grid_box,
+                                 int* SPH_RESTRICT table, int* SPH_RESTRICT slots) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
-    const GridSpec<T> grid = GRID_SPEC;
+    const GridSpec<T> grid = load_grid(grid_box);
     const int c = cell_hash(pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], grid);
     slots[atomicAdd(table + c + 1, 1)] = static_cast<int>(i);
 }
@@ -45,12 +145,12 @@ __global__ void scatter_to_cells(const T* SPH_RESTRICT pos, int n, GRID_PARAMS(T
 // gather = 0: order[slot] = row only.
 template <typename T>
 __global__ void reorder_by_cell(const int* SPH_RESTRICT slots, const int* SPH_RESTRICT start, int n,
-                                GRID_PARAMS(T), int gather, const T* SPH_RESTRICT pos,
+                                const T* SPH_RESTRICT grid_box, int gather, const T* SPH_RESTRICT pos,
                                 const T* SPH_RESTRICT vel, const int* SPH_RESTRICT id, T* SPH_RESTRICT pos_out,
                                 T* SPH_RESTRICT vel_out, int* SPH_RESTRICT id_out, int* SPH_RESTRICT order) {
     const long long s = SPH_THREAD_INDEX;
     if (s >= n) return;
-    const GridSpec<T> grid = GRID_SPEC;
+    const GridSpec<T> grid = load_grid(grid_box);
     const int i = slots[s];
     const T x = pos[SPH_STRIDE * i], y = pos[SPH_STRIDE * i + 1], z = pos[SPH_STRIDE * i + 2];
     const int c = cell_hash(x, y, z, grid);
@@ -97,17 +197,17 @@ __global__ void reorder_by_cell(const int* SPH_RESTRICT slots, const int* SPH_RE
 // their row indices in visiting order (for the tests against brute force and for `sph bench`).
 template <typename T>
 __global__ void neighbour_list(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
-                               const int* SPH_RESTRICT start, int n, GRID_PARAMS(T), T radius2, int capacity,
-                               int* SPH_RESTRICT counts, int* SPH_RESTRICT rows) {
+                               const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box, T radius2,
+                               int capacity, int* SPH_RESTRICT counts, int* SPH_RESTRICT rows) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
-    const GridSpec<T> grid = GRID_SPEC;
+    const GridSpec<T> grid = load_grid(grid_box);
     int found = 0;
     auto add = [&](int j, T, T, T, T, T) {
         if (found < capacity) rows[i * capacity + found] = j;
         ++found;
     };
-    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], radius2,
-                           add);
+    SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1],
+                                 pos[SPH_STRIDE * i + 2], radius2, add);
     counts[i] = found;
 }

@@ -1,7 +1,7 @@
 // The physics of one SPH step (sph/solver.py, docs/method.md), one thread per particle, as the reference
 // backend (backends/numpy_ref.py) computes it:
 //
-//   density_pressure  rho_i = m sum_j W(r_ij), j over the 27 cells with r_ij < R, i included   (2)
+//   density_pressure  rho_i = m sum_j W(r_ij), j over the cells within R with r_ij < R, i included (2)
 //                     P_i = k (rho_i - rho0), or max(0, k (rho_i - rho0)) when clamp            (5)
 //   forces            a_i = sum_j [ -m Pi_ij F(r_ij) (x_i - x_j)
 //                                   + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g          (6)
@@ -21,18 +21,20 @@
 
 template <typename T, int K>
 __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
-                                 const int* SPH_RESTRICT start, int n, GRID_PARAMS(T), T support_radius,
+                                 const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box,
+                                 GRID_PARAMS(T), T support_radius,
                                  T radius2, T mass, T stiffness, T rest_density, int clamp,
                                  const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi,
                                  const int* SPH_RESTRICT bstart, int boundary, T* SPH_RESTRICT density,
                                  T* SPH_RESTRICT pressure) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
-    const GridSpec<T> grid = GRID_SPEC;
+    const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
+    const GridSpec<T> domain_grid = GRID_SPEC;     // the boundary's static table
     T sum = T(0);
     const T xi = pos[SPH_STRIDE * i], yi = pos[SPH_STRIDE * i + 1], zi = pos[SPH_STRIDE * i + 2];
     auto add = [&](int, T, T, T, T r2, T) { sum += kernel_w<K>(sph_sqrt(r2), support_radius); };
-    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
+    SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
     T rho = mass * sum;
     if (boundary) {
         // The boundary's particles are sorted by cell once (slot = row): the direct loop over its table.
@@ -41,7 +43,7 @@ __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTR
         auto add_boundary = [&](int b, T, T, T, T r2, T w) {
             boundary_sum += (SPH_PACKED ? w : bpsi[b]) * kernel_w<K>(sph_sqrt(r2), support_radius);
         };
-        for_each_neighbour<1>(bpos, bstart, 0, bstart, grid, xi, yi, zi, radius2, add_boundary);
+        for_each_neighbour<1>(bpos, bstart, 0, bstart, domain_grid, xi, yi, zi, radius2, add_boundary);
         rho += boundary_sum;
     }
     density[SPH_FIELD(i)] = rho;
@@ -52,13 +54,15 @@ __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTR
 template <typename T, int K>
 __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, const T* SPH_RESTRICT density,
                        const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT order, int indirect,
-                       const int* SPH_RESTRICT start, int n, GRID_PARAMS(T), T support_radius, T radius2,
+                       const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box, GRID_PARAMS(T),
+                       T support_radius, T radius2,
                        T mass, T viscosity_mass, T gravity_x, T gravity_y, T gravity_z, int monaghan,
                        const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi, const int* SPH_RESTRICT bstart,
                        int boundary, T* SPH_RESTRICT acceleration) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
-    const GridSpec<T> grid = GRID_SPEC;
+    const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
+    const GridSpec<T> domain_grid = GRID_SPEC;     // the boundary's static table
     const T vxi = vel[SPH_STRIDE * i], vyi = vel[SPH_STRIDE * i + 1], vzi = vel[SPH_STRIDE * i + 2];
     const T rho_i = density[SPH_FIELD(i)];
     const T p_i = pressure[SPH_FIELD(i)];
@@ -111,7 +115,7 @@ __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, con
                            ay += pressure_coeff * dy + viscous_coeff * (vyj - vyi);
                            az += pressure_coeff * dz + viscous_coeff * (vzj - vzi);
                        };
-    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
+    SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
     if (boundary) {
         // Akinci's boundary pressure force at the fluid particle's own P_i / rho_i^2; no viscosity.
         T bx = T(0), by = T(0), bz = T(0);
@@ -121,7 +125,7 @@ __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, con
             by += weight * dy;
             bz += weight * dz;
         };
-        for_each_neighbour<1>(bpos, bstart, 0, bstart, grid, xi, yi, zi, radius2, add_boundary);
+        for_each_neighbour<1>(bpos, bstart, 0, bstart, domain_grid, xi, yi, zi, radius2, add_boundary);
         ax -= p_over_rho2_i * bx;
         ay -= p_over_rho2_i * by;
         az -= p_over_rho2_i * bz;
