@@ -193,7 +193,7 @@ class CupyBackend:
                  fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = False,
                  direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
-                 run_list: bool = True, device=None):
+                 run_list: bool = False, fast_sqrt: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -227,6 +227,7 @@ class CupyBackend:
             raise ValueError(f"table_cells must be at least 0.5 cells per particle, got {table_cells}")
         self.table_cells = float(table_cells)
         self.run_list = bool(run_list) and self.fluid_grid
+        self.fast_sqrt = bool(fast_sqrt) and self.fast_math
         if int(block) not in (32, 64, 128, 256, 512, 1024):
             raise ValueError(f"block must be a power of two from 32 to 1024, got {block}")
         self.block = int(block)
@@ -246,7 +247,7 @@ class CupyBackend:
                 "flat_runs": self.flat_runs, "prune_rows": self.prune_rows, "direct_loop": self.direct_loop,
                 "block": self.block, "packed": self.packed, "x_window": self.x_window, "compact": self.compact,
                 "fluid_grid": self.fluid_grid, "subdivision": self.subdivision, "table_cells": self.table_cells,
-                "run_list": self.run_list}
+                "run_list": self.run_list, "fast_sqrt": self.fast_sqrt}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -404,6 +405,7 @@ class CupyBackend:
         if kernels is None:
             defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs, "SPH_PACKED": self.packed,
                        "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
+                       "SPH_FAST_SQRT": self.fast_sqrt,
                        # 2 ints per run and thread, within 48 KiB of static shared memory per block: 16 runs
                        # (32 KiB) up to 256 threads per block, 6 at 1024
                        "SPH_RUN_CAPACITY": min(16, 6144 // self.block),

@@ -36,7 +36,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--plot", type=Path, default=None, help="write iterations/s against particles (PNG)")
 
 
-SWITCHES = ("reorder", "graphs", "fast_math", "fluid_grid", "run_list", "packed", "flat_runs", "prune_rows", "direct_loop",
+SWITCHES = ("reorder", "graphs", "fast_math", "fast_sqrt", "fluid_grid", "run_list", "packed", "flat_runs", "prune_rows", "direct_loop",
             "x_window", "compact")  # CupyBackend's on/off options
 NUMBERS = {"block": int, "subdivision": int, "table_cells": float}  # and its numeric ones
 

@@ -70,6 +70,11 @@
 // SPH_RUN_LIST   1: the fluid grid's loop notes each row's run of candidates in shared memory first, up to
 //                SPH_RUN_CAPACITY at a time, and walks them as one flat loop (cells.cuh walk_runs); 0: nested
 //                loops, each row's run walked as it is found.
+// SPH_FAST_SQRT  1: pair distances in float32 from the approximate reciprocal square root (sph_distance);
+//                0: IEEE sqrtf.
+#ifndef SPH_FAST_SQRT
+#define SPH_FAST_SQRT 0
+#endif
 #ifndef SPH_RUN_LIST
 #define SPH_RUN_LIST 0
 #endif
@@ -131,6 +136,15 @@ template <typename T>
 SPH_INLINE void sph_load4(const T* p, T& x, T& y, T& z, T& w) { x = p[0]; y = p[1]; z = p[2]; w = p[3]; }
 template <typename T>
 SPH_INLINE void sph_store4(T* p, T x, T y, T z, T w) { p[0] = x; p[1] = y; p[2] = z; p[3] = w; }
+#endif
+
+// The distance r = sqrt(r2) of a pair (r2 >= 0): exact, or under SPH_FAST_SQRT (float32 only) the GPU's
+// approximate reciprocal square root times r2 (a few ulp; 0 for r2 = 0, the particle itself).
+SPH_INLINE double sph_distance(double r2) { return sph_sqrt(r2); }
+#if SPH_FAST_SQRT && defined(__CUDACC__)
+SPH_INLINE float sph_distance(float r2) { return r2 > 0.0f ? r2 * rsqrtf(r2) : 0.0f; }
+#else
+SPH_INLINE float sph_distance(float r2) { return sph_sqrt(r2); }
 #endif
 
 // a / b: exact, or the fast float32 division under SPH_FAST_MATH.

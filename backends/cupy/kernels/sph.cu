@@ -33,7 +33,7 @@ __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTR
     const GridSpec<T> domain_grid = GRID_SPEC;     // the boundary's static table
     T sum = T(0);
     const T xi = pos[SPH_STRIDE * i], yi = pos[SPH_STRIDE * i + 1], zi = pos[SPH_STRIDE * i + 2];
-    auto add = [&](int, T, T, T, T r2, T) { sum += kernel_w<K>(sph_sqrt(r2), support_radius); };
+    auto add = [&](int, T, T, T, T r2, T) { sum += kernel_w<K>(sph_distance(r2), support_radius); };
     SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
     T rho = mass * sum;
     if (boundary) {
@@ -77,7 +77,7 @@ __global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, con
     T ax = T(0), ay = T(0), az = T(0);
     // The branch on `monaghan` is the same for every thread of the launch: no divergence.
     auto add = [&](int j, T dx, T dy, T dz, T r2, T w) {
-                           const T r = sph_sqrt(r2);
+                           const T r = sph_distance(r2);
 #if SPH_PACKED
                            // rho_j came with the candidate's position; velocity and pressure in one load.
                            const T rho_j = w;
