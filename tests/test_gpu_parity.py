@@ -289,13 +289,14 @@ def test_each_stage_on_identical_inputs(make_backend, cases_dir, dtype):
 
 @pytest.mark.parametrize("options", [{}, {"fast_math": False, "reorder": False},
                                      {"packed": True}, {"packed": True, "reorder": False}, {"subdivision": 1},
-                                     {"fast_sqrt": True, "packed": True},
+                                     {"fast_sqrt": False}, {"fast_sqrt": True, "packed": True},
                                      {"fluid_grid": False},
                                      {"fluid_grid": False, "fast_math": False, "reorder": False},
                                      {"fluid_grid": False, "x_window": True},
                                      {"fluid_grid": False, "x_window": True, "packed": True, "reorder": False},
                                      {"fluid_grid": False, "compact": True, "packed": True, "x_window": True}],
-                         ids=["default", "exact-unordered", "packed", "packed-unordered", "cells-R", "fast-sqrt-packed",
+                         ids=["default", "exact-unordered", "packed", "packed-unordered", "cells-R", "ieee-sqrt",
+                              "fast-sqrt-packed",
                               "domain-grid", "domain-grid-exact-unordered", "x-window",
                               "x-window-packed-unordered", "compact-packed-x-window"])
 @pytest.mark.parametrize("dtype", DTYPES)

@@ -193,7 +193,7 @@ class CupyBackend:
                  fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = False,
                  direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
-                 run_list: bool = False, fast_sqrt: bool = False, device=None):
+                 run_list: bool = False, fast_sqrt: bool = True, device=None):
         if device is None:
             from .launch import CupyDevice
 
