@@ -2,18 +2,20 @@
 
 What one step does on the device (kernels in ``kernels/*.cu``; no host transfer, no allocation):
 
-1. ``build_grid``: cell hash of each particle and a counting sort over the dense grid of cells
-   (``neighbours.cu``): count per cell, exclusive scan, scatter, in one int32 table of C + 1 entries (C the
-   cells of the Grid) that ends as ``start`` (first sorted slot of each cell, ``start[C] = N``), and a
-   deterministic rank inside each cell. Position, velocity and id
+1. ``build_grid``: with ``fluid_grid`` (the default) the particles' bounding box and a grid of cells R/2 over
+   it, fitted on the device (``bounding_box``, ``fit_grid``), else the domain's grid of cells R; then the cell
+   hash of each particle and a counting sort (``neighbours.cu``): count per cell, exclusive scan, scatter, in
+   one int32 table of C + 1 entries that ends as ``start`` (first sorted slot of each cell, ``start[C] = N``),
+   and a deterministic rank inside each cell. Position, velocity and id
    are then gathered into cell order (``reorder=True``, the default), so that the neighbours of consecutive
    threads are consecutive in memory. The gather writes into a second set of buffers, which then become the
    state's arrays: the state's rows are in cell order after every step, and ``id`` says which particle each
    row is. Density, pressure and acceleration are not gathered: the stages after ``build_grid`` overwrite
    them before anything reads them, so between ``build_grid`` and ``density_pressure``/``forces`` their rows
    are stale (tests that feed a stage chosen inputs set them after ``build_grid``).
-2. ``density_pressure``, ``forces``: one thread per particle gathers over the 27 cells as nine runs of
-   consecutive cells, in a fixed order, summing in registers (``sph.cu``, ``cells.cuh``).
+2. ``density_pressure``, ``forces``: one thread per particle gathers, in a fixed order and summing in
+   registers (``sph.cu``, ``cells.cuh``), over the rows of cells within R and in each the run of cells its
+   sphere reaches (fluid grid), or over the 27 cells as nine runs of three (domain grid).
 3. ``integrate``, ``collide``: element-wise; the terrain maps are plain device arrays, sampled bilinearly by
    exactly the arithmetic of ``sph.terrain.sample`` (a texture's 9-bit filtering weights would not match).
 
@@ -32,8 +34,12 @@ array, velocity and pressure another; the state's arrays are column views of the
 8 bytes per particle), ``x_window`` (off by default: particles sorted by x inside each cell and each row
 run cut to |dx| < R). The defaults are the configuration the whole GPU test suite ran with, within the
 120-byte-per-particle budget (docs/performance.md);
-``compact`` (two-phase neighbour loop through shared memory). device_math.cuh says what each compile-time
-one changes; docs/performance.md measures them.
+``compact`` (two-phase neighbour loop through shared memory). Round 3: ``fluid_grid`` (on: the fluid's own
+grid over its bounding box, cells of R / ``subdivision`` (2), a table of ``table_cells`` (4) cells per particle,
+and the pruned loop; off: the domain's grid of cells R and the 27-cell loop, to which flat_runs, prune_rows,
+direct_loop, x_window and compact belong), ``run_list`` (off: the fluid grid's runs noted in shared memory and
+walked flat), ``fast_sqrt`` (on, with fast_math: float32 pair distances from rsqrtf).
+device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
 host and uploaded with their own static cell table; the SPH kernels add their density and pressure-force

@@ -1,8 +1,10 @@
-// The uniform grid of the neighbour search (sph.solver.Grid): cell size = support radius, cell
-// (ix, iy, iz) has hash ix + nx (iy + ny iz), x fastest, so the cells ix-1..ix+1 of one row are consecutive
-// hashes. With particles sorted by hash and the dense table start[c] = first sorted slot of cell c
-// (start[C] = N), the particles of those three cells are the one run start[row + x_lo] .. start[row + x_hi + 1]:
-// nine runs cover the 27 cells around a particle.
+// The uniform grids of the neighbour search: the domain's (sph.solver.Grid, cell size = support radius) or
+// the fluid's (fitted to the particles' box every step, cells of R/2 by default: neighbours.cu fit_grid).
+// Cell (ix, iy, iz) has hash ix + nx (iy + ny iz), x fastest, so consecutive cells of one row are
+// consecutive hashes. With particles sorted by hash and the dense table start[c] = first sorted slot of
+// cell c (start[C] = N), the particles of cells x_lo..x_hi of a row are the one run start[row + x_lo] ..
+// start[row + x_hi + 1]: nine runs cover the 27 cells of R around a particle; on the fluid's grid, the rows
+// within R and each row's run cut to the cells within R (for_each_neighbour_pruned).
 #pragma once
 
 #include "device_math.cuh"
