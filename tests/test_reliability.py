@@ -193,11 +193,36 @@ def test_damaged_checkpoints_are_refused_with_a_message(tmp_path):
 # Resume equals an uninterrupted run.
 
 
+def emulated_gpu_backend(dtype):
+    """The GPU backend's kernels run on the CPU (backends/cupy/emulate.py); skips without g++."""
+    from backends.cupy.emulate import compiler, emulated_backend
+
+    if compiler() is None:
+        pytest.skip("no C++ compiler to emulate the kernels")
+    return emulated_backend(dtype)
+
+
+def gpu_backend(dtype):
+    """The GPU backend on the GPU; skips where none works."""
+    from backends import cupy_problem
+
+    problem = cupy_problem()
+    if problem is not None:
+        pytest.skip(f"GPU backend unavailable: {problem}")
+    from backends.cupy import CupyBackend
+
+    return CupyBackend(dtype)
+
+
 @pytest.mark.parametrize("backend_class, dtype, stop_step, signal_number", [
     (NumpyBackend, "float64", 17, signal.SIGINT),    # mid-frame: an extra frame, cut on resume
     (ReorderingBackend, "float32", 17, signal.SIGTERM),
     (ReorderingBackend, "float64", 30, None),        # on a frame and a checkpoint boundary
-])
+    (emulated_gpu_backend, "float32", 17, signal.SIGINT),  # the GPU backend's own reorder and fluid grid
+    pytest.param(gpu_backend, "float32", 17, signal.SIGTERM, marks=pytest.mark.gpu),
+    pytest.param(gpu_backend, "float64", 30, None, marks=pytest.mark.gpu),
+], ids=["numpy-sigint", "reordering-f32-sigterm", "reordering-f64-boundary", "emulated-gpu-sigint",
+        "gpu-f32-sigterm", "gpu-f64-boundary"])
 def test_resume_after_a_stop_writes_the_same_frames_bit_for_bit(tmp_path, monkeypatch, backend_class, dtype,
                                                                 stop_step, signal_number):
     monkeypatch.setattr(Pacer, "SECONDS", 0.0)  # one step per piece: the stop lands exactly on stop_step
