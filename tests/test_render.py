@@ -218,6 +218,9 @@ def test_index_naming_missing_frames(tmp_path, capsys):
     (["--color", "pressure"], "no 'pressure' field"),
     (["--size", "big"], "--size wants WIDTHxHEIGHT"),
     (["--clim", "2", "1"], "--clim wants LOW < HIGH"),
+    (["--zoom", "-1"], "--zoom must be a positive number, got -1.0"),
+    (["--zoom", "nan"], "--zoom must be a positive number"),
+    (["--elevation", "inf"], "--azimuth and --elevation must be finite angles"),
 ])
 def test_bad_arguments(tmp_path, capsys, argv, expected):
     run = write_run(tmp_path / "run", frames=3, terrain=False)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 
 from ..errors import SphError
@@ -43,6 +45,11 @@ def add_arguments(parser) -> None:
 def main(args) -> int:
     if args.fps <= 0:
         raise SphError(f"--fps must be positive, got {args.fps}")
+    if not (args.zoom > 0 and math.isfinite(args.zoom)):
+        raise SphError(f"--zoom must be a positive number, got {args.zoom}")
+    if not (math.isfinite(args.azimuth) and math.isfinite(args.elevation)):
+        raise SphError(f"--azimuth and --elevation must be finite angles in degrees, got {args.azimuth} "
+                       f"and {args.elevation}")
     if args.clim is not None and not args.clim[1] > args.clim[0]:
         raise SphError(f"--clim wants LOW < HIGH, got {args.clim[0]} {args.clim[1]}")
     view = View(size=_size(args.size), color=args.color, clim=tuple(args.clim) if args.clim else None,
