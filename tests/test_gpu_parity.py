@@ -178,6 +178,40 @@ def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
             assert table.cell_size > radius / backend.subdivision
 
 
+@pytest.mark.parametrize("table_cells", [0.5, 4.0])
+def test_fluid_grid_coarser_than_the_support_radius_finds_every_neighbour(make_backend, table_cells):
+    """Points spread thinly over a box of 1 m^3 with tight clusters: cells of R/2 would need 1.25e5 cells,
+    more than the table holds, so fit_grid enlarges the cells past R (the loop's reach is then under one
+    cell). Every neighbour set still equals a KD-tree query, and the table stays within its capacity."""
+    rng = np.random.default_rng(5)
+    lower, upper, radius = np.zeros(3), np.ones(3), 0.02
+    n = 2000
+    x = rng.uniform(lower, upper, size=(n, 3))
+    for centre in range(4):  # clusters of 150 points within a few R
+        x[centre * 150:(centre + 1) * 150] = x[centre * 150] + rng.normal(scale=0.01, size=(150, 3))
+    x = np.clip(x, lower, upper)
+    from sph.solver import Grid, Parameters
+
+    grid = Grid.for_domain(lower, upper, radius)
+    backend = make_backend("float64", table_cells=table_cells)
+    state = backend.upload(ParticleState.at_rest(x, np.zeros_like(x), 1000.0))
+    params = Parameters(0.001, 1000.0, 1.0, 0.0, radius, "cubic_spline", (0, 0, 0), 1e-4, tuple(lower),
+                        tuple(upper), 0.5)
+    workspace = backend.allocate(n, grid, params)
+    backend.build_grid(state, grid, workspace)
+    table = backend.table_grid(workspace)
+    assert table.cell_count <= workspace.capacity < 1.25e5
+    assert table.cell_size > radius
+    counts, rows = backend.neighbour_lists(state, grid, workspace, radius=radius - 1e-12, capacity=512)
+    ids = backend.to_numpy(state.id)
+    expected = cKDTree(x).query_ball_point(x, radius - 1e-12)
+    assert counts.max() <= 512 and counts.max() > 20  # the clusters give some rows many neighbours
+    for row in range(n):
+        found = ids[rows[row, :counts[row]]]
+        assert len(set(found.tolist())) == counts[row]
+        assert set(found.tolist()) == set(expected[ids[row]]), f"row {row} (particle {ids[row]})"
+
+
 @pytest.mark.parametrize("fluid_grid", [True, False], ids=["fluid-grid", "domain-grid"])
 def test_cell_table_and_order_are_a_stable_sort(make_backend, fluid_grid):
     """After build_grid without reorder, ``order`` is the stable sort of the rows by cell hash and
