@@ -113,3 +113,24 @@ def test_bench_on_the_gpu(gpu, cases_dir):
     assert record["timing"].startswith("CUDA events")
     assert 15 < record["mean_neighbours"] < 30
     assert record["bytes_per_particle"] < 200
+
+
+def test_candidate_count_tool_on_a_lattice():
+    """tools/count_candidates.py on a cubic lattice of spacing s with R = 1.74 s (the paper's ratio): every
+    neighbour is among both loops' candidates (the tool asserts it), and the fluid grid's pruned rows examine
+    far fewer candidates than the 27 cells of R, as docs/performance.md says."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "tools" / "count_candidates.py"
+    spec = importlib.util.spec_from_file_location("count_candidates", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    s = 0.01
+    axis = np.arange(20) * s + 0.05
+    x = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    x += np.random.default_rng(0).normal(scale=0.05 * s, size=x.shape)
+    counts = tool.count(x, 1.74 * s, (0.0, 0.0, 0.0), (0.3, 0.3, 0.3))
+    inner = np.all((x > 0.05 + 2 * s) & (x < 0.05 + 17 * s), axis=1)
+    assert counts["neighbours"][inner].mean() == pytest.approx(4 / 3 * np.pi * 1.74**3, rel=0.1)
+    assert counts["fluid_grid"][inner].mean() < 0.5 * counts["in_27_cells"][inner].mean()

@@ -242,8 +242,8 @@ SPH_INLINE T cell_gap(T f, int k, int cells) {
 // the sphere of radius R about the particle reaches. In cell units, with f = (x - origin) / cell per axis:
 // a row at gaps g_y, g_z from the particle holds a neighbour only if g_y^2 + g_z^2 < rho^2, rho = R / cell,
 // and then only in the cells of floor(f_x - w) .. floor(f_x + w), w = sqrt(rho^2 - g_y^2 - g_z^2): the
-// cells whose box lies within R. With cells of R / 2 the candidates examined are about 2.5 times the
-// neighbours (5 times with cells of R and 27 cells; docs/performance.md). rho carries a margin (1e-5
+// cells whose box lies within R. With cells of R / 2 the candidates examined are about 2 times the
+// neighbours (5 times with cells of R and 27 cells; tools/count_candidates.py). rho carries a margin (1e-5
 // relative, 1e-3 cell absolute) far above the rounding of f, so no pair with fl(r^2) < R^2 is pruned; the
 // distance test decides as everywhere. Fixed order: z rows (outer), y rows, then the run's sorted slots.
 // Candidate in sorted slot k (row order[k] when indirect): body(j, dx, dy, dz, r2, w) if r2 < radius2.

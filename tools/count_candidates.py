@@ -1,0 +1,95 @@
+"""Candidates per particle that the GPU backend's two neighbour loops examine, counted on the host.
+
+For the bench's case (cases/sphere_on_terrain.toml scaled as `sph bench` scales it) this counts, per
+particle: its neighbours within R (a KD-tree, itself included), the particles in the 27 cells of R of the
+domain's grid (``fluid_grid=False``), and the particles in the runs that the fluid grid's pruned loop visits
+(cells R/2 over the particles' box; the rows within R and in each row the cells within R, with the kernel's
+margin: cells.cuh ``for_each_neighbour_pruned``), with the number of rows visited.
+
+    python tools/count_candidates.py [COUNT ...]      (default 1e5 1e6)
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from sph.bench import default_case_path, initial_state, scaled_case
+from sph.config import load_case
+
+
+def cell_table(x: np.ndarray, origin, cell: float, dims) -> tuple[np.ndarray, np.ndarray]:
+    """Clamped cell coordinates (N, 3) of the points and the particles per cell, indexed [z, y, x]."""
+    index = np.clip(np.floor((x - origin) / cell).astype(int), 0, np.array(dims) - 1)
+    table = np.zeros(tuple(dims)[::-1], dtype=np.int64)
+    np.add.at(table, (index[:, 2], index[:, 1], index[:, 0]), 1)
+    return index, table
+
+
+def gap(f: np.ndarray, k: np.ndarray, cells: int) -> np.ndarray:
+    """cells.cuh cell_gap: distance in cells from f to cell k, the edge cells reaching to infinity."""
+    below = (k > 0) & (f < k)
+    above = (k < cells - 1) & (f > k + 1)
+    return np.where(below, k - f, np.where(above, f - (k + 1), 0.0))
+
+
+def clamped(f: np.ndarray, cells: int) -> np.ndarray:
+    return np.clip(np.floor(f), 0, cells - 1).astype(int)
+
+
+def count(x: np.ndarray, radius: float, domain_lower, domain_upper) -> dict[str, np.ndarray]:
+    """Per particle: neighbours, candidates of the 27 cells of R, candidates and rows of the fluid grid."""
+    neighbours = cKDTree(x).query_ball_point(x, radius, return_length=True)
+
+    dims = tuple(max(1, int(np.ceil((domain_upper[a] - domain_lower[a]) / radius))) for a in range(3))
+    index, table = cell_table(x, np.asarray(domain_lower), radius, dims)
+    padded = np.pad(table, 1)
+    in_27_cells = np.zeros(len(x), dtype=np.int64)
+    for dz in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                in_27_cells += padded[index[:, 2] + 1 + dz, index[:, 1] + 1 + dy, index[:, 0] + 1 + dx]
+
+    cell = radius / 2
+    origin = x.min(axis=0)
+    nx, ny, nz = (int(np.floor((x.max(axis=0)[a] - origin[a]) / cell)) + 1 for a in range(3))
+    _, table = cell_table(x, origin, cell, (nx, ny, nz))
+    prefix = np.concatenate([np.zeros((nz, ny, 1), np.int64), np.cumsum(table, axis=2)], axis=2)
+    f = (x - origin) / cell
+    reach = radius / cell * 1.00001 + 0.001
+    z_lo, z_hi = clamped(f[:, 2] - reach, nz), clamped(f[:, 2] + reach, nz)
+    y_lo, y_hi = clamped(f[:, 1] - reach, ny), clamped(f[:, 1] + reach, ny)
+    candidates = np.zeros(len(x), dtype=np.int64)
+    rows = np.zeros(len(x), dtype=np.int64)
+    for oz in range(-3, 4):
+        z = np.floor(f[:, 2]).astype(int) + oz
+        for oy in range(-3, 4):
+            y = np.floor(f[:, 1]).astype(int) + oy
+            visited = (z >= z_lo) & (z <= z_hi) & (y >= y_lo) & (y <= y_hi)
+            zc, yc = np.clip(z, 0, nz - 1), np.clip(y, 0, ny - 1)
+            half_width2 = reach**2 - gap(f[:, 2], zc, nz) ** 2 - gap(f[:, 1], yc, ny) ** 2
+            visited &= half_width2 > 0
+            half_width = np.sqrt(np.maximum(half_width2, 0.0))
+            x_lo, x_hi = clamped(f[:, 0] - half_width, nx), clamped(f[:, 0] + half_width, nx)
+            candidates += np.where(visited, prefix[zc, yc, x_hi + 1] - prefix[zc, yc, x_lo], 0)
+            rows += visited
+    # Every neighbour is a candidate of both loops, else a loop would lose pairs.
+    assert (in_27_cells >= neighbours).all() and (candidates >= neighbours).all()
+    return {"neighbours": neighbours, "in_27_cells": in_27_cells, "fluid_grid": candidates, "rows": rows,
+            "fluid_cells_per_particle": np.array(nx * ny * nz / len(x))}
+
+
+def main(argv: list[str]) -> None:
+    for target in [float(a) for a in argv] or (1e5, 1e6):
+        case = scaled_case(load_case(default_case_path()), int(target))
+        x = initial_state(case).position.astype(np.float64)
+        c = count(x, case.fluid.support_radius, case.domain.min, case.domain.max)
+        print(f"{len(x)} particles: neighbours (itself included) {c['neighbours'].mean():.1f}; 27 cells of R: "
+              f"{c['in_27_cells'].mean():.1f} candidates; fluid grid R/2: {c['fluid_grid'].mean():.1f} candidates "
+              f"in {c['rows'].mean():.1f} rows; fluid grid cells per particle {float(c['fluid_cells_per_particle']):.2f}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
