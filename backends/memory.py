@@ -13,7 +13,9 @@ per particle  2 x (11 floats + int32 id)   the state (position 3, velocity 3, de
               + 3 x int64                  cell hash, sort order, sorted hashes
               + 16 B                       radix-sort scratch (keys and values, double-buffered)
               + 4 B                        health flags
-per cell      2 x int64                    first particle and count of each cell of the neighbour grid
+per cell      2 x int64                    first particle and count of each cell of the neighbour grid (the
+                                           GPU's fluid grid: 4 cells per particle, the domain's only for
+                                           boundary particles)
 fixed         64 MiB                       kernels, CUDA graphs, memory-pool granularity
 all times     1.25                         fragmentation of the memory pool
 """
@@ -37,9 +39,11 @@ def bytes_per_particle(dtype="float32") -> int:
     return 2 * (11 * size + 4) + 3 * 8 + 16 + 4
 
 
-def estimate_device_bytes(count: int, grid, dtype="float32") -> int:
-    """Device bytes needed for ``count`` particles on ``grid`` (a :class:`sph.solver.Grid`) in ``dtype``."""
-    cells = math.prod(grid.dims)
+def estimate_device_bytes(count: int, grid, dtype="float32", cells: int | None = None) -> int:
+    """Device bytes needed for ``count`` particles on ``grid`` (a :class:`sph.solver.Grid`) in ``dtype``;
+    ``cells``: the cells of the backend's cell tables where they are not the grid's (the GPU backend's
+    fluid grid holds a table sized by the particle count, ``CupyBackend.cell_table_size``)."""
+    cells = math.prod(grid.dims) if cells is None else int(cells)
     return int(MARGIN * (count * bytes_per_particle(dtype) + cells * CELL_BYTES + FIXED_BYTES))
 
 
@@ -47,14 +51,16 @@ def _gib(value: float) -> str:
     return f"{value / 2**30:.2f} GiB"
 
 
-def check_device_memory(count: int, grid, free_bytes: int, dtype="float32", device: str = "the GPU") -> int:
-    """Raise :class:`DeviceMemoryError` when ``count`` particles on ``grid`` would not fit in ``free_bytes``.
+def check_device_memory(count: int, grid, free_bytes: int, dtype="float32", device: str = "the GPU",
+                        cells: int | None = None) -> int:
+    """Raise :class:`DeviceMemoryError` when ``count`` particles on ``grid`` (with ``cells`` cells of cell
+    tables, by default the grid's) would not fit in ``free_bytes``.
 
     Returns the estimate in bytes when they fit.
     """
-    need = estimate_device_bytes(count, grid, dtype)
+    need = estimate_device_bytes(count, grid, dtype, cells)
     if need > free_bytes:
-        cells = math.prod(grid.dims)
+        cells = math.prod(grid.dims) if cells is None else int(cells)
         raise DeviceMemoryError(
             f"{count:,} particles on a grid of {cells:,} cells need about {_gib(need)} on {device} "
             f"(estimate: {bytes_per_particle(dtype)} B per particle in {np.dtype(dtype).name}, {CELL_BYTES} B per "

@@ -283,7 +283,9 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
     if callable(free):
         from backends.memory import check_device_memory
 
-        check_device_memory(host.count, grid, free(), backend.dtype, backend.device_name())
+        table = getattr(backend, "cell_table_size", None)
+        cells = table(host.count, grid, case.domain.boundary == "particles") if callable(table) else None
+        check_device_memory(host.count, grid, free(), backend.dtype, backend.device_name(), cells=cells)
 
     out_dir = prepare_output_folder(out_dir)
     if resume is None:

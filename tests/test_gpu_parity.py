@@ -597,7 +597,36 @@ def test_too_many_particles_is_one_clear_error(make_backend):
         backend.allocate(800_000_000, grid, params)
     huge = Grid((0.0, 0.0, 0.0), 1e-4, (2000, 2000, 1000))
     with pytest.raises(SphError, match="grid cells"):
-        backend.allocate(10, huge, params)
+        make_backend("float32", fluid_grid=False).allocate(10, huge, params)
+
+
+def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
+    """A domain of 8e9 cells of R, beyond the int32 cell index of the domain grid's table: the fluid grid's
+    table is sized by the particle count, so the run allocates (the domain grid's is refused) and finds every
+    neighbour, with a far-away particle stretching the particles' box over most of the domain."""
+    from sph.errors import SphError
+    from sph.solver import Grid, Parameters
+
+    radius, lower, upper = 0.01, (0.0, 0.0, 0.0), (20.0, 20.0, 20.0)
+    grid = Grid.for_domain(lower, upper, radius)
+    assert grid.cell_count > 2**31
+    params = Parameters(0.001, 1000.0, 1.0, 0.0, radius, "cubic_spline", (0, 0, 0), 1e-4, lower, upper, 0.5)
+    with pytest.raises(SphError, match="grid cells"):
+        make_backend("float64", fluid_grid=False).allocate(1000, grid, params)
+    rng = np.random.default_rng(11)
+    x = 10.0 + rng.uniform(0.0, 0.1, size=(1000, 3))
+    x[-1] = (19.5, 0.5, 18.0)
+    backend = make_backend("float64")
+    assert backend.cell_table_size(1000, grid) == 4096
+    state = backend.upload(ParticleState.at_rest(x, np.zeros_like(x), 1000.0))
+    workspace = backend.allocate(len(x), grid, params)
+    backend.build_grid(state, grid, workspace)
+    assert backend.table_grid(workspace).cell_count <= 4096
+    counts, rows = backend.neighbour_lists(state, grid, workspace, radius=radius - 1e-12, capacity=128)
+    ids = backend.to_numpy(state.id)
+    expected = cKDTree(x).query_ball_point(x, radius - 1e-12)
+    for row in range(len(x)):
+        assert set(ids[rows[row, :counts[row]]].tolist()) == set(expected[ids[row]])
 
 
 def test_run_list_walks_the_nested_loops_candidates_in_their_order(make_backend, cases_dir):

@@ -406,6 +406,8 @@ def test_device_memory_estimate_and_check():
     # At least the state twice over (11 floats and an int32 id per particle, and a reordering copy).
     assert bytes_per_particle("float32") >= 2 * (11 * 4 + 4)
     assert check_device_memory(10**6, grid, free_bytes=80 * 2**30) == one
+    # A backend whose tables hold other than the grid's cells (the GPU's fluid grid) says how many.
+    assert estimate_device_bytes(10**6, grid, cells=4 * 10**6) - one == pytest.approx(1.25 * 3 * 10**6 * 16, rel=1e-9)
     with pytest.raises(DeviceMemoryError, match=r"1,000,000 particles .* need about 0\.\d\d GiB .* only 0\.10 GiB"):
         check_device_memory(10**6, grid, free_bytes=int(0.1 * 2**30))
 

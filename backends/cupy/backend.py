@@ -324,10 +324,12 @@ class CupyBackend:
         xp = self.xp
         cells = grid.cell_count
         limit = MAX_PARTICLES_PACKED if self.packed else MAX_PARTICLES
-        check_index_range(count, cells, limit)
+        has_boundary = boundary is not None and len(boundary.position) > 0
         # The fluid's table: the domain's grid, or with fluid_grid a table of `capacity` cells that fit_grid
         # lays over the particles' box every step (cells of R / subdivision while they fit, larger after).
-        capacity = min(max(int(self.table_cells * count), 4096), MAX_CELLS) if self.fluid_grid else cells
+        # The domain's cell count then matters only for the boundary particles' static table.
+        capacity = self._fluid_capacity(count) if self.fluid_grid else cells
+        check_index_range(count, cells if has_boundary or not self.fluid_grid else capacity, limit)
         tiles = -(-(capacity + 1) // loader.SCAN_TILE)
         self._kernel_id = loader.KERNEL_IDS[params.kernel]
         self._kernels(params).load()  # compile now, not inside a graph capture
@@ -353,7 +355,8 @@ class CupyBackend:
                 workspace.spare_velocity = xp.zeros((count, columns), dtype=self.dtype)
                 workspace.spare_id = xp.zeros(count, dtype=np.int32)
             position, psi, start = self._boundary_table(boundary, grid)
-            check_index_range(len(position), cells, limit)
+            if has_boundary:
+                check_index_range(len(position), cells, limit)
             workspace.boundary_count = len(position)
             if workspace.boundary_count == 0:  # placeholders the kernels never read (boundary flag 0)
                 position, psi, start = np.zeros((1, 3), self.dtype), np.zeros(1, self.dtype), np.zeros(1, np.int32)
@@ -363,6 +366,16 @@ class CupyBackend:
             workspace.boundary_psi = xp.array(psi, copy=True)
             workspace.boundary_start = xp.array(start, copy=True)
         return workspace
+
+    def _fluid_capacity(self, count: int) -> int:
+        """Cells of the fluid grid's table for ``count`` particles: table_cells per particle, at least 4096."""
+        return min(max(int(self.table_cells * count), 4096), MAX_CELLS)
+
+    def cell_table_size(self, count: int, grid: Grid, boundary: bool = False) -> int:
+        """Cells of all the cell tables ``allocate`` will hold for ``count`` particles on the domain's ``grid``
+        (with boundary particles or not): what the device memory estimate counts (backends/memory.py)."""
+        fluid = self._fluid_capacity(count) if self.fluid_grid else grid.cell_count
+        return fluid + (grid.cell_count if boundary else 0)
 
     def _boundary_table(self, boundary, grid: Grid):
         """The boundary particles in this backend's dtype, stably sorted by the cell hash of cells.cuh
