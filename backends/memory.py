@@ -14,8 +14,8 @@ per particle  2 x (11 floats + int32 id)   the state (position 3, velocity 3, de
               + 16 B                       radix-sort scratch (keys and values, double-buffered)
               + 4 B                        health flags
 per cell      2 x int64                    first particle and count of each cell of the neighbour grid (the
-                                           GPU's fluid grid: 4 cells per particle, the domain's only for
-                                           boundary particles)
+                                           GPU's fluid grid: table_cells (4) per particle, the domain's
+                                           only for boundary particles)
 fixed         64 MiB                       kernels, CUDA graphs, memory-pool granularity
 all times     1.25                         fragmentation of the memory pool
 """

@@ -114,7 +114,8 @@ def test_program_text_inlines_each_header_once():
 # The neighbour search against brute force.
 
 
-@pytest.mark.parametrize("layout", [{}, {"packed": True}, {"run_list": False}, {"block": 1024},
+@pytest.mark.parametrize("layout", [{}, {"packed": True}, {"run_list": True},
+                                    {"run_list": True, "block": 1024, "subdivision": 4}, {"block": 1024},
                                     {"subdivision": 1}, {"subdivision": 3},
                                     {"subdivision": 4, "packed": True}, {"table_cells": 0.5},
                                     {"fluid_grid": False}, {"fluid_grid": False, "packed": True},
@@ -122,7 +123,8 @@ def test_program_text_inlines_each_header_once():
                                     {"fluid_grid": False, "x_window": True, "packed": True},
                                     {"fluid_grid": False, "compact": True},
                                     {"fluid_grid": False, "compact": True, "x_window": True, "packed": True}],
-                         ids=["fluid-grid", "fluid-grid-packed", "fluid-grid-nested", "fluid-grid-block-1024",
+                         ids=["fluid-grid", "fluid-grid-packed", "fluid-grid-run-list",
+                              "fluid-grid-run-list-block-1024-cells-R/4", "fluid-grid-block-1024",
                               "fluid-grid-cells-R", "fluid-grid-cells-R/3",
                               "fluid-grid-cells-R/4-packed", "fluid-grid-small-table", "domain-grid",
                               "domain-grid-packed", "x-window", "x-window-packed", "compact",
@@ -471,7 +473,7 @@ def test_runs_are_repeatable(make_backend, cases_dir):
                                     {"block": 64}, {"packed": True}, {"x_window": True}, {"compact": True},
                                     {"compact": True, "block": 1024}, {"fluid_grid": True},
                                     {"fluid_grid": True, "block": 64}, {"fluid_grid": True, "packed": True},
-                                    {"fluid_grid": True, "table_cells": 0.5}, {"fluid_grid": True, "run_list": False},
+                                    {"fluid_grid": True, "table_cells": 0.5}, {"fluid_grid": True, "run_list": True},
                                     {"fluid_grid": True, "block": 1024}],
                          ids=lambda o: "-".join(f"{k}={v}" for k, v in o.items()))
 def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
@@ -627,6 +629,50 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
     expected = cKDTree(x).query_ball_point(x, radius - 1e-12)
     for row in range(len(x)):
         assert set(ids[rows[row, :counts[row]]].tolist()) == set(expected[ids[row]])
+
+
+def test_fluid_grid_block_size_changes_nothing(make_backend, cases_dir):
+    """On the fluid grid the block size changes the launch, not the loop: bit for bit the same results."""
+    case = small_case(cases_dir, "sphere_on_terrain.toml")
+    host = stirred(case, seed=12)
+    finals = []
+    for block in (256, 64):
+        backend = make_backend("float32", block=block)
+        solver = Solver(case, backend, state=host)
+        solver.advance(6)
+        finals.append(by_id(backend, solver.state))
+    for name in ParticleState.ARRAYS:
+        np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
+
+
+@pytest.mark.parametrize("run_list", [False, True], ids=["nested", "run-list"])
+def test_fluid_grid_keeps_pairs_at_r_near_R_on_a_long_float32_grid(make_backend, run_list):
+    """A float32 grid of 34 000 cells along x, where the cell coordinate f = (x - origin) / cell is rounded
+    by ~1e-3 cell: the pair at r = 0.9998 R (fl(dx)^2 < fl(R^2)) is still found. The pruning margin grows
+    with the grid's length (cells.cuh); a fixed 1e-3 cell lost this pair."""
+    from sph.solver import Grid, Parameters
+
+    radius = 0.015184846606946778
+    count = 10_000
+    x = np.full((count + 3, 3), 0.5)
+    x[:count, 0] = np.linspace(-4.755115509033203, 200.0, count)   # far from the pair: the grid's length
+    x[count, 0], x[count + 1, 0], x[count + 2, 0] = 251.46637, 251.45119, 255.0
+    x32 = x.astype(np.float32)
+    dx = x32[count, 0] - x32[count + 1, 0]
+    assert dx * dx < np.float32(radius * radius)  # a neighbour pair in float32
+    lower, upper = (-10.0, 0.0, 0.0), (300.0, 1.0, 1.0)
+    grid = Grid.for_domain(lower, upper, radius)
+    params = Parameters(0.001, 1000.0, 1.0, 0.0, radius, "cubic_spline", (0, 0, 0), 1e-4, lower, upper, 0.5)
+    backend = make_backend("float32", run_list=run_list)
+    state = backend.upload(ParticleState.at_rest(x, np.zeros_like(x), 1000.0))
+    workspace = backend.allocate(len(x), grid, params)
+    backend.build_grid(state, grid, workspace)
+    assert backend.table_grid(workspace).dims[0] > 30_000
+    counts, rows = backend.neighbour_lists(state, grid, workspace, radius=radius, capacity=32)
+    ids = backend.to_numpy(state.id)
+    row_of = {int(particle): row for row, particle in enumerate(ids)}
+    for a, b in ((count, count + 1), (count + 1, count)):
+        assert b in set(ids[rows[row_of[a], :counts[row_of[a]]]].tolist())
 
 
 def test_run_list_walks_the_nested_loops_candidates_in_their_order(make_backend, cases_dir):

@@ -48,6 +48,7 @@ terms (sph.cu).
 
 from __future__ import annotations
 
+import math
 import weakref
 from dataclasses import dataclass, field
 from typing import Any
@@ -229,11 +230,13 @@ class CupyBackend:
         if int(subdivision) not in (1, 2, 3, 4):
             raise ValueError(f"subdivision must be 1, 2, 3 or 4 cells per support radius, got {subdivision}")
         self.subdivision = int(subdivision)
-        if not float(table_cells) >= 0.5:
-            raise ValueError(f"table_cells must be at least 0.5 cells per particle, got {table_cells}")
+        if not (float(table_cells) >= 0.5 and math.isfinite(float(table_cells))):
+            raise ValueError(f"table_cells must be a number of at least 0.5 cells per particle, got {table_cells}")
+        if run_list and not self.fluid_grid:
+            raise ValueError("run_list is an option of the fluid grid's loop, not of the domain grid's 27 cells")
         self.table_cells = float(table_cells)
-        self.run_list = bool(run_list) and self.fluid_grid
-        self.fast_sqrt = bool(fast_sqrt) and self.fast_math
+        self.run_list = bool(run_list)
+        self.fast_sqrt = bool(fast_sqrt) and self.fast_math  # a fast-math option: off with exact math
         if int(block) not in (32, 64, 128, 256, 512, 1024):
             raise ValueError(f"block must be a power of two from 32 to 1024, got {block}")
         self.block = int(block)
@@ -330,6 +333,10 @@ class CupyBackend:
         # The domain's cell count then matters only for the boundary particles' static table.
         capacity = self._fluid_capacity(count) if self.fluid_grid else cells
         check_index_range(count, cells if has_boundary or not self.fluid_grid else capacity, limit)
+        if not self.fluid_grid and max(grid.dims) > 2**24:  # grid_box holds the dims in the float type
+            raise TooLargeForTheGpuBackend(
+                f"the domain grid has {max(grid.dims)} cells along one axis, more than the 2^24 that its "
+                "float32 description holds; the fluid grid (the default) has no such limit")
         tiles = -(-(capacity + 1) // loader.SCAN_TILE)
         self._kernel_id = loader.KERNEL_IDS[params.kernel]
         self._kernels(params).load()  # compile now, not inside a graph capture

@@ -243,9 +243,12 @@ SPH_INLINE T cell_gap(T f, int k, int cells) {
 // a row at gaps g_y, g_z from the particle holds a neighbour only if g_y^2 + g_z^2 < rho^2, rho = R / cell,
 // and then only in the cells of floor(f_x - w) .. floor(f_x + w), w = sqrt(rho^2 - g_y^2 - g_z^2): the
 // cells whose box lies within R. With cells of R / 2 the candidates examined are about 2 times the
-// neighbours (5 times with cells of R and 27 cells; tools/count_candidates.py). rho carries a margin (1e-5
-// relative, 1e-3 cell absolute) far above the rounding of f, so no pair with fl(r^2) < R^2 is pruned; the
-// distance test decides as everywhere. Fixed order: z rows (outer), y rows, then the run's sorted slots.
+// neighbours (5 times with cells of R and 27 cells; tools/count_candidates.py). rho carries a margin above
+// the rounding of f, so no pair with fl(r^2) < R^2 is pruned (the distance test decides, as everywhere):
+// each f is off by at most a few ulps of the largest cell coordinate, n eps for a grid of n cells along an
+// axis, and an error d in the gaps and in f_x is covered by a margin m on rho with m >= 2 d (expand
+// rho^2 - g_y^2 - g_z^2 >= dx^2 with every term off by d). The margin is 1e-5 relative, plus 1e-3 cell, plus
+// 8 n eps: 0.03 cells on a float32 grid of 34 000 cells, where a fixed 1e-3 lost pairs at r = 0.9998 R. Fixed order: z rows (outer), y rows, then the run's sorted slots.
 // Candidate in sorted slot k (row order[k] when indirect): body(j, dx, dy, dz, r2, w) if r2 < radius2.
 template <int MODE, typename T, typename Body>
 SPH_INLINE void visit_candidate(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect, int k, T xi,
@@ -297,7 +300,8 @@ SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* 
     const T fx = (xi - g.origin_x) / g.cell_size;
     const T fy = (yi - g.origin_y) / g.cell_size;
     const T fz = (zi - g.origin_z) / g.cell_size;
-    const T reach = sph_sqrt(radius2) / g.cell_size * T(1.00001) + T(0.001);
+    const int longest = g.nx > g.ny ? (g.nx > g.nz ? g.nx : g.nz) : (g.ny > g.nz ? g.ny : g.nz);
+    const T reach = sph_sqrt(radius2) / g.cell_size * T(1.00001) + T(0.001) + T(8) * sph_epsilon<T>() * T(longest);
     const T reach2 = reach * reach;
     const int z_lo = clamped_cell(fz - reach, g.nz), z_hi = clamped_cell(fz + reach, g.nz);
     const int y_lo = clamped_cell(fy - reach, g.ny), y_hi = clamped_cell(fy + reach, g.ny);

@@ -165,6 +165,10 @@ SPH_INLINE T sph_scale(T r, T h) {
 #endif
 }
 
+// The machine epsilon of T (the spacing of T's numbers just above 1).
+template <typename T>
+SPH_INLINE T sph_epsilon() { return sizeof(T) == sizeof(float) ? T(1.1920928955078125e-7) : T(2.220446049250313e-16); }
+
 template <typename T>
 SPH_INLINE T sph_max(T a, T b) { return a > b ? a : b; }
 template <typename T>

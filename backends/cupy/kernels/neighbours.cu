@@ -110,7 +110,9 @@ __global__ void fit_grid(int* SPH_RESTRICT bounds, T lower_x, T lower_y, T lower
             cells *= dims[a];
         }
         if (fits && cells <= double(capacity)) break;
-        const double grow = sph_cbrt(cells / double(capacity));
+        // Enough for the table, and for the longest axis to come within 2^24 cells.
+        double grow = sph_cbrt(cells / double(capacity));
+        for (int a = 0; a < 3; ++a) grow = sph_max(grow, dims[a] / 16777216.0);
         cell *= grow > 1.01 ? grow : 1.01;
     }
     for (int a = 0; a < 3; ++a) grid_box[a] = T(lower[a]);
