@@ -79,7 +79,7 @@ def assert_within(test, reference, bound_l2, bound_max, what):
 
 
 def _cuda_parameter_tokens(text: str, kernel: str) -> list[str]:
-    match = re.search(r"__global__\s+void\s+" + kernel + r"\s*\((.*?)\)\s*\{", text, re.S)
+    match = re.search(r"__global__\s+void\s+(?:SPH_\w+_BOUNDS\s+)?" + kernel + r"\s*\((.*?)\)\s*\{", text, re.S)
     assert match, f"kernel {kernel} not found"
     parameters = match.group(1).replace("GRID_PARAMS(T)", "T a, T b, T c, T d, int e, int f, int g")
     tokens = []
@@ -114,7 +114,7 @@ def test_program_text_inlines_each_header_once():
 # The neighbour search against brute force.
 
 
-@pytest.mark.parametrize("layout", [{}, {"packed": True}, {"run_list": True},
+@pytest.mark.parametrize("layout", [{}, {"packed": True}, {"run_list": True}, {"direct_loop": True, "fast_rows": True},
                                     {"run_list": True, "block": 1024, "subdivision": 4}, {"block": 1024},
                                     {"subdivision": 1}, {"subdivision": 3},
                                     {"subdivision": 4, "packed": True}, {"table_cells": 0.5},
@@ -123,7 +123,7 @@ def test_program_text_inlines_each_header_once():
                                     {"fluid_grid": False, "x_window": True, "packed": True},
                                     {"fluid_grid": False, "compact": True},
                                     {"fluid_grid": False, "compact": True, "x_window": True, "packed": True}],
-                         ids=["fluid-grid", "fluid-grid-packed", "fluid-grid-run-list",
+                         ids=["fluid-grid", "fluid-grid-packed", "fluid-grid-run-list", "fluid-grid-direct-fast-rows",
                               "fluid-grid-run-list-block-1024-cells-R/4", "fluid-grid-block-1024",
                               "fluid-grid-cells-R", "fluid-grid-cells-R/3",
                               "fluid-grid-cells-R/4-packed", "fluid-grid-small-table", "domain-grid",
@@ -631,16 +631,30 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
         assert set(ids[rows[row, :counts[row]]].tolist()) == set(expected[ids[row]])
 
 
-def test_fluid_grid_block_size_changes_nothing(make_backend, cases_dir):
-    """On the fluid grid the block size changes the launch, not the loop: bit for bit the same results."""
+@pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": True}, {"forces_blocks": 6},
+                                    {"direct_loop": True}], ids=lambda o: next(iter(o)))
+def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
+    """On the fluid grid the block size, the launch bounds of forces and the approximate row widths (whose
+    error is far inside the loop's margin) change how the loop runs, not which candidates it visits or in
+    what order: bit for bit the same results. The loop specialised for reordered data is other machine code,
+    where the GPU compiler may fuse a multiply-add differently: there within sph compare's 6-step bounds."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=12)
+    steps = 6
     finals = []
-    for block in (256, 64):
-        backend = make_backend("float32", block=block)
+    for options in ({}, option):
+        backend = make_backend("float32", **options)
         solver = Solver(case, backend, state=host)
-        solver.advance(6)
+        solver.advance(steps)
         finals.append(by_id(backend, solver.state))
+    if "direct_loop" in option and "emulated" not in backend.device_name():
+        probe = Solver(case, NumpyBackend("float32"), state=host)
+        probe.advance(1)
+        bounds = one_step_bounds(probe, "float32", host.velocity).after(steps)
+        for name in ("density", "pressure", "acceleration", "position", "velocity"):
+            assert_within(getattr(finals[1], name), getattr(finals[0], name), bounds.l2[name], bounds.max[name],
+                          name)
+        return
     for name in ParticleState.ARRAYS:
         np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
 

@@ -38,7 +38,9 @@ run cut to |dx| < R). The defaults are the configuration the whole GPU test suit
 grid over its bounding box, cells of R / ``subdivision`` (2), a table of ``table_cells`` (4) cells per particle,
 and the pruned loop; off: the domain's grid of cells R and the 27-cell loop, to which flat_runs, prune_rows,
 direct_loop, x_window and compact belong), ``run_list`` (off: the fluid grid's runs noted in shared memory and
-walked flat), ``fast_sqrt`` (on, with fast_math: float32 pair distances from rsqrtf).
+walked flat), ``fast_sqrt`` (on, with fast_math: float32 pair distances from rsqrtf); not yet measured:
+``fast_rows`` (off: the fluid loop's row half-widths from rsqrtf), ``forces_blocks`` (0: launch bounds asking
+for that many blocks per SM in forces), and ``direct_loop`` on the fluid grid.
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
@@ -200,7 +202,8 @@ class CupyBackend:
                  fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = False,
                  direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
-                 run_list: bool = False, fast_sqrt: bool = True, device=None):
+                 run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = False, forces_blocks: int = 0,
+                 device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -222,7 +225,7 @@ class CupyBackend:
         if (self.x_window or self.compact) and self.flat_runs:
             raise ValueError("x_window and compact work on the nested row loops: not with flat_runs")
         self.fluid_grid = bool(fluid_grid)
-        loop_options = [name for name in ("flat_runs", "prune_rows", "direct_loop", "x_window", "compact")
+        loop_options = [name for name in ("flat_runs", "prune_rows", "x_window", "compact")
                         if getattr(self, name)]
         if self.fluid_grid and loop_options:
             raise ValueError(f"{', '.join(loop_options)}: options of the 27-cell loop over the domain's grid, "
@@ -237,6 +240,10 @@ class CupyBackend:
         self.table_cells = float(table_cells)
         self.run_list = bool(run_list)
         self.fast_sqrt = bool(fast_sqrt) and self.fast_math  # a fast-math option: off with exact math
+        self.fast_rows = bool(fast_rows)
+        if not 0 <= int(forces_blocks) <= 32:
+            raise ValueError(f"forces_blocks must be 0 (no launch bounds) to 32 blocks per SM, got {forces_blocks}")
+        self.forces_blocks = int(forces_blocks)
         if int(block) not in (32, 64, 128, 256, 512, 1024):
             raise ValueError(f"block must be a power of two from 32 to 1024, got {block}")
         self.block = int(block)
@@ -256,7 +263,8 @@ class CupyBackend:
                 "flat_runs": self.flat_runs, "prune_rows": self.prune_rows, "direct_loop": self.direct_loop,
                 "block": self.block, "packed": self.packed, "x_window": self.x_window, "compact": self.compact,
                 "fluid_grid": self.fluid_grid, "subdivision": self.subdivision, "table_cells": self.table_cells,
-                "run_list": self.run_list, "fast_sqrt": self.fast_sqrt}
+                "run_list": self.run_list, "fast_sqrt": self.fast_sqrt, "fast_rows": self.fast_rows,
+                "forces_blocks": self.forces_blocks}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -431,7 +439,8 @@ class CupyBackend:
         if kernels is None:
             defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs, "SPH_PACKED": self.packed,
                        "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
-                       "SPH_FAST_SQRT": self.fast_sqrt,
+                       "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
+                       "SPH_FORCES_MIN_BLOCKS": self.forces_blocks,
                        # 2 ints per run and thread, within 48 KiB of static shared memory per block: 16 runs
                        # (32 KiB) up to 256 threads per block, 6 at 1024
                        "SPH_RUN_CAPACITY": min(16, 6144 // self.block),

@@ -328,7 +328,7 @@ SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* 
             const T gap_y = cell_gap(fy, y, g.ny);
             const T half_width2 = left_z - gap_y * gap_y;
             if (!(half_width2 > T(0))) continue;
-            const T half_width = sph_sqrt(half_width2);
+            const T half_width = sph_positive_sqrt(half_width2);
             const int row = g.nx * (y + g.ny * z);
             const int begin = start[row + clamped_cell(fx - half_width, g.nx)];
             const int end = start[row + clamped_cell(fx + half_width, g.nx) + 1];
@@ -366,7 +366,14 @@ SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* 
 
 // The loop over the fluid's own table: the pruned loop on the fluid's grid (SPH_FLUID_GRID), or the nine row
 // runs of the 27 cells of R above.
-#if SPH_FLUID_GRID
+#if SPH_FLUID_GRID && SPH_DIRECT_LOOP
+// Specialised for reordered data (slot = row: no per-candidate select) and for rows reached through order.
+#define SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, body)                 \
+    do {                                                                                                      \
+        if (indirect) for_each_neighbour_pruned<2>(pos, order, indirect, start, grid, x, y, z, radius2, body); \
+        else for_each_neighbour_pruned<1>(pos, order, indirect, start, grid, x, y, z, radius2, body);          \
+    } while (0)
+#elif SPH_FLUID_GRID
 #define SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, body) \
     for_each_neighbour_pruned<0>(pos, order, indirect, start, grid, x, y, z, radius2, body)
 #else

@@ -75,6 +75,15 @@
 #ifndef SPH_FAST_SQRT
 #define SPH_FAST_SQRT 0
 #endif
+// SPH_FAST_ROWS  1: the fluid grid's row half-widths from the approximate reciprocal square root (float32,
+//                CUDA); its error, ~1e-6 cell, is far inside the loop's margin. 0: IEEE sqrt.
+#ifndef SPH_FAST_ROWS
+#define SPH_FAST_ROWS 0
+#endif
+// SPH_FORCES_MIN_BLOCKS  n > 0: __launch_bounds__(SPH_BLOCK, n) on the forces kernel; 0: none.
+#ifndef SPH_FORCES_MIN_BLOCKS
+#define SPH_FORCES_MIN_BLOCKS 0
+#endif
 #ifndef SPH_RUN_LIST
 #define SPH_RUN_LIST 0
 #endif
@@ -141,6 +150,13 @@ SPH_INLINE void sph_store4(T* p, T x, T y, T z, T w) { p[0] = x; p[1] = y; p[2] 
 // The distance r = sqrt(r2) of a pair (r2 >= 0): exact, or under SPH_FAST_SQRT (float32 only) the GPU's
 // approximate reciprocal square root times r2 (a few ulp; 0 for r2 = 0, the particle itself).
 SPH_INLINE double sph_distance(double r2) { return sph_sqrt(r2); }
+// sqrt(w2) for w2 > 0: exact, or under SPH_FAST_ROWS (float32, CUDA) w2 times its approximate rsqrt.
+SPH_INLINE double sph_positive_sqrt(double w2) { return sph_sqrt(w2); }
+#if SPH_FAST_ROWS && defined(__CUDACC__)
+SPH_INLINE float sph_positive_sqrt(float w2) { return w2 * rsqrtf(w2); }
+#else
+SPH_INLINE float sph_positive_sqrt(float w2) { return sph_sqrt(w2); }
+#endif
 #if SPH_FAST_SQRT && defined(__CUDACC__)
 SPH_INLINE float sph_distance(float r2) { return r2 > 0.0f ? r2 * rsqrtf(r2) : 0.0f; }
 #else

@@ -51,8 +51,16 @@ __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTR
     pressure[SPH_FIELD(i)] = clamp && p < T(0) ? T(0) : p;
 }
 
+// SPH_FORCES_MIN_BLOCKS > 0: ask the compiler for registers that let that many blocks of SPH_BLOCK threads
+// share an SM (forces holds 56 registers, which caps it at half occupancy; docs/performance.md).
+#if SPH_FORCES_MIN_BLOCKS > 0 && defined(__CUDACC__)
+#define SPH_FORCES_BOUNDS __launch_bounds__(SPH_BLOCK, SPH_FORCES_MIN_BLOCKS)
+#else
+#define SPH_FORCES_BOUNDS
+#endif
+
 template <typename T, int K>
-__global__ void forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, const T* SPH_RESTRICT density,
+__global__ void SPH_FORCES_BOUNDS forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, const T* SPH_RESTRICT density,
                        const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT order, int indirect,
                        const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box, GRID_PARAMS(T),
                        T support_radius, T radius2,
