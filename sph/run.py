@@ -450,6 +450,16 @@ def _write_summary(out_dir, summary, solver, writer, record, start_step, steppin
             summary["diagnostics"] = solver.diagnostics()
     except Exception:  # a broken device must not hide the original error
         summary["diagnostics"] = None
+    table_grid = getattr(solver.backend, "table_grid", None)
+    if callable(table_grid):
+        # The GPU backend's neighbour grid as the last step fitted it: cells larger than R / 2 say the
+        # fluid's box outgrew the table (docs/gpu.md), which costs speed, not accuracy.
+        try:
+            grid = table_grid(solver.workspace)
+            summary["neighbour_grid"] = {"cell_size": grid.cell_size, "dims": list(grid.dims),
+                                         "support_radius": solver.params.support_radius}
+        except Exception:
+            summary["neighbour_grid"] = None
     try:
         write_json_atomic(out_dir / "summary.json", summary)
     except OSError:

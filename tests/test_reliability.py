@@ -232,6 +232,9 @@ def test_resume_after_a_stop_writes_the_same_frames_bit_for_bit(tmp_path, monkey
     case = load_case(case_file)
     straight, stopped = tmp_path / "straight", tmp_path / "stopped"
     run_case(case, backend_class(dtype), straight, progress=False)
+    if backend_class in (emulated_gpu_backend, gpu_backend):  # the GPU backend reports its neighbour grid
+        grid = json.loads((straight / "summary.json").read_text())["neighbour_grid"]
+        assert grid["cell_size"] >= 0.5 * grid["support_radius"] * (1 - 1e-6) and min(grid["dims"]) >= 1
 
     backend = StopAtStep(backend_class(dtype), stop_step, signal_number)
     with pytest.raises(RunInterrupted) as caught:
