@@ -74,6 +74,32 @@ def assert_within(test, reference, bound_l2, bound_max, what):
         f"{what}: rel L2 {l2:.3g} (bound {bound_l2:.3g}), rel max {mx:.3g} (bound {bound_max:.3g})")
 
 
+def finals_after(make_backend, case, host, steps, configurations):
+    """The state by id after ``steps`` steps from ``host``, for each backend configuration (float32), and
+    the last backend (its device name says emulated or GPU)."""
+    finals = []
+    for options in configurations:
+        backend = make_backend("float32", **options)
+        solver = Solver(case, backend, state=host)
+        solver.advance(steps)
+        finals.append(by_id(backend, solver.state))
+    return finals, backend
+
+
+def assert_bit_for_bit(test, reference):
+    for name in ParticleState.ARRAYS:
+        np.testing.assert_array_equal(getattr(reference, name), getattr(test, name), err_msg=name)
+
+
+def assert_within_step_bounds(case, host, steps, test, reference):
+    """``test`` and ``reference``, both ``steps`` steps from ``host``, agree within sph compare's bounds."""
+    probe = Solver(case, NumpyBackend("float32"), state=host)
+    probe.advance(1)
+    bounds = one_step_bounds(probe, "float32", host.velocity).after(steps)
+    for name in ("density", "pressure", "acceleration", "position", "velocity"):
+        assert_within(getattr(test, name), getattr(reference, name), bounds.l2[name], bounds.max[name], name)
+
+
 # --------------------------------------------------------------------------------------------------------
 # Host-side checks of the sources (no device needed).
 
@@ -485,29 +511,19 @@ def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=6)
     steps = 6
-    finals = []
     # Against the 27-cell loop over the domain's grid: the fluid's grid finds the same neighbours in
     # another order.
-    for options in ({"fluid_grid": False}, {"fluid_grid": False, **option}):
-        backend = make_backend("float32", **options)
-        solver = Solver(case, backend, state=host)
-        solver.advance(steps)
-        finals.append(by_id(backend, solver.state))
-    # The x window (on by default, off with flat_runs) visits the same neighbours in another order (sorted by
-    # x inside each cell): other sums, the same within rounding.
+    finals, backend = finals_after(make_backend, case, host, steps,
+                                   ({"fluid_grid": False}, {"fluid_grid": False, **option}))
+    # The x window and the flat runs visit the same neighbours in another order (sorted by x inside each
+    # cell): other sums, the same within rounding.
     if ("x_window" in option or "flat_runs" in option or "fluid_grid" in option or
             ("direct_loop" in option or "packed" in option or "compact" in option)
             and "emulated" not in backend.device_name()):
-        probe = Solver(case, NumpyBackend("float32"), state=host)
-        probe.advance(1)
-        bounds = one_step_bounds(probe, "float32", host.velocity).after(steps)
         np.testing.assert_array_equal(finals[0].id, finals[1].id)
-        for name in ("density", "pressure", "acceleration", "position", "velocity"):
-            assert_within(getattr(finals[1], name), getattr(finals[0], name), bounds.l2[name], bounds.max[name],
-                          name)
+        assert_within_step_bounds(case, host, steps, finals[1], finals[0])
         return
-    for name in ParticleState.ARRAYS:
-        np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
+    assert_bit_for_bit(finals[1], finals[0])
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -641,22 +657,11 @@ def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=12)
     steps = 6
-    finals = []
-    for options in ({}, option):
-        backend = make_backend("float32", **options)
-        solver = Solver(case, backend, state=host)
-        solver.advance(steps)
-        finals.append(by_id(backend, solver.state))
+    finals, backend = finals_after(make_backend, case, host, steps, ({}, option))
     if "direct_loop" in option and "emulated" not in backend.device_name():
-        probe = Solver(case, NumpyBackend("float32"), state=host)
-        probe.advance(1)
-        bounds = one_step_bounds(probe, "float32", host.velocity).after(steps)
-        for name in ("density", "pressure", "acceleration", "position", "velocity"):
-            assert_within(getattr(finals[1], name), getattr(finals[0], name), bounds.l2[name], bounds.max[name],
-                          name)
+        assert_within_step_bounds(case, host, steps, finals[1], finals[0])
         return
-    for name in ParticleState.ARRAYS:
-        np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
+    assert_bit_for_bit(finals[1], finals[0])
 
 
 @pytest.mark.parametrize("run_list", [False, True], ids=["nested", "run-list"])
@@ -696,18 +701,8 @@ def test_run_list_walks_the_nested_loops_candidates_in_their_order(make_backend,
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=9)
     steps = 6
-    finals = []
-    for run_list in (False, True):
-        backend = make_backend("float32", run_list=run_list)
-        solver = Solver(case, backend, state=host)
-        solver.advance(steps)
-        finals.append(by_id(backend, solver.state))
+    finals, backend = finals_after(make_backend, case, host, steps, ({"run_list": False}, {"run_list": True}))
     if "emulated" in backend.device_name():
-        for name in ParticleState.ARRAYS:
-            np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
+        assert_bit_for_bit(finals[1], finals[0])
         return
-    probe = Solver(case, NumpyBackend("float32"), state=host)
-    probe.advance(1)
-    bounds = one_step_bounds(probe, "float32", host.velocity).after(steps)
-    for name in ("density", "pressure", "acceleration", "position", "velocity"):
-        assert_within(getattr(finals[1], name), getattr(finals[0], name), bounds.l2[name], bounds.max[name], name)
+    assert_within_step_bounds(case, host, steps, finals[1], finals[0])

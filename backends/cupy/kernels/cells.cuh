@@ -68,6 +68,20 @@ SPH_INLINE void load_candidate(const T* SPH_RESTRICT pos, int j, T& x, T& y, T& 
 #endif
 }
 
+// Candidate in sorted slot k (row order[k] when indirect): body(j, dx, dy, dz, r2, w) if r2 < radius2.
+template <int MODE, typename T, typename Body>
+SPH_INLINE void visit_candidate(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect, int k, T xi,
+                                T yi, T zi, T radius2, Body& body) {
+    const int j = MODE == 1 ? k : (MODE == 2 ? order[k] : (indirect ? order[k] : k));
+    T xj, yj, zj, wj;
+    load_candidate(pos, j, xj, yj, zj, wj);
+    const T dx = xi - xj;
+    const T dy = yi - yj;
+    const T dz = zi - zj;
+    const T r2 = dx * dx + dy * dy + dz * dz;
+    if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
+}
+
 #if SPH_COMPACT
 // The neighbours found by one thread, buffered before the pair terms run: [SPH_COMPACT_CAPACITY][SPH_BLOCK]
 // ints of shared memory, entry q of thread t at q * SPH_BLOCK + t (so a warp's 32 threads always hit 32
@@ -102,14 +116,7 @@ SPH_INLINE void for_each_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RES
             k = start[base + x_lo];
             end = start[base + x_hi + 1];
         }
-        const int j = MODE == 1 ? k : (MODE == 2 ? order[k] : (indirect ? order[k] : k));
-        T xj, yj, zj, wj;
-        load_candidate(pos, j, xj, yj, zj, wj);
-        const T dx = xi - xj;
-        const T dy = yi - yj;
-        const T dz = zi - zj;
-        const T r2 = dx * dx + dy * dy + dz * dz;
-        if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
+        visit_candidate<MODE>(pos, order, indirect, k, xi, yi, zi, radius2, body);
         ++k;
     }
 #else
@@ -249,20 +256,6 @@ SPH_INLINE T cell_gap(T f, int k, int cells) {
 // axis, and an error d in the gaps and in f_x is covered by a margin m on rho with m >= 2 d (expand
 // rho^2 - g_y^2 - g_z^2 >= dx^2 with every term off by d). The margin is 1e-5 relative, plus 1e-3 cell, plus
 // 8 n eps: 0.03 cells on a float32 grid of 34 000 cells, where a fixed 1e-3 lost pairs at r = 0.9998 R. Fixed order: z rows (outer), y rows, then the run's sorted slots.
-// Candidate in sorted slot k (row order[k] when indirect): body(j, dx, dy, dz, r2, w) if r2 < radius2.
-template <int MODE, typename T, typename Body>
-SPH_INLINE void visit_candidate(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect, int k, T xi,
-                                T yi, T zi, T radius2, Body& body) {
-    const int j = MODE == 1 ? k : (MODE == 2 ? order[k] : (indirect ? order[k] : k));
-    T xj, yj, zj, wj;
-    load_candidate(pos, j, xj, yj, zj, wj);
-    const T dx = xi - xj;
-    const T dy = yi - yj;
-    const T dz = zi - zj;
-    const T r2 = dx * dx + dy * dy + dz * dz;
-    if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
-}
-
 #if SPH_RUN_LIST
 // The runs of one thread, noted before their candidates are walked: begin and end slots, entry q of thread t
 // at q * SPH_BLOCK + t (a warp's 32 threads hit 32 banks), SPH_RUN_CAPACITY runs at a time.
