@@ -13,6 +13,7 @@ per particle  2 x (11 floats + int32 id)   the state (position 3, velocity 3, de
               + 3 x int64                  cell hash, sort order, sorted hashes
               + 16 B                       radix-sort scratch (keys and values, double-buffered)
               + 4 B                        health flags
+              + extra                      what a backend's options add (the GPU's pair list: 4 (c + 1) B)
 per cell      2 x int64                    first particle and count of each cell of the neighbour grid (the
                                            GPU's fluid grid: table_cells (4) per particle, the domain's
                                            only for boundary particles)
@@ -39,12 +40,16 @@ def bytes_per_particle(dtype="float32") -> int:
     return 2 * (11 * size + 4) + 3 * 8 + 16 + 4
 
 
-def estimate_device_bytes(count: int, grid, dtype="float32", cells: int | None = None) -> int:
+def estimate_device_bytes(count: int, grid, dtype="float32", cells: int | None = None,
+                          extra_per_particle: int = 0) -> int:
     """Device bytes needed for ``count`` particles on ``grid`` (a :class:`sph.solver.Grid`) in ``dtype``;
     ``cells``: the cells of the backend's cell tables where they are not the grid's (the GPU backend's
-    fluid grid holds a table sized by the particle count, ``CupyBackend.cell_table_size``)."""
+    fluid grid holds a table sized by the particle count, ``CupyBackend.cell_table_size``);
+    ``extra_per_particle``: bytes per particle that the backend's options add
+    (``CupyBackend.extra_bytes_per_particle``)."""
     cells = math.prod(grid.dims) if cells is None else int(cells)
-    return int(MARGIN * (count * bytes_per_particle(dtype) + cells * CELL_BYTES + FIXED_BYTES))
+    per_particle = bytes_per_particle(dtype) + int(extra_per_particle)
+    return int(MARGIN * (count * per_particle + cells * CELL_BYTES + FIXED_BYTES))
 
 
 def _gib(value: float) -> str:
@@ -52,18 +57,18 @@ def _gib(value: float) -> str:
 
 
 def check_device_memory(count: int, grid, free_bytes: int, dtype="float32", device: str = "the GPU",
-                        cells: int | None = None) -> int:
+                        cells: int | None = None, extra_per_particle: int = 0) -> int:
     """Raise :class:`DeviceMemoryError` when ``count`` particles on ``grid`` (with ``cells`` cells of cell
     tables, by default the grid's) would not fit in ``free_bytes``.
 
     Returns the estimate in bytes when they fit.
     """
-    need = estimate_device_bytes(count, grid, dtype, cells)
+    need = estimate_device_bytes(count, grid, dtype, cells, extra_per_particle)
     if need > free_bytes:
         cells = math.prod(grid.dims) if cells is None else int(cells)
         raise DeviceMemoryError(
             f"{count:,} particles on a grid of {cells:,} cells need about {_gib(need)} on {device} "
-            f"(estimate: {bytes_per_particle(dtype)} B per particle in {np.dtype(dtype).name}, {CELL_BYTES} B per "
+            f"(estimate: {bytes_per_particle(dtype) + int(extra_per_particle)} B per particle in {np.dtype(dtype).name}, {CELL_BYTES} B per "
             f"cell, {FIXED_BYTES // 2**20} MiB fixed, x{MARGIN}), but only {_gib(free_bytes)} is free; use fewer "
             "particles (a larger fluid.spacing or fluid.particle_mass), a smaller domain, or the NumPy backend")
     return need

@@ -285,7 +285,9 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
 
         table = getattr(backend, "cell_table_size", None)
         cells = table(host.count, grid, case.domain.boundary == "particles") if callable(table) else None
-        check_device_memory(host.count, grid, free(), backend.dtype, backend.device_name(), cells=cells)
+        extra = getattr(backend, "extra_bytes_per_particle", None)
+        check_device_memory(host.count, grid, free(), backend.dtype, backend.device_name(), cells=cells,
+                            extra_per_particle=extra() if callable(extra) else 0)
 
     out_dir = prepare_output_folder(out_dir)
     if resume is None:

@@ -664,6 +664,47 @@ def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
     assert_bit_for_bit(finals[1], finals[0])
 
 
+@pytest.mark.parametrize("capacity", [40, 26, 4], ids=["all-listed", "some-walk", "all-walk"])
+def test_pair_list_gives_the_walks_results(make_backend, cases_dir, capacity):
+    """The forces pass over density's pair list sees the walk's pairs in the walk's order: bit for bit the
+    walk's results in the emulation, whether every particle fits the list (40), some overflow it and walk
+    (26, about the mean neighbour count) or all do (4). On the GPU the list's loop is other machine code,
+    where a multiply-add may be fused differently: there within sph compare's 6-step bounds."""
+    case = small_case(cases_dir, "sphere_on_terrain.toml")
+    host = stirred(case, seed=13)
+    steps = 6
+    finals, backend = finals_after(make_backend, case, host, steps, ({}, {"pair_list": capacity}))
+    if "emulated" not in backend.device_name():
+        assert_within_step_bounds(case, host, steps, finals[1], finals[0])
+        return
+    assert_bit_for_bit(finals[1], finals[0])
+
+
+def test_forces_uses_the_pair_list_only_after_this_grids_density_pass(make_backend, cases_dir):
+    """The list is density_pressure's: forces reads it (a corrupted list changes the forces) until the next
+    build_grid, after which forces walks the cells (the same corruption then changes nothing)."""
+    case = small_case(cases_dir, "sphere_in_box.toml")
+    host = stirred(case, seed=14)
+    forces = []
+    for corrupt_after in ("none", "density", "build"):
+        backend = make_backend("float64", pair_list=48)
+        solver = Solver(case, backend, state=host)
+        state, w = solver.state, solver.workspace
+        backend.build_grid(state, solver.grid, w)
+        backend.density_pressure(state, solver.params, w)
+        assert w.pairs_current
+        if corrupt_after == "build":
+            backend.build_grid(state, solver.grid, w)  # same positions, same rows: a list no longer trusted
+            assert not w.pairs_current
+        if corrupt_after != "none":
+            with backend.device.context():
+                w.pairs[:] = backend.xp.asarray(w.pairs)[::-1].copy()  # every particle, someone else's pairs
+        backend.forces(state, solver.params, w)
+        forces.append(backend.to_numpy(state.acceleration))
+    assert not np.array_equal(forces[1], forces[0])
+    np.testing.assert_array_equal(forces[2], forces[0])
+
+
 @pytest.mark.parametrize("run_list", [False, True], ids=["nested", "run-list"])
 def test_fluid_grid_keeps_pairs_at_r_near_R_on_a_long_float32_grid(make_backend, run_list):
     """A float32 grid of 34 000 cells along x, where the cell coordinate f = (x - origin) / cell is rounded

@@ -92,6 +92,11 @@ class Workspace:
                  or with fluid_grid max(table_cells x N, 4096)
     fit_cell:    smallest cell of the fluid's grid, R / subdivision (m)
     domain_box:  (lower, upper) of the domain (m), which the fluid's grid is clipped to
+    pairs:       (pair_list x N,) int32 with ``pair_list`` > 0: the neighbours density_pressure found, entry q
+                 of particle row i at q N + i ((1,) placeholder otherwise)
+    pair_count:  (N,) int32, each row's number of neighbours (all of them, also beyond the list's capacity)
+    pairs_current: True from a density_pressure until the next build_grid: the list belongs to the state's
+                 current rows and positions, and forces may use it
     """
 
     count: int
@@ -113,6 +118,9 @@ class Workspace:
     capacity: int = 0
     fit_cell: float = 0.0
     domain_box: tuple = ()
+    pairs: Any = None
+    pair_count: Any = None
+    pairs_current: bool = False
 
     @property
     def boundary_args(self) -> tuple:
@@ -203,7 +211,7 @@ class CupyBackend:
                  direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = False, forces_blocks: int = 0,
-                 device=None):
+                 pair_list: int = 0, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -244,6 +252,9 @@ class CupyBackend:
         if not 0 <= int(forces_blocks) <= 32:
             raise ValueError(f"forces_blocks must be 0 (no launch bounds) to 32 blocks per SM, got {forces_blocks}")
         self.forces_blocks = int(forces_blocks)
+        if not 0 <= int(pair_list) <= 256:
+            raise ValueError(f"pair_list must be 0 (no list) or a capacity of 1 to 256 neighbours, got {pair_list}")
+        self.pair_list = int(pair_list)
         if int(block) not in (32, 64, 128, 256, 512, 1024):
             raise ValueError(f"block must be a power of two from 32 to 1024, got {block}")
         self.block = int(block)
@@ -264,7 +275,7 @@ class CupyBackend:
                 "block": self.block, "packed": self.packed, "x_window": self.x_window, "compact": self.compact,
                 "fluid_grid": self.fluid_grid, "subdivision": self.subdivision, "table_cells": self.table_cells,
                 "run_list": self.run_list, "fast_sqrt": self.fast_sqrt, "fast_rows": self.fast_rows,
-                "forces_blocks": self.forces_blocks}
+                "forces_blocks": self.forces_blocks, "pair_list": self.pair_list}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -361,6 +372,8 @@ class CupyBackend:
                 capacity=capacity,
                 fit_cell=params.support_radius / self.subdivision,
                 domain_box=(tuple(params.domain_min), tuple(params.domain_max)),
+                pairs=xp.zeros(self.pair_list * count if self.pair_list else 1, dtype=np.int32),
+                pair_count=xp.zeros(count if self.pair_list else 1, dtype=np.int32),
             )
             if self.fluid_grid:
                 self._kernels()("clear_bounds", 1, workspace.bounds)
@@ -385,6 +398,11 @@ class CupyBackend:
     def _fluid_capacity(self, count: int) -> int:
         """Cells of the fluid grid's table for ``count`` particles: table_cells per particle, at least 4096."""
         return min(max(int(self.table_cells * count), 4096), MAX_CELLS)
+
+    def extra_bytes_per_particle(self) -> int:
+        """Device bytes per particle beyond backends/memory.py's estimate of the state and the sort: the pair
+        list, 4 (pair_list + 1) with ``pair_list``."""
+        return 4 * (self.pair_list + 1) if self.pair_list else 0
 
     def cell_table_size(self, count: int, grid: Grid, boundary: bool = False) -> int:
         """Cells of all the cell tables ``allocate`` will hold for ``count`` particles on the domain's ``grid``
@@ -440,7 +458,7 @@ class CupyBackend:
             defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs, "SPH_PACKED": self.packed,
                        "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
                        "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
-                       "SPH_FORCES_MIN_BLOCKS": self.forces_blocks,
+                       "SPH_FORCES_MIN_BLOCKS": self.forces_blocks, "SPH_PAIR_CAPACITY": self.pair_list,
                        # 2 ints per run and thread, within 48 KiB of static shared memory per block: 16 runs
                        # (32 KiB) up to 256 threads per block, 6 at 1024
                        "SPH_RUN_CAPACITY": min(16, 6144 // self.block),
@@ -473,6 +491,7 @@ class CupyBackend:
             raise ValueError("build_grid() was given another grid than allocate()")
         g = w.grid_box
         table = w.cell_start
+        w.pairs_current = False  # the rows move: a pair list of the last density pass no longer applies
         x, v, _, _ = self._arrays(state)
         with self.device.context():
             if self.fluid_grid:
@@ -518,7 +537,9 @@ class CupyBackend:
         with self.device.context():
             k("density_pressure", n, x, w.order, w.indirect, w.cell_start, n, w.grid_box,
               *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass, params.stiffness,
-              params.rest_density, int(params.clamp_negative_pressure), *w.boundary_args, rho, p)
+              params.rest_density, int(params.clamp_negative_pressure), *w.boundary_args, rho, p,
+              w.pairs, w.pair_count)
+        w.pairs_current = bool(self.pair_list)
 
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         self._note(state, workspace)
@@ -530,7 +551,7 @@ class CupyBackend:
             k("forces", n, x, v, rho, p, w.order, w.indirect,
               w.cell_start, n, w.grid_box, *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass,
               params.viscosity * params.particle_mass, g[0], g[1], g[2], _pressure_form(params),
-              *w.boundary_args, state.acceleration)
+              *w.boundary_args, w.pairs, w.pair_count, int(w.pairs_current), state.acceleration)
 
     def integrate(self, state: ParticleState, params: Parameters) -> None:
         self._note(state)

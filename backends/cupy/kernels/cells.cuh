@@ -82,6 +82,26 @@ SPH_INLINE void visit_candidate(const T* SPH_RESTRICT pos, const int* SPH_RESTRI
     if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
 }
 
+// The neighbours that density_pressure listed for particle i (SPH_PAIR_CAPACITY > 0), in the order it found
+// them: body(j, dx, dy, dz, r2, w) for each, with r2 computed by visit_candidate's expressions, so that the
+// forces pass sees the same pairs, in the same order, with the same numbers as its own walk would. Entry q of
+// particle i is pairs[q n + i]: the lanes of a warp, all at the same q, read 32 consecutive ints.
+template <typename T, typename Body>
+SPH_INLINE void for_each_listed_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT pairs, int listed,
+                                          long long n, long long i, T xi, T yi, T zi, Body body) {
+    const int* entry = pairs + i;
+    for (int q = 0; q < listed; ++q, entry += n) {
+        const int j = *entry;
+        T xj, yj, zj, wj;
+        load_candidate(pos, j, xj, yj, zj, wj);
+        const T dx = xi - xj;
+        const T dy = yi - yj;
+        const T dz = zi - zj;
+        const T r2 = dx * dx + dy * dy + dz * dz;
+        body(j, dx, dy, dz, r2, wj);
+    }
+}
+
 #if SPH_COMPACT
 // The neighbours found by one thread, buffered before the pair terms run: [SPH_COMPACT_CAPACITY][SPH_BLOCK]
 // ints of shared memory, entry q of thread t at q * SPH_BLOCK + t (so a warp's 32 threads always hit 32

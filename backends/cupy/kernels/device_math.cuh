@@ -84,6 +84,13 @@
 #ifndef SPH_FORCES_MIN_BLOCKS
 #define SPH_FORCES_MIN_BLOCKS 0
 #endif
+// SPH_PAIR_CAPACITY  c > 0: density_pressure lists each particle's first c neighbours (int32 rows, entry q
+//                of particle i at q N + i) and their number; forces then runs over that list instead of
+//                walking the cells again, for every particle with at most c neighbours (the others walk).
+//                Costs 4 (c + 1) bytes per particle. 0: no list, both passes walk.
+#ifndef SPH_PAIR_CAPACITY
+#define SPH_PAIR_CAPACITY 0
+#endif
 #ifndef SPH_RUN_LIST
 #define SPH_RUN_LIST 0
 #endif

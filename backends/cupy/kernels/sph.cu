@@ -3,6 +3,7 @@
 //
 //   density_pressure  rho_i = m sum_j W(r_ij), j over the cells within R with r_ij < R, i included (2)
 //                     P_i = k (rho_i - rho0), or max(0, k (rho_i - rho0)) when clamp            (5)
+//                     (SPH_PAIR_CAPACITY: and the list of the j found, which forces then reuses)
 //   forces            a_i = sum_j [ -m Pi_ij F(r_ij) (x_i - x_j)
 //                                   + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g          (6)
 //                     Pi_ij = (P_i + P_j) / (2 rho_i rho_j)  (Mueller et al. 2003, monaghan = 0)
@@ -26,15 +27,33 @@ __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTR
                                  T radius2, T mass, T stiffness, T rest_density, int clamp,
                                  const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi,
                                  const int* SPH_RESTRICT bstart, int boundary, T* SPH_RESTRICT density,
-                                 T* SPH_RESTRICT pressure) {
+                                 T* SPH_RESTRICT pressure, int* SPH_RESTRICT pairs, int* SPH_RESTRICT pair_count) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
     const GridSpec<T> domain_grid = GRID_SPEC;     // the boundary's static table
     T sum = T(0);
     const T xi = pos[SPH_STRIDE * i], yi = pos[SPH_STRIDE * i + 1], zi = pos[SPH_STRIDE * i + 2];
+#if SPH_PAIR_CAPACITY > 0
+    // The neighbours as they are found, for the forces pass (SPH_PAIR_CAPACITY): the first ones into the
+    // list, all of them counted.
+    int listed = 0;
+    int* entry = pairs + i;
+    auto add = [&](int j, T, T, T, T r2, T) {
+        sum += kernel_w<K>(sph_distance(r2), support_radius);
+        if (listed < SPH_PAIR_CAPACITY) {
+            *entry = j;
+            entry += n;
+        }
+        ++listed;
+    };
+#else
     auto add = [&](int, T, T, T, T r2, T) { sum += kernel_w<K>(sph_distance(r2), support_radius); };
+#endif
     SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
+#if SPH_PAIR_CAPACITY > 0
+    pair_count[i] = listed;
+#endif
     T rho = mass * sum;
     if (boundary) {
         // The boundary's particles are sorted by cell once (slot = row): the direct loop over its table.
@@ -66,7 +85,8 @@ __global__ void SPH_FORCES_BOUNDS forces(const T* SPH_RESTRICT pos, const T* SPH
                        T support_radius, T radius2,
                        T mass, T viscosity_mass, T gravity_x, T gravity_y, T gravity_z, int monaghan,
                        const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi, const int* SPH_RESTRICT bstart,
-                       int boundary, T* SPH_RESTRICT acceleration) {
+                       int boundary, const int* SPH_RESTRICT pairs, const int* SPH_RESTRICT pair_count,
+                       int use_pairs, T* SPH_RESTRICT acceleration) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
@@ -123,7 +143,15 @@ __global__ void SPH_FORCES_BOUNDS forces(const T* SPH_RESTRICT pos, const T* SPH
                            ay += pressure_coeff * dy + viscous_coeff * (vyj - vyi);
                            az += pressure_coeff * dz + viscous_coeff * (vzj - vzi);
                        };
+#if SPH_PAIR_CAPACITY > 0
+    // The list of this step's density pass (use_pairs: the host knows that density_pressure ran on these
+    // positions since the last build_grid), unless it overflowed: then the walk, as without a list.
+    const int listed = use_pairs ? pair_count[i] : SPH_PAIR_CAPACITY + 1;
+    if (listed <= SPH_PAIR_CAPACITY) for_each_listed_neighbour(pos, pairs, listed, n, i, xi, yi, zi, add);
+    else SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
+#else
     SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
+#endif
     if (boundary) {
         // Akinci's boundary pressure force at the fluid particle's own P_i / rho_i^2; no viscosity.
         T bx = T(0), by = T(0), bz = T(0);
