@@ -664,30 +664,34 @@ def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
     assert_bit_for_bit(finals[1], finals[0])
 
 
+@pytest.mark.parametrize("short", [False, True], ids=["int32", "steps16"])
 @pytest.mark.parametrize("capacity", [40, 26, 4], ids=["all-listed", "some-walk", "all-walk"])
-def test_pair_list_gives_the_walks_results(make_backend, cases_dir, capacity):
+def test_pair_list_gives_the_walks_results(make_backend, cases_dir, capacity, short):
     """The forces pass over density's pair list sees the walk's pairs in the walk's order: bit for bit the
-    walk's results in the emulation, whether every particle fits the list (40), some overflow it and walk
-    (26, about the mean neighbour count) or all do (4). On the GPU the list's loop is other machine code,
-    where a multiply-add may be fused differently: there within sph compare's 6-step bounds."""
+    walk's results in the emulation, whether every particle fits the list (40 entries), some overflow it
+    and walk (26, about the mean neighbour count) or all do (4), in both encodings. On the GPU the list's
+    loop is other machine code, where a multiply-add may be fused differently: there within sph compare's
+    6-step bounds."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=13)
     steps = 6
-    finals, backend = finals_after(make_backend, case, host, steps, ({}, {"pair_list": capacity}))
+    finals, backend = finals_after(make_backend, case, host, steps,
+                                   ({}, {"pair_list": capacity, "pair_short": short}))
     if "emulated" not in backend.device_name():
         assert_within_step_bounds(case, host, steps, finals[1], finals[0])
         return
     assert_bit_for_bit(finals[1], finals[0])
 
 
-def test_forces_uses_the_pair_list_only_after_this_grids_density_pass(make_backend, cases_dir):
+@pytest.mark.parametrize("short", [False, True], ids=["int32", "steps16"])
+def test_forces_uses_the_pair_list_only_after_this_grids_density_pass(make_backend, cases_dir, short):
     """The list is density_pressure's: forces reads it (a corrupted list changes the forces) until the next
     build_grid, after which forces walks the cells (the same corruption then changes nothing)."""
     case = small_case(cases_dir, "sphere_in_box.toml")
     host = stirred(case, seed=14)
     forces = []
     for corrupt_after in ("none", "density", "build"):
-        backend = make_backend("float64", pair_list=48)
+        backend = make_backend("float64", pair_list=48, pair_short=short)
         solver = Solver(case, backend, state=host)
         state, w = solver.state, solver.workspace
         backend.build_grid(state, solver.grid, w)
@@ -698,11 +702,52 @@ def test_forces_uses_the_pair_list_only_after_this_grids_density_pass(make_backe
             assert not w.pairs_current
         if corrupt_after != "none":
             with backend.device.context():
-                w.pairs[:] = backend.xp.asarray(w.pairs)[::-1].copy()  # every particle, someone else's pairs
+                w.pairs[:] = 0  # every listed neighbour becomes row 0 (in both encodings)
         backend.forces(state, solver.params, w)
         forces.append(backend.to_numpy(state.acceleration))
     assert not np.array_equal(forces[1], forces[0])
     np.testing.assert_array_equal(forces[2], forces[0])
+
+
+def test_short_pair_list_steps_over_gaps_of_more_than_2_15_slots(make_backend):
+    """A sheet of two layers of 190 x 190 particles, one layer per z layer of cells: from a particle's last
+    neighbour in its own layer to its first in the other the slots jump by ~36 000, past one 16-bit entry,
+    so the list takes the two-entry steps. The forces over it equal the walk's bit for bit (emulation) or
+    within rounding (GPU), and the density pass is the same either way."""
+    from sph.solver import Grid, Parameters
+
+    radius, spacing, side = 0.01, 0.0055, 190
+    a, b = np.meshgrid(np.arange(side) * spacing, np.arange(side) * spacing, indexing="ij")
+    layer = np.stack([a.ravel(), b.ravel()], axis=1) + 0.001
+    rng = np.random.default_rng(15)
+    x = np.concatenate([np.column_stack([layer, np.full(len(layer), 0.0026)]),
+                        np.column_stack([layer, np.full(len(layer), 0.0026 + spacing)])])
+    x += rng.uniform(-2e-4, 2e-4, size=x.shape)
+    v = rng.normal(scale=0.1, size=x.shape)
+    lower, upper = (0.0, 0.0, 0.0), (1.1, 1.1, 0.02)
+    grid = Grid.for_domain(lower, upper, radius)
+    params = Parameters(2e-6, 1000.0, 1.0, 1e-3, radius, "cubic_spline", (0, 0, -9.81), 1e-4, lower, upper, 0.5)
+    results = []
+    for options in ({}, {"pair_list": 40, "pair_short": True}):
+        backend = make_backend("float64", **options)
+        state = backend.upload(ParticleState.at_rest(x, v, 1000.0))
+        workspace = backend.allocate(len(x), grid, params)
+        backend.build_grid(state, grid, workspace)
+        backend.density_pressure(state, params, workspace)
+        backend.forces(state, params, workspace)
+        if options:
+            assert backend.table_grid(workspace).dims[2] == 2
+            counts = backend.to_numpy(workspace.pair_count)
+            assert (counts < 2**31 - 1).all()  # every particle's list fits
+            entries = backend.to_numpy(workspace.pairs).view(np.uint16)
+            assert (entries & 0x8000).any()    # and two-entry steps occur
+        results.append(by_id(backend, state))
+    np.testing.assert_array_equal(results[1].density, results[0].density)
+    if "emulated" in backend.device_name():
+        np.testing.assert_array_equal(results[1].acceleration, results[0].acceleration)
+    else:
+        scale = np.max(np.abs(results[0].acceleration))
+        np.testing.assert_allclose(results[1].acceleration, results[0].acceleration, rtol=0, atol=1e-12 * scale)
 
 
 @pytest.mark.parametrize("run_list", [False, True], ids=["nested", "run-list"])

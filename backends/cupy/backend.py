@@ -211,7 +211,7 @@ class CupyBackend:
                  direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = False, forces_blocks: int = 0,
-                 pair_list: int = 0, device=None):
+                 pair_list: int = 0, pair_short: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -255,6 +255,7 @@ class CupyBackend:
         if not 0 <= int(pair_list) <= 256:
             raise ValueError(f"pair_list must be 0 (no list) or a capacity of 1 to 256 neighbours, got {pair_list}")
         self.pair_list = int(pair_list)
+        self.pair_short = bool(pair_short)
         if int(block) not in (32, 64, 128, 256, 512, 1024):
             raise ValueError(f"block must be a power of two from 32 to 1024, got {block}")
         self.block = int(block)
@@ -275,7 +276,8 @@ class CupyBackend:
                 "block": self.block, "packed": self.packed, "x_window": self.x_window, "compact": self.compact,
                 "fluid_grid": self.fluid_grid, "subdivision": self.subdivision, "table_cells": self.table_cells,
                 "run_list": self.run_list, "fast_sqrt": self.fast_sqrt, "fast_rows": self.fast_rows,
-                "forces_blocks": self.forces_blocks, "pair_list": self.pair_list}
+                "forces_blocks": self.forces_blocks, "pair_list": self.pair_list,
+                "pair_short": self.pair_short}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -372,7 +374,7 @@ class CupyBackend:
                 capacity=capacity,
                 fit_cell=params.support_radius / self.subdivision,
                 domain_box=(tuple(params.domain_min), tuple(params.domain_max)),
-                pairs=xp.zeros(self.pair_list * count if self.pair_list else 1, dtype=np.int32),
+                pairs=xp.zeros(max(1, self._pair_words(count)), dtype=np.int32),
                 pair_count=xp.zeros(count if self.pair_list else 1, dtype=np.int32),
             )
             if self.fluid_grid:
@@ -399,10 +401,18 @@ class CupyBackend:
         """Cells of the fluid grid's table for ``count`` particles: table_cells per particle, at least 4096."""
         return min(max(int(self.table_cells * count), 4096), MAX_CELLS)
 
+    def _pair_words(self, count: int) -> int:
+        """int32 words of the pair list for ``count`` particles: pair_list entries each, of 4 bytes, or of 2
+        with ``pair_short``."""
+        entries = self.pair_list * count
+        return -(-entries // 2) if self.pair_short else entries
+
     def extra_bytes_per_particle(self) -> int:
         """Device bytes per particle beyond backends/memory.py's estimate of the state and the sort: the pair
-        list, 4 (pair_list + 1) with ``pair_list``."""
-        return 4 * (self.pair_list + 1) if self.pair_list else 0
+        list and its counts, 4 (pair_list + 1) with ``pair_list``, 2 pair_list + 4 with ``pair_short``."""
+        if not self.pair_list:
+            return 0
+        return (2 if self.pair_short else 4) * self.pair_list + 4
 
     def cell_table_size(self, count: int, grid: Grid, boundary: bool = False) -> int:
         """Cells of all the cell tables ``allocate`` will hold for ``count`` particles on the domain's ``grid``
@@ -459,6 +469,7 @@ class CupyBackend:
                        "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
                        "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
                        "SPH_FORCES_MIN_BLOCKS": self.forces_blocks, "SPH_PAIR_CAPACITY": self.pair_list,
+                       "SPH_PAIR_SHORT": self.pair_short,
                        # 2 ints per run and thread, within 48 KiB of static shared memory per block: 16 runs
                        # (32 KiB) up to 256 threads per block, 6 at 1024
                        "SPH_RUN_CAPACITY": min(16, 6144 // self.block),

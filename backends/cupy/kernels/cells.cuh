@@ -82,16 +82,110 @@ SPH_INLINE void visit_candidate(const T* SPH_RESTRICT pos, const int* SPH_RESTRI
     if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
 }
 
-// The neighbours that density_pressure listed for particle i (SPH_PAIR_CAPACITY > 0), in the order it found
-// them: body(j, dx, dy, dz, r2, w) for each, with r2 computed by visit_candidate's expressions, so that the
-// forces pass sees the same pairs, in the same order, with the same numbers as its own walk would. Entry q of
-// particle i is pairs[q n + i]: the lanes of a warp, all at the same q, read 32 consecutive ints.
+// The pair list (SPH_PAIR_CAPACITY > 0): density_pressure notes each particle's neighbours as its walk finds
+// them, and forces runs over the note instead of walking the cells again. Entry q of particle i is at
+// q N + i, so the lanes of a warp, at the same q, touch consecutive entries. Two encodings:
+//  - SPH_PAIR_SHORT 0: one int32 row index per neighbour, SPH_PAIR_CAPACITY of them;
+//  - SPH_PAIR_SHORT 1: 16-bit steps between consecutive neighbours' slots, SPH_PAIR_CAPACITY entries. The
+//    walk visits slots in increasing order (z rows outer, then y rows, each run ascending; rows are
+//    consecutive in hash order), so each step is positive: one entry below 2^15 (steps inside a row and
+//    to the next row), else two (bit 15 set, then the low 16 bits: the jumps to the next z layer of cells,
+//    and the first neighbour, whose step is counted from slot 0). Half the bytes of the int32 list. Needs
+//    slot = row (reordered data); through `order` a step may be negative and the list overflows.
+// A particle whose neighbours do not fit is marked (count SPH_PAIR_OVERFLOW) and walks in forces.
+#define SPH_PAIR_OVERFLOW 0x7fffffff
+#ifndef SPH_PAIR_SHORT
+#define SPH_PAIR_SHORT 0
+#endif
+
+struct PairWriter {
+#if SPH_PAIR_SHORT
+    unsigned short* entry;  // the next free entry of this particle
+    int used;               // entries written
+    int previous;           // slot of the last neighbour written (0 before the first)
+    bool fits;
+#else
+    int* entry;
+#endif
+    long long stride;  // N: from entry q to q + 1
+    int found;         // neighbours found (all of them)
+};
+
+SPH_INLINE PairWriter pair_writer(int* pairs, long long n, long long i) {
+    PairWriter w;
+#if SPH_PAIR_SHORT
+    w.entry = reinterpret_cast<unsigned short*>(pairs) + i;
+    w.used = 0;
+    w.previous = 0;
+    w.fits = true;
+#else
+    w.entry = pairs + i;
+#endif
+    w.stride = n;
+    w.found = 0;
+    return w;
+}
+
+SPH_INLINE void write_pair(PairWriter& w, int j) {
+#if SPH_PAIR_SHORT
+    const int step = j - w.previous;
+    if (step >= 0 && step < 0x8000 && w.used < SPH_PAIR_CAPACITY) {
+        *w.entry = static_cast<unsigned short>(step);
+        w.entry += w.stride;
+        w.used += 1;
+    } else if (step >= 0x8000 && w.used + 1 < SPH_PAIR_CAPACITY) {
+        *w.entry = static_cast<unsigned short>(0x8000 | (step >> 16));
+        w.entry += w.stride;
+        *w.entry = static_cast<unsigned short>(step & 0xffff);
+        w.entry += w.stride;
+        w.used += 2;
+    } else {
+        w.fits = false;
+    }
+    w.previous = j;
+#else
+    if (w.found < SPH_PAIR_CAPACITY) {
+        *w.entry = j;
+        w.entry += w.stride;
+    }
+#endif
+    w.found += 1;
+}
+
+// The count forces reads: the neighbours, or SPH_PAIR_OVERFLOW when they did not all fit.
+SPH_INLINE int pair_count_of(const PairWriter& w) {
+#if SPH_PAIR_SHORT
+    return w.fits ? w.found : SPH_PAIR_OVERFLOW;
+#else
+    return w.found <= SPH_PAIR_CAPACITY ? w.found : SPH_PAIR_OVERFLOW;
+#endif
+}
+
+// body(j, dx, dy, dz, r2, w) for the `listed` neighbours of particle i that density_pressure noted, in its
+// order, with r2 computed by visit_candidate's expressions: the forces pass sees the walk's pairs in the
+// walk's order with the walk's numbers.
 template <typename T, typename Body>
 SPH_INLINE void for_each_listed_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT pairs, int listed,
                                           long long n, long long i, T xi, T yi, T zi, Body body) {
+#if SPH_PAIR_SHORT
+    const unsigned short* entry = reinterpret_cast<const unsigned short*>(pairs) + i;
+    int j = 0;
+#else
     const int* entry = pairs + i;
-    for (int q = 0; q < listed; ++q, entry += n) {
+#endif
+    for (int q = 0; q < listed; ++q) {
+#if SPH_PAIR_SHORT
+        int step = *entry;
+        entry += n;
+        if (step & 0x8000) {
+            step = ((step & 0x7fff) << 16) | *entry;
+            entry += n;
+        }
+        j += step;
+#else
         const int j = *entry;
+        entry += n;
+#endif
         T xj, yj, zj, wj;
         load_candidate(pos, j, xj, yj, zj, wj);
         const T dx = xi - xj;

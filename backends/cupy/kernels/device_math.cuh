@@ -84,10 +84,11 @@
 #ifndef SPH_FORCES_MIN_BLOCKS
 #define SPH_FORCES_MIN_BLOCKS 0
 #endif
-// SPH_PAIR_CAPACITY  c > 0: density_pressure lists each particle's first c neighbours (int32 rows, entry q
-//                of particle i at q N + i) and their number; forces then runs over that list instead of
-//                walking the cells again, for every particle with at most c neighbours (the others walk).
-//                Costs 4 (c + 1) bytes per particle. 0: no list, both passes walk.
+// SPH_PAIR_CAPACITY  c > 0: density_pressure notes each particle's neighbours in a list of c entries and
+//                their number; forces then runs over that list instead of walking the cells again, for
+//                every particle whose neighbours fit (the others walk). SPH_PAIR_SHORT 0: an int32 row per
+//                neighbour, 4 (c + 1) bytes per particle; 1: 16-bit steps between neighbours' slots, about
+//                one entry per neighbour, 2 c + 4 bytes (cells.cuh PairWriter). 0: no list, both passes walk.
 #ifndef SPH_PAIR_CAPACITY
 #define SPH_PAIR_CAPACITY 0
 #endif

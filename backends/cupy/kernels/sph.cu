@@ -35,24 +35,18 @@ __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTR
     T sum = T(0);
     const T xi = pos[SPH_STRIDE * i], yi = pos[SPH_STRIDE * i + 1], zi = pos[SPH_STRIDE * i + 2];
 #if SPH_PAIR_CAPACITY > 0
-    // The neighbours as they are found, for the forces pass (SPH_PAIR_CAPACITY): the first ones into the
-    // list, all of them counted.
-    int listed = 0;
-    int* entry = pairs + i;
+    // The neighbours as they are found, noted for the forces pass (cells.cuh PairWriter).
+    PairWriter noted = pair_writer(pairs, n, i);
     auto add = [&](int j, T, T, T, T r2, T) {
         sum += kernel_w<K>(sph_distance(r2), support_radius);
-        if (listed < SPH_PAIR_CAPACITY) {
-            *entry = j;
-            entry += n;
-        }
-        ++listed;
+        write_pair(noted, j);
     };
 #else
     auto add = [&](int, T, T, T, T r2, T) { sum += kernel_w<K>(sph_distance(r2), support_radius); };
 #endif
     SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
 #if SPH_PAIR_CAPACITY > 0
-    pair_count[i] = listed;
+    pair_count[i] = pair_count_of(noted);
 #endif
     T rho = mass * sum;
     if (boundary) {
@@ -146,8 +140,8 @@ __global__ void SPH_FORCES_BOUNDS forces(const T* SPH_RESTRICT pos, const T* SPH
 #if SPH_PAIR_CAPACITY > 0
     // The list of this step's density pass (use_pairs: the host knows that density_pressure ran on these
     // positions since the last build_grid), unless it overflowed: then the walk, as without a list.
-    const int listed = use_pairs ? pair_count[i] : SPH_PAIR_CAPACITY + 1;
-    if (listed <= SPH_PAIR_CAPACITY) for_each_listed_neighbour(pos, pairs, listed, n, i, xi, yi, zi, add);
+    const int listed = use_pairs ? pair_count[i] : SPH_PAIR_OVERFLOW;
+    if (listed != SPH_PAIR_OVERFLOW) for_each_listed_neighbour(pos, pairs, listed, n, i, xi, yi, zi, add);
     else SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
 #else
     SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
