@@ -210,8 +210,8 @@ class CupyBackend:
                  fast_math: bool = True, flat_runs: bool = False, prune_rows: bool = False,
                  direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
-                 run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = False, forces_blocks: int = 0,
-                 pair_list: int = 0, pair_short: bool = False, device=None):
+                 run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = True, forces_blocks: int = 5,
+                 pair_list: int = 36, pair_short: bool = True, device=None):
         if device is None:
             from .launch import CupyDevice
 
