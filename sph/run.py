@@ -18,6 +18,7 @@ What a run guarantees (docs/reliability.md):
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -32,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import Case, load_case
-from .errors import CheckpointError, OutputError, RunInterrupted, SimulationDiverged, SphError
+from .errors import CheckpointError, DeviceMemoryError, OutputError, RunInterrupted, SimulationDiverged, SphError
 from .io.atomic import write_json_atomic
 from .io.checkpoint import Checkpoint, case_digest, checkpoint_path, read_checkpoint, write_checkpoint
 from .io.series import SeriesIndex
@@ -246,6 +247,36 @@ class _Progress:
     checkpoint_step: int | None = None        # step of the last checkpoint submitted
 
 
+def _fit_device_memory(backend, count: int, grid: Grid, boundary: bool) -> list[str]:
+    """Check, before anything is allocated, that ``count`` particles fit the backend's device memory
+    (backends/memory.py; backends without ``free_device_bytes`` have nothing to check). A GPU backend's pair
+    list trades memory for speed: when the run fits only without it, the list is dropped (a note says so)
+    rather than the run refused. Raises DeviceMemoryError when it does not fit even then."""
+    free = getattr(backend, "free_device_bytes", None)
+    if not callable(free):
+        return []
+    from backends.memory import check_device_memory
+
+    table = getattr(backend, "cell_table_size", None)
+    cells = table(count, grid, boundary) if callable(table) else None
+    extra = getattr(backend, "extra_bytes_per_particle", None)
+    extra_bytes = extra() if callable(extra) else 0
+    free_bytes = free()
+    check = functools.partial(check_device_memory, count, grid, free_bytes, backend.dtype, backend.device_name(),
+                              cells=cells)
+    try:
+        check(extra_per_particle=extra_bytes)
+        return []
+    except DeviceMemoryError:
+        drop = getattr(backend, "drop_pair_list", None)
+        if not extra_bytes or not callable(drop):
+            raise
+        check(extra_per_particle=0)  # the plain refusal when even that does not fit
+        drop()
+        return [f"the pair list ({extra_bytes} B per particle) does not fit in the device's free memory: "
+                "running without it (the forces pass walks the cells; slower, same results)"]
+
+
 def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end: float | None = None,
              progress: bool = True, resume: Checkpoint | None = None, stop: StopRequest | None = None) -> dict:
     """Run ``case`` on ``backend``, writing into ``out_dir``; returns the summary (also summary.json).
@@ -279,15 +310,7 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
 
         terrain = load_terrain(case.terrain)
     grid = Grid.for_domain(case.domain.min, case.domain.max, case.fluid.support_radius)
-    free = getattr(backend, "free_device_bytes", None)
-    if callable(free):
-        from backends.memory import check_device_memory
-
-        table = getattr(backend, "cell_table_size", None)
-        cells = table(host.count, grid, case.domain.boundary == "particles") if callable(table) else None
-        extra = getattr(backend, "extra_bytes_per_particle", None)
-        check_device_memory(host.count, grid, free(), backend.dtype, backend.device_name(), cells=cells,
-                            extra_per_particle=extra() if callable(extra) else 0)
+    notes = _fit_device_memory(backend, host.count, grid, case.domain.boundary == "particles")
 
     out_dir = prepare_output_folder(out_dir)
     if resume is None:
@@ -317,6 +340,8 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
         "dt": case.time.dt,
         "total_steps": plan.total_steps,
         "resumed_from_step": start_step if resume is not None else None,
+        "backend_options": backend.options() if hasattr(backend, "options") else {},
+        "notes": notes,
         "status": "running",
     }
     every = case.output.checkpoint_every
@@ -589,6 +614,7 @@ def summary_text(summary: dict) -> str:
     ]
     if summary.get("resumed_from_step") is not None:
         lines.append(f"  resumed from step {summary['resumed_from_step']}")
+    lines.extend(f"  note: {note}" for note in summary.get("notes") or ())
     if d:
         lines.append(f"  density {d['min_density']:.1f}..{d['max_density']:.1f} kg/m^3, kinetic energy "
                      f"{d['kinetic_energy']:.4g} J, out of domain {d['out_of_domain']}")

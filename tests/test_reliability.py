@@ -435,6 +435,47 @@ def test_run_refuses_a_case_too_large_for_the_device_before_allocating(tmp_path,
     assert not list((tmp_path / "run").glob("*.vtu"))
 
 
+def test_run_drops_the_pair_list_when_only_that_fits(tmp_path):
+    """The GPU backend's pair list trades memory for speed: a run that fits the device only without it runs
+    without it (a note in summary.json says so) instead of being refused, with the same results as a run
+    that kept the list; with less memory still, the plain refusal."""
+    from backends.cupy.emulate import EmulatedDevice, compiler
+    from backends.cupy import CupyBackend
+    from backends.memory import estimate_device_bytes
+    from sph.config import load_case
+    from sph.seeding import seed_particles
+
+    if compiler() is None:
+        pytest.skip("no C++ compiler to emulate the kernels")
+    case = load_case(write_case(tmp_path / "tiny.toml"))
+    grid = Grid.for_domain(case.domain.min, case.domain.max, case.fluid.support_radius)
+    count = seed_particles(case).count
+
+    class Device(EmulatedDevice):
+        def __init__(self, free):
+            super().__init__()
+            self.free = free
+
+        def free_bytes(self):
+            return self.free
+
+    probe = CupyBackend("float64", device=EmulatedDevice())
+    cells = probe.cell_table_size(count, grid)
+    without = estimate_device_bytes(count, grid, "float64", cells)
+    assert estimate_device_bytes(count, grid, "float64", cells, probe.extra_bytes_per_particle()) > without
+    summaries = []
+    for name, free in (("roomy", 2**40), ("tight", without)):
+        backend = CupyBackend("float64", device=Device(free))
+        summaries.append(run_case(case, backend, tmp_path / name, steps=3, progress=False))
+        assert (backend.pair_list == 0) == (name == "tight")
+    assert summaries[0]["notes"] == [] and summaries[0]["backend_options"]["pair_list"] > 0
+    assert "pair list" in summaries[1]["notes"][0] and summaries[1]["backend_options"]["pair_list"] == 0
+    assert_same_runs(tmp_path / "roomy", tmp_path / "tight")
+    with pytest.raises(DeviceMemoryError):
+        run_case(case, CupyBackend("float64", device=Device(without - 1)), tmp_path / "refused", steps=3,
+                 progress=False)
+
+
 def test_resume_of_a_terrain_case_finds_its_images_and_matches(tmp_path, monkeypatch):
     """The run folder's case copy names its height map relative to the original case's folder."""
     from PIL import Image

@@ -92,9 +92,10 @@ class Workspace:
                  or with fluid_grid max(table_cells x N, 4096)
     fit_cell:    smallest cell of the fluid's grid, R / subdivision (m)
     domain_box:  (lower, upper) of the domain (m), which the fluid's grid is clipped to
-    pairs:       (pair_list x N,) int32 with ``pair_list`` > 0: the neighbours density_pressure found, entry q
-                 of particle row i at q N + i ((1,) placeholder otherwise)
-    pair_count:  (N,) int32, each row's number of neighbours (all of them, also beyond the list's capacity)
+    pairs:       (words x N,) int32 with ``pair_list`` > 0: the neighbours density_pressure found (cells.cuh
+                 PairWriter), word q of particle row i at q N + i; words = pair_list, or with ``pair_short``
+                 pair_list / 2 rounded up (two 16-bit steps per word). (1,) placeholder otherwise
+    pair_count:  (N,) int32, each row's number of neighbours, or 2^31 - 1 when they did not fit the list
     pairs_current: True from a density_pressure until the next build_grid: the list belongs to the state's
                  current rows and positions, and forces may use it
     """
@@ -401,18 +402,25 @@ class CupyBackend:
         """Cells of the fluid grid's table for ``count`` particles: table_cells per particle, at least 4096."""
         return min(max(int(self.table_cells * count), 4096), MAX_CELLS)
 
+    def drop_pair_list(self) -> None:
+        """Run without the pair list from the next ``allocate`` on (sph run does this when the run fits the
+        device's memory only without it): the forces pass then walks the cells, same pairs, same order."""
+        if self._kernel_sets:
+            raise RuntimeError("drop_pair_list() must come before the first allocate()")
+        self.pair_list = 0
+
     def _pair_words(self, count: int) -> int:
-        """int32 words of the pair list for ``count`` particles: pair_list entries each, of 4 bytes, or of 2
-        with ``pair_short``."""
-        entries = self.pair_list * count
-        return -(-entries // 2) if self.pair_short else entries
+        """int32 words of the pair list for ``count`` particles: pair_list each, or with ``pair_short`` half as
+        many (two 16-bit entries per word, rounded up)."""
+        words = -(-self.pair_list // 2) if self.pair_short else self.pair_list
+        return words * count
 
     def extra_bytes_per_particle(self) -> int:
         """Device bytes per particle beyond backends/memory.py's estimate of the state and the sort: the pair
         list and its counts, 4 (pair_list + 1) with ``pair_list``, 2 pair_list + 4 with ``pair_short``."""
         if not self.pair_list:
             return 0
-        return (2 if self.pair_short else 4) * self.pair_list + 4
+        return 4 * (-(-self.pair_list // 2) if self.pair_short else self.pair_list) + 4
 
     def cell_table_size(self, count: int, grid: Grid, boundary: bool = False) -> int:
         """Cells of all the cell tables ``allocate`` will hold for ``count`` particles on the domain's ``grid``

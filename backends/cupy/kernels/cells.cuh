@@ -83,15 +83,17 @@ SPH_INLINE void visit_candidate(const T* SPH_RESTRICT pos, const int* SPH_RESTRI
 }
 
 // The pair list (SPH_PAIR_CAPACITY > 0): density_pressure notes each particle's neighbours as its walk finds
-// them, and forces runs over the note instead of walking the cells again. Entry q of particle i is at
-// q N + i, so the lanes of a warp, at the same q, touch consecutive entries. Two encodings:
+// them, and forces runs over the note instead of walking the cells again. Word q of particle i is at
+// q N + i, so the lanes of a warp, at the same q, touch consecutive words. Two encodings:
 //  - SPH_PAIR_SHORT 0: one int32 row index per neighbour, SPH_PAIR_CAPACITY of them;
-//  - SPH_PAIR_SHORT 1: 16-bit steps between consecutive neighbours' slots, SPH_PAIR_CAPACITY entries. The
-//    walk visits slots in increasing order (z rows outer, then y rows, each run ascending; rows are
-//    consecutive in hash order), so each step is positive: one entry below 2^15 (steps inside a row and
-//    to the next row), else two (bit 15 set, then the low 16 bits: the jumps to the next z layer of cells,
-//    and the first neighbour, whose step is counted from slot 0). Half the bytes of the int32 list. Needs
-//    slot = row (reordered data); through `order` a step may be negative and the list overflows.
+//  - SPH_PAIR_SHORT 1: 16-bit steps between consecutive neighbours' slots, SPH_PAIR_CAPACITY entries, two
+//    per 32-bit word (low half first; the writer holds the low half until the high one comes, so every
+//    store is a whole word). The walk visits slots in increasing order (z rows outer, then y rows, each
+//    run ascending; rows are consecutive in hash order), so each step is positive: one entry below 2^15
+//    (steps inside a row and to the next row), else two (bit 15 set, then the low 16 bits: the jumps to
+//    the next z layer of cells, and the first neighbour, whose step is counted from slot 0). Half the
+//    bytes of the int32 list. Needs slot = row (reordered data); through `order` a step may be negative
+//    and the list overflows.
 // A particle whose neighbours do not fit is marked (count SPH_PAIR_OVERFLOW) and walks in forces.
 #define SPH_PAIR_OVERFLOW 0x7fffffff
 #ifndef SPH_PAIR_SHORT
@@ -100,61 +102,72 @@ SPH_INLINE void visit_candidate(const T* SPH_RESTRICT pos, const int* SPH_RESTRI
 
 struct PairWriter {
 #if SPH_PAIR_SHORT
-    unsigned short* entry;  // the next free entry of this particle
+    unsigned int* word;     // the word the next entry goes into
+    unsigned int pending;   // the low half of that word, when `used` is odd
     int used;               // entries written
     int previous;           // slot of the last neighbour written (0 before the first)
     bool fits;
 #else
-    int* entry;
+    int* word;
 #endif
-    long long stride;  // N: from entry q to q + 1
+    long long stride;  // N: from word q to q + 1
     int found;         // neighbours found (all of them)
 };
 
 SPH_INLINE PairWriter pair_writer(int* pairs, long long n, long long i) {
     PairWriter w;
 #if SPH_PAIR_SHORT
-    w.entry = reinterpret_cast<unsigned short*>(pairs) + i;
+    w.word = reinterpret_cast<unsigned int*>(pairs) + i;
+    w.pending = 0u;
     w.used = 0;
     w.previous = 0;
     w.fits = true;
 #else
-    w.entry = pairs + i;
+    w.word = pairs + i;
 #endif
     w.stride = n;
     w.found = 0;
     return w;
 }
 
+#if SPH_PAIR_SHORT
+SPH_INLINE void push_entry(PairWriter& w, unsigned int entry) {
+    if (w.used & 1) {
+        *w.word = w.pending | (entry << 16);
+        w.word += w.stride;
+    } else {
+        w.pending = entry;
+    }
+    w.used += 1;
+}
+#endif
+
 SPH_INLINE void write_pair(PairWriter& w, int j) {
 #if SPH_PAIR_SHORT
     const int step = j - w.previous;
     if (step >= 0 && step < 0x8000 && w.used < SPH_PAIR_CAPACITY) {
-        *w.entry = static_cast<unsigned short>(step);
-        w.entry += w.stride;
-        w.used += 1;
+        push_entry(w, static_cast<unsigned int>(step));
     } else if (step >= 0x8000 && w.used + 1 < SPH_PAIR_CAPACITY) {
-        *w.entry = static_cast<unsigned short>(0x8000 | (step >> 16));
-        w.entry += w.stride;
-        *w.entry = static_cast<unsigned short>(step & 0xffff);
-        w.entry += w.stride;
-        w.used += 2;
+        push_entry(w, 0x8000u | static_cast<unsigned int>(step >> 16));
+        push_entry(w, static_cast<unsigned int>(step & 0xffff));
     } else {
         w.fits = false;
     }
     w.previous = j;
 #else
     if (w.found < SPH_PAIR_CAPACITY) {
-        *w.entry = j;
-        w.entry += w.stride;
+        *w.word = j;
+        w.word += w.stride;
     }
 #endif
     w.found += 1;
 }
 
-// The count forces reads: the neighbours, or SPH_PAIR_OVERFLOW when they did not all fit.
-SPH_INLINE int pair_count_of(const PairWriter& w) {
+// Stores what is held back and returns the count forces reads: the neighbours, or SPH_PAIR_OVERFLOW when
+// they did not all fit.
+SPH_INLINE int finish_pairs(PairWriter& w) {
 #if SPH_PAIR_SHORT
+    if (w.used & 1) *w.word = w.pending;
     return w.fits ? w.found : SPH_PAIR_OVERFLOW;
 #else
     return w.found <= SPH_PAIR_CAPACITY ? w.found : SPH_PAIR_OVERFLOW;
@@ -168,23 +181,33 @@ template <typename T, typename Body>
 SPH_INLINE void for_each_listed_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT pairs, int listed,
                                           long long n, long long i, T xi, T yi, T zi, Body body) {
 #if SPH_PAIR_SHORT
-    const unsigned short* entry = reinterpret_cast<const unsigned short*>(pairs) + i;
+    const unsigned int* word = reinterpret_cast<const unsigned int*>(pairs) + i;
+    unsigned int held = 0u;  // the word whose high half is the next entry, when `taken` is odd
+    int taken = 0;
+    auto next_entry = [&]() -> int {
+        unsigned int entry;
+        if (taken & 1) {
+            entry = held >> 16;
+        } else {
+            held = *word;
+            word += n;
+            entry = held & 0xffffu;
+        }
+        ++taken;
+        return static_cast<int>(entry);
+    };
     int j = 0;
 #else
-    const int* entry = pairs + i;
+    const int* word = pairs + i;
 #endif
     for (int q = 0; q < listed; ++q) {
 #if SPH_PAIR_SHORT
-        int step = *entry;
-        entry += n;
-        if (step & 0x8000) {
-            step = ((step & 0x7fff) << 16) | *entry;
-            entry += n;
-        }
+        int step = next_entry();
+        if (step & 0x8000) step = ((step & 0x7fff) << 16) | next_entry();
         j += step;
 #else
-        const int j = *entry;
-        entry += n;
+        const int j = *word;
+        word += n;
 #endif
         T xj, yj, zj, wj;
         load_candidate(pos, j, xj, yj, zj, wj);

@@ -46,7 +46,7 @@ __global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTR
 #endif
     SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
 #if SPH_PAIR_CAPACITY > 0
-    pair_count[i] = pair_count_of(noted);
+    pair_count[i] = finish_pairs(noted);
 #endif
     T rho = mass * sum;
     if (boundary) {
