@@ -487,6 +487,16 @@ def _write_summary(out_dir, summary, solver, writer, record, start_step, steppin
                                          "support_radius": solver.params.support_radius}
         except Exception:
             summary["neighbour_grid"] = None
+    overflow = getattr(solver.backend, "pair_list_overflow", None)
+    if callable(overflow):
+        # The share of particles whose neighbours outgrew the GPU's pair list at the last step (they walk the
+        # cells in the forces pass: slower, same results).
+        try:
+            fraction = overflow(solver.workspace)
+            summary["pair_list"] = None if fraction is None else {
+                "entries": solver.backend.pair_list, "overflowed_fraction": fraction}
+        except Exception:
+            summary["pair_list"] = None
     try:
         write_json_atomic(out_dir / "summary.json", summary)
     except OSError:

@@ -122,6 +122,14 @@ def test_signature_table_matches_the_cuda_sources():
         assert _cuda_parameter_tokens(loader.read_source(source), kernel) == list(tokens), kernel
 
 
+def test_pair_overflow_marker_matches_the_cuda_sources():
+    """The host reads the pair list's overflow marker (summary.json's overflowed fraction) as cells.cuh writes it."""
+    from backends.cupy.backend import PAIR_OVERFLOW
+
+    text = loader.read_source("cells.cuh")
+    assert int(re.search(r"#define SPH_PAIR_OVERFLOW (0x[0-9a-f]+)", text).group(1), 16) == PAIR_OVERFLOW
+
+
 def test_kernel_constants_match_sph_kernels():
     text = loader.read_source("smoothing.cuh")
     constant = float(re.search(r"#define SPH_GAUSSIAN_NORM_3D ([0-9.e+-]+)", text).group(1))

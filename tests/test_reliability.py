@@ -469,8 +469,15 @@ def test_run_drops_the_pair_list_when_only_that_fits(tmp_path):
         summaries.append(run_case(case, backend, tmp_path / name, steps=3, progress=False))
         assert (backend.pair_list == 0) == (name == "tight")
     assert summaries[0]["notes"] == [] and summaries[0]["backend_options"]["pair_list"] > 0
+    assert summaries[0]["pair_list"]["overflowed_fraction"] == 0.0  # ~27 neighbours fit 36 entries
     assert "pair list" in summaries[1]["notes"][0] and summaries[1]["backend_options"]["pair_list"] == 0
+    assert summaries[1]["pair_list"] is None
     assert_same_runs(tmp_path / "roomy", tmp_path / "tight")
+    # A list too short for anyone: every particle walks, and the summary says so.
+    small = run_case(case, CupyBackend("float64", device=Device(2**40), pair_list=4), tmp_path / "small",
+                     steps=3, progress=False)
+    assert small["pair_list"] == {"entries": 4, "overflowed_fraction": 1.0}
+    assert_same_runs(tmp_path / "roomy", tmp_path / "small")
     with pytest.raises(DeviceMemoryError):
         run_case(case, CupyBackend("float64", device=Device(without - 1)), tmp_path / "refused", steps=3,
                  progress=False)

@@ -170,6 +170,7 @@ class _CaptureRecord:
 MAX_PARTICLES = (2**31 - 1) // 3
 MAX_PARTICLES_PACKED = (2**31 - 1) // 4   # 4 N components with packed=True
 MAX_CELLS = 2**31 - 2
+PAIR_OVERFLOW = 2**31 - 1   # cells.cuh SPH_PAIR_OVERFLOW: a count whose neighbours did not fit the pair list
 
 
 class TooLargeForTheGpuBackend(BackendUnavailable):
@@ -685,6 +686,16 @@ class CupyBackend:
             k("neighbour_list", n, self._arrays(state)[0], workspace.order, workspace.indirect, workspace.cell_start, n,
               workspace.grid_box, radius * radius, capacity, counts, rows)
             return self.to_numpy(counts), self.to_numpy(rows)
+
+    def pair_list_overflow(self, workspace: Workspace) -> float | None:
+        """Fraction of the particles whose neighbours did not fit the pair list in the last density pass (the
+        forces pass walked the cells for them: slower, same pairs); None without a list. Compressed fluid
+        (an impact) raises it; a larger ``pair_list`` lowers it."""
+        if not self.pair_list:
+            return None
+        with self.device.context():
+            overflowed = int((workspace.pair_count == PAIR_OVERFLOW).sum())
+        return overflowed / max(workspace.count, 1)
 
     def table_grid(self, workspace: Workspace) -> Grid:
         """The grid of the fluid's cell table as the last ``build_grid`` left it (with fluid_grid, the one
