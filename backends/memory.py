@@ -13,7 +13,8 @@ per particle  2 x (11 floats + int32 id)   the state (position 3, velocity 3, de
               + 3 x int64                  cell hash, sort order, sorted hashes
               + 16 B                       radix-sort scratch (keys and values, double-buffered)
               + 4 B                        health flags
-              + extra                      what a backend's options add (the GPU's pair list: 4 (c + 1) B)
+              + extra                      what a backend's options add (the GPU's pair list of c entries:
+                                           2 c + 4 B in 16-bit steps, 4 (c + 1) B as int32)
 per cell      2 x int64                    first particle and count of each cell of the neighbour grid (the
                                            GPU's fluid grid: table_cells (4) per particle, the domain's
                                            only for boundary particles)

@@ -274,7 +274,7 @@ def _fit_device_memory(backend, count: int, grid: Grid, boundary: bool) -> list[
         check(extra_per_particle=0)  # the plain refusal when even that does not fit
         drop()
         return [f"the pair list ({extra_bytes} B per particle) does not fit in the device's free memory: "
-                "running without it (the forces pass walks the cells; slower, same results)"]
+                "running without it (the forces pass walks the cells: slower; the same pairs, equal up to rounding)"]
 
 
 def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end: float | None = None,

@@ -655,7 +655,7 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
         assert set(ids[rows[row, :counts[row]]].tolist()) == set(expected[ids[row]])
 
 
-@pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": True}, {"forces_blocks": 6},
+@pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0},
                                     {"direct_loop": True}], ids=lambda o: next(iter(o)))
 def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
     """On the fluid grid the block size, the launch bounds of forces and the approximate row widths (whose
@@ -673,18 +673,24 @@ def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
 
 
 @pytest.mark.parametrize("short", [False, True], ids=["int32", "steps16"])
-@pytest.mark.parametrize("capacity", [40, 26, 4], ids=["all-listed", "some-walk", "all-walk"])
+@pytest.mark.parametrize("capacity", [40, 22, 4], ids=["all-listed", "some-walk", "all-walk"])
 def test_pair_list_gives_the_walks_results(make_backend, cases_dir, capacity, short):
     """The forces pass over density's pair list sees the walk's pairs in the walk's order: bit for bit the
     walk's results in the emulation, whether every particle fits the list (40 entries), some overflow it
-    and walk (26, about the mean neighbour count) or all do (4), in both encodings. On the GPU the list's
+    and walk (22: about a third here) or all do (4), in both encodings. On the GPU the list's
     loop is other machine code, where a multiply-add may be fused differently: there within sph compare's
     6-step bounds."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=13)
     steps = 6
-    finals, backend = finals_after(make_backend, case, host, steps,
-                                   ({}, {"pair_list": capacity, "pair_short": short}))
+    finals, _ = finals_after(make_backend, case, host, steps, ({"pair_list": 0},))
+    backend = make_backend("float32", pair_list=capacity, pair_short=short)
+    solver = Solver(case, backend, state=host)
+    solver.advance(steps)
+    finals.append(by_id(backend, solver.state))
+    overflowed = backend.pair_list_overflow(solver.workspace)  # at the last step
+    expected = {40: (0.0, 0.0), 22: (0.05, 0.95), 4: (1.0, 1.0)}[capacity]
+    assert expected[0] <= overflowed <= expected[1], overflowed
     if "emulated" not in backend.device_name():
         assert_within_step_bounds(case, host, steps, finals[1], finals[0])
         return
@@ -692,29 +698,64 @@ def test_pair_list_gives_the_walks_results(make_backend, cases_dir, capacity, sh
 
 
 @pytest.mark.parametrize("short", [False, True], ids=["int32", "steps16"])
-def test_forces_uses_the_pair_list_only_after_this_grids_density_pass(make_backend, cases_dir, short):
-    """The list is density_pressure's: forces reads it (a corrupted list changes the forces) until the next
-    build_grid, after which forces walks the cells (the same corruption then changes nothing)."""
+def test_forces_uses_the_pair_list_only_right_after_the_density_pass(make_backend, cases_dir, short):
+    """The list is the last density pass's: forces reads it (a corrupted list changes the forces) while the
+    rows and positions are that pass's, and walks the cells once build_grid has moved the rows or integrate
+    has moved the positions (the same corruption then changes nothing: the walk's forces, from a backend
+    without a list running the same stages)."""
     case = small_case(cases_dir, "sphere_in_box.toml")
     host = stirred(case, seed=14)
-    forces = []
-    for corrupt_after in ("none", "density", "build"):
-        backend = make_backend("float64", pair_list=48, pair_short=short)
+
+    def forces_after(options, moves, corrupt):
+        backend = make_backend("float64", **options)
         solver = Solver(case, backend, state=host)
-        state, w = solver.state, solver.workspace
+        state, w, p = solver.state, solver.workspace, solver.params
         backend.build_grid(state, solver.grid, w)
-        backend.density_pressure(state, solver.params, w)
-        assert w.pairs_current
-        if corrupt_after == "build":
-            backend.build_grid(state, solver.grid, w)  # same positions, same rows: a list no longer trusted
-            assert not w.pairs_current
-        if corrupt_after != "none":
+        backend.density_pressure(state, p, w)
+        listing = options["pair_list"] > 0
+        assert backend.pair_list_current(state, w) == listing
+        if moves == "build":
+            backend.build_grid(state, solver.grid, w)  # same positions, same rows, yet a list no longer trusted
+        elif moves == "integrate":
+            backend.integrate(state, p)
+        if listing:
+            assert backend.pair_list_current(state, w) == (moves == "none")
+        if corrupt:
             with backend.device.context():
                 w.pairs[:] = 0  # every listed neighbour becomes row 0 (in both encodings)
-        backend.forces(state, solver.params, w)
-        forces.append(backend.to_numpy(state.acceleration))
-    assert not np.array_equal(forces[1], forces[0])
-    np.testing.assert_array_equal(forces[2], forces[0])
+        backend.forces(state, p, w)
+        return backend.to_numpy(state.acceleration), backend
+
+    listed = {"pair_list": 48, "pair_short": short}
+    walked, _ = forces_after({"pair_list": 0}, "none", False)
+    assert not np.allclose(forces_after(listed, "none", True)[0], walked)
+    for moves in ("build", "integrate"):
+        corrupted, backend = forces_after(listed, moves, True)
+        expected, _ = forces_after({"pair_list": 0}, moves, False)
+        if "emulated" in backend.device_name():
+            np.testing.assert_array_equal(corrupted, expected, err_msg=moves)
+        else:
+            np.testing.assert_allclose(corrupted, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max(),
+                                       err_msg=moves)
+
+
+@pytest.mark.parametrize("option", [{"reorder": False}, {"fluid_grid": False, "x_window": True}],
+                         ids=["through-order", "x-window"])
+def test_pair_list_where_slots_do_not_increase_is_the_int32_list(make_backend, cases_dir, option):
+    """Rows reached through `order`, or cells walked backwards (x_window): the 16-bit steps would be negative,
+    so the backend keeps the int32 list, which every particle fits, with the walk's results."""
+    case = small_case(cases_dir, "sphere_on_terrain.toml")
+    host = stirred(case, seed=16)
+    finals, _ = finals_after(make_backend, case, host, 3, ({**option, "pair_list": 0},))
+    backend = make_backend("float32", **option)
+    assert backend.pair_list == 36 and not backend.pair_short
+    solver = Solver(case, backend, state=host)
+    solver.advance(3)
+    assert backend.pair_list_overflow(solver.workspace) < 0.01
+    if "emulated" in backend.device_name():
+        assert_bit_for_bit(by_id(backend, solver.state), finals[0])
+    else:
+        assert_within_step_bounds(case, host, 3, by_id(backend, solver.state), finals[0])
 
 
 def test_short_pair_list_steps_over_gaps_of_more_than_2_15_slots(make_backend):
@@ -736,14 +777,14 @@ def test_short_pair_list_steps_over_gaps_of_more_than_2_15_slots(make_backend):
     grid = Grid.for_domain(lower, upper, radius)
     params = Parameters(2e-6, 1000.0, 1.0, 1e-3, radius, "cubic_spline", (0, 0, -9.81), 1e-4, lower, upper, 0.5)
     results = []
-    for options in ({}, {"pair_list": 40, "pair_short": True}):
+    for options in ({"pair_list": 0}, {"pair_list": 40, "pair_short": True}):
         backend = make_backend("float64", **options)
         state = backend.upload(ParticleState.at_rest(x, v, 1000.0))
         workspace = backend.allocate(len(x), grid, params)
         backend.build_grid(state, grid, workspace)
         backend.density_pressure(state, params, workspace)
         backend.forces(state, params, workspace)
-        if options:
+        if options["pair_list"]:
             assert backend.table_grid(workspace).dims[2] == 2
             counts = backend.to_numpy(workspace.pair_count)
             assert (counts < 2**31 - 1).all()  # every particle's list fits

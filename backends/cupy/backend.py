@@ -38,9 +38,11 @@ run cut to |dx| < R). The defaults are the configuration the whole GPU test suit
 grid over its bounding box, cells of R / ``subdivision`` (2), a table of ``table_cells`` (4) cells per particle,
 and the pruned loop; off: the domain's grid of cells R and the 27-cell loop, to which flat_runs, prune_rows,
 direct_loop, x_window and compact belong), ``run_list`` (off: the fluid grid's runs noted in shared memory and
-walked flat), ``fast_sqrt`` (on, with fast_math: float32 pair distances from rsqrtf); not yet measured:
-``fast_rows`` (off: the fluid loop's row half-widths from rsqrtf), ``forces_blocks`` (0: launch bounds asking
-for that many blocks per SM in forces), and ``direct_loop`` on the fluid grid.
+walked flat), ``fast_sqrt`` (on, with fast_math: float32 pair distances from rsqrtf). Round 4: ``pair_list``
+(36: entries of the list of neighbours that the density pass notes and the forces pass runs over; 0: none),
+``pair_short`` (on: the list as 16-bit steps between slots; with reorder=False or x_window the int32 list),
+``fast_rows`` (on: the fluid loop's row half-widths from rsqrtf), ``forces_blocks`` (5: launch bounds asking
+for that many blocks per SM in forces).
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
@@ -96,8 +98,8 @@ class Workspace:
                  PairWriter), word q of particle row i at q N + i; words = pair_list, or with ``pair_short``
                  pair_list / 2 rounded up (two 16-bit steps per word). (1,) placeholder otherwise
     pair_count:  (N,) int32, each row's number of neighbours, or 2^31 - 1 when they did not fit the list
-    pairs_current: True from a density_pressure until the next build_grid: the list belongs to the state's
-                 current rows and positions, and forces may use it
+    (Whether the list belongs to the state's current rows and positions, so that forces may use it, the
+    backend keeps: ``CupyBackend.pair_list_current``.)
     """
 
     count: int
@@ -121,7 +123,6 @@ class Workspace:
     domain_box: tuple = ()
     pairs: Any = None
     pair_count: Any = None
-    pairs_current: bool = False
 
     @property
     def boundary_args(self) -> tuple:
@@ -257,7 +258,9 @@ class CupyBackend:
         if not 0 <= int(pair_list) <= 256:
             raise ValueError(f"pair_list must be 0 (no list) or a capacity of 1 to 256 neighbours, got {pair_list}")
         self.pair_list = int(pair_list)
-        self.pair_short = bool(pair_short)
+        # The 16-bit steps need the walk's slots to increase: not so through `order` (reorder=False) nor with
+        # x_window (cell ix - 1 walked backwards), where the int32 list serves instead.
+        self.pair_short = bool(pair_short) and self.reorder and not self.x_window
         if int(block) not in (32, 64, 128, 256, 512, 1024):
             raise ValueError(f"block must be a power of two from 32 to 1024, got {block}")
         self.block = int(block)
@@ -266,6 +269,9 @@ class CupyBackend:
         self._recording: _CaptureRecord | None = None
         self._terrains: dict[int, tuple[Any, tuple]] = {}
         self._kernel_id = 0
+        # (workspace, position buffer) of the last density pass, until a stage moves the rows or positions:
+        # then forces may read that pass's pair list.
+        self._pairs_owner: tuple | None = None
 
     @property
     def stream(self):
@@ -405,10 +411,13 @@ class CupyBackend:
 
     def drop_pair_list(self) -> None:
         """Run without the pair list from the next ``allocate`` on (sph run does this when the run fits the
-        device's memory only without it): the forces pass then walks the cells, same pairs, same order."""
-        if self._kernel_sets:
-            raise RuntimeError("drop_pair_list() must come before the first allocate()")
+        device's memory only without it): the forces pass then walks the cells, the same pairs in the same
+        order (bit for bit the same results in the emulation; on the GPU the two loops are different machine
+        code, where a multiply-add may be fused differently)."""
         self.pair_list = 0
+        self._pairs_owner = None
+        self._kernel_sets.clear()   # compiled with the list: the next allocate compiles without it
+        self._graph_cache.clear()
 
     def _pair_words(self, count: int) -> int:
         """int32 words of the pair list for ``count`` particles: pair_list each, or with ``pair_short`` half as
@@ -418,7 +427,7 @@ class CupyBackend:
 
     def extra_bytes_per_particle(self) -> int:
         """Device bytes per particle beyond backends/memory.py's estimate of the state and the sort: the pair
-        list and its counts, 4 (pair_list + 1) with ``pair_list``, 2 pair_list + 4 with ``pair_short``."""
+        list and its counts: 4 (pair_list + 1) with ``pair_list``, 4 ceil(pair_list / 2) + 4 with ``pair_short``."""
         if not self.pair_list:
             return 0
         return 4 * (-(-self.pair_list // 2) if self.pair_short else self.pair_list) + 4
@@ -511,7 +520,7 @@ class CupyBackend:
             raise ValueError("build_grid() was given another grid than allocate()")
         g = w.grid_box
         table = w.cell_start
-        w.pairs_current = False  # the rows move: a pair list of the last density pass no longer applies
+        self._pairs_owner = None  # the rows move: a pair list of the last density pass no longer applies
         x, v, _, _ = self._arrays(state)
         with self.device.context():
             if self.fluid_grid:
@@ -559,7 +568,7 @@ class CupyBackend:
               *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass, params.stiffness,
               params.rest_density, int(params.clamp_negative_pressure), *w.boundary_args, rho, p,
               w.pairs, w.pair_count)
-        w.pairs_current = bool(self.pair_list)
+        self._pairs_owner = (id(w), self.device.pointer(x)) if self.pair_list else None
 
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         self._note(state, workspace)
@@ -571,9 +580,15 @@ class CupyBackend:
             k("forces", n, x, v, rho, p, w.order, w.indirect,
               w.cell_start, n, w.grid_box, *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass,
               params.viscosity * params.particle_mass, g[0], g[1], g[2], _pressure_form(params),
-              *w.boundary_args, w.pairs, w.pair_count, int(w.pairs_current), state.acceleration)
+              *w.boundary_args, w.pairs, w.pair_count, int(self.pair_list_current(state, w)), state.acceleration)
+
+    def pair_list_current(self, state: ParticleState, workspace: Workspace) -> bool:
+        """True when the last density pass ran on this workspace and this state's position buffer and no stage
+        has moved rows or positions since (build_grid, integrate, collide): forces may then use its list."""
+        return self._pairs_owner == (id(workspace), self.device.pointer(self._arrays(state)[0]))
 
     def integrate(self, state: ParticleState, params: Parameters) -> None:
+        self._pairs_owner = None  # positions move
         self._note(state)
         k = self._kernels()
         n = state.count
@@ -582,6 +597,7 @@ class CupyBackend:
             k("integrate", n if self.packed else 3 * n, x, v, state.acceleration, n, params.dt)
 
     def collide(self, state: ParticleState, params: Parameters, terrain) -> None:
+        self._pairs_owner = None  # positions move
         self._note(state)
         k = self._kernels()
         n = state.count
