@@ -672,19 +672,21 @@ def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
     assert_bit_for_bit(finals[1], finals[0])
 
 
-@pytest.mark.parametrize("short", [False, True], ids=["int32", "steps16"])
+@pytest.mark.parametrize("encoding", [{"pair_short": False}, {"pair_short": True},
+                                      {"pair_short": True, "pair_vector": True}], ids=["int32", "steps16", "groups"])
 @pytest.mark.parametrize("capacity", [40, 22, 4], ids=["all-listed", "some-walk", "all-walk"])
-def test_pair_list_gives_the_walks_results(make_backend, cases_dir, capacity, short):
+def test_pair_list_gives_the_walks_results(make_backend, cases_dir, capacity, encoding):
     """The forces pass over density's pair list sees the walk's pairs in the walk's order: bit for bit the
     walk's results in the emulation, whether every particle fits the list (40 entries), some overflow it
-    and walk (22: about a third here) or all do (4), in both encodings. On the GPU the list's
+    and walk (22: about a third here) or all do (4), in each encoding (int32 rows; 16-bit steps stored a
+    word or a 16-byte group at a time). On the GPU the list's
     loop is other machine code, where a multiply-add may be fused differently: there within sph compare's
     6-step bounds."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=13)
     steps = 6
     finals, _ = finals_after(make_backend, case, host, steps, ({"pair_list": 0},))
-    backend = make_backend("float32", pair_list=capacity, pair_short=short)
+    backend = make_backend("float32", pair_list=capacity, **encoding)
     solver = Solver(case, backend, state=host)
     solver.advance(steps)
     finals.append(by_id(backend, solver.state))
@@ -777,7 +779,8 @@ def test_short_pair_list_steps_over_gaps_of_more_than_2_15_slots(make_backend):
     grid = Grid.for_domain(lower, upper, radius)
     params = Parameters(2e-6, 1000.0, 1.0, 1e-3, radius, "cubic_spline", (0, 0, -9.81), 1e-4, lower, upper, 0.5)
     results = []
-    for options in ({"pair_list": 0}, {"pair_list": 40, "pair_short": True}):
+    for options in ({"pair_list": 0}, {"pair_list": 40, "pair_short": True},
+                    {"pair_list": 37, "pair_short": True, "pair_vector": True}):
         backend = make_backend("float64", **options)
         state = backend.upload(ParticleState.at_rest(x, v, 1000.0))
         workspace = backend.allocate(len(x), grid, params)
@@ -791,12 +794,13 @@ def test_short_pair_list_steps_over_gaps_of_more_than_2_15_slots(make_backend):
             entries = backend.to_numpy(workspace.pairs).view(np.uint16)
             assert (entries & 0x8000).any()    # and two-entry steps occur
         results.append(by_id(backend, state))
-    np.testing.assert_array_equal(results[1].density, results[0].density)
-    if "emulated" in backend.device_name():
-        np.testing.assert_array_equal(results[1].acceleration, results[0].acceleration)
-    else:
-        scale = np.max(np.abs(results[0].acceleration))
-        np.testing.assert_allclose(results[1].acceleration, results[0].acceleration, rtol=0, atol=1e-12 * scale)
+    for listed in results[1:]:
+        np.testing.assert_array_equal(listed.density, results[0].density)
+        if "emulated" in backend.device_name():
+            np.testing.assert_array_equal(listed.acceleration, results[0].acceleration)
+        else:
+            scale = np.max(np.abs(results[0].acceleration))
+            np.testing.assert_allclose(listed.acceleration, results[0].acceleration, rtol=0, atol=1e-12 * scale)
 
 
 @pytest.mark.parametrize("run_list", [False, True], ids=["nested", "run-list"])

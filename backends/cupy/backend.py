@@ -42,7 +42,8 @@ walked flat), ``fast_sqrt`` (on, with fast_math: float32 pair distances from rsq
 (36: entries of the list of neighbours that the density pass notes and the forces pass runs over; 0: none),
 ``pair_short`` (on: the list as 16-bit steps between slots; with reorder=False or x_window the int32 list),
 ``fast_rows`` (on: the fluid loop's row half-widths from rsqrtf), ``forces_blocks`` (5: launch bounds asking
-for that many blocks per SM in forces).
+for that many blocks per SM in forces); not yet measured: ``pair_vector`` (off: the 16-bit list written and
+read as 16-byte groups of 8 steps).
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
@@ -214,7 +215,7 @@ class CupyBackend:
                  direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = True, forces_blocks: int = 5,
-                 pair_list: int = 36, pair_short: bool = True, device=None):
+                 pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -261,6 +262,7 @@ class CupyBackend:
         # The 16-bit steps need the walk's slots to increase: not so through `order` (reorder=False) nor with
         # x_window (cell ix - 1 walked backwards), where the int32 list serves instead.
         self.pair_short = bool(pair_short) and self.reorder and not self.x_window
+        self.pair_vector = bool(pair_vector) and self.pair_short  # 16-byte groups of 8 steps
         if int(block) not in (32, 64, 128, 256, 512, 1024):
             raise ValueError(f"block must be a power of two from 32 to 1024, got {block}")
         self.block = int(block)
@@ -285,7 +287,7 @@ class CupyBackend:
                 "fluid_grid": self.fluid_grid, "subdivision": self.subdivision, "table_cells": self.table_cells,
                 "run_list": self.run_list, "fast_sqrt": self.fast_sqrt, "fast_rows": self.fast_rows,
                 "forces_blocks": self.forces_blocks, "pair_list": self.pair_list,
-                "pair_short": self.pair_short}
+                "pair_short": self.pair_short, "pair_vector": self.pair_vector}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -420,17 +422,24 @@ class CupyBackend:
         self._graph_cache.clear()
 
     def _pair_words(self, count: int) -> int:
-        """int32 words of the pair list for ``count`` particles: pair_list each, or with ``pair_short`` half as
-        many (two 16-bit entries per word, rounded up)."""
-        words = -(-self.pair_list // 2) if self.pair_short else self.pair_list
-        return words * count
+        """int32 words of the pair list for ``count`` particles."""
+        return self._pair_words_each() * count
+
+    def _pair_words_each(self) -> int:
+        """int32 words of one particle's pair list: pair_list, or with ``pair_short`` two 16-bit entries per
+        word in whole groups (of 1 word, or of 4 with ``pair_vector``)."""
+        if not self.pair_short:
+            return self.pair_list
+        group = 4 if self.pair_vector else 1
+        return -(-self.pair_list // (2 * group)) * group
 
     def extra_bytes_per_particle(self) -> int:
         """Device bytes per particle beyond backends/memory.py's estimate of the state and the sort: the pair
-        list and its counts: 4 (pair_list + 1) with ``pair_list``, 4 ceil(pair_list / 2) + 4 with ``pair_short``."""
+        list and its counts: 4 (pair_list + 1) with ``pair_list``, 4 ceil(pair_list / 2) + 4 with ``pair_short``
+        (whole 16-byte groups with ``pair_vector``)."""
         if not self.pair_list:
             return 0
-        return 4 * (-(-self.pair_list // 2) if self.pair_short else self.pair_list) + 4
+        return 4 * self._pair_words_each() + 4
 
     def cell_table_size(self, count: int, grid: Grid, boundary: bool = False) -> int:
         """Cells of all the cell tables ``allocate`` will hold for ``count`` particles on the domain's ``grid``
@@ -487,7 +496,7 @@ class CupyBackend:
                        "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
                        "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
                        "SPH_FORCES_MIN_BLOCKS": self.forces_blocks, "SPH_PAIR_CAPACITY": self.pair_list,
-                       "SPH_PAIR_SHORT": self.pair_short,
+                       "SPH_PAIR_SHORT": self.pair_short, "SPH_PAIR_GROUP": 4 if self.pair_vector else 1,
                        # 2 ints per run and thread, within 48 KiB of static shared memory per block: 16 runs
                        # (32 KiB) up to 256 threads per block, 6 at 1024
                        "SPH_RUN_CAPACITY": min(16, 6144 // self.block),

@@ -83,60 +83,98 @@ SPH_INLINE void visit_candidate(const T* SPH_RESTRICT pos, const int* SPH_RESTRI
 }
 
 // The pair list (SPH_PAIR_CAPACITY > 0): density_pressure notes each particle's neighbours as its walk finds
-// them, and forces runs over the note instead of walking the cells again. Word q of particle i is at
-// q N + i, so the lanes of a warp, at the same q, touch consecutive words. Two encodings:
-//  - SPH_PAIR_SHORT 0: one int32 row index per neighbour, SPH_PAIR_CAPACITY of them;
-//  - SPH_PAIR_SHORT 1: 16-bit steps between consecutive neighbours' slots, SPH_PAIR_CAPACITY entries, two
-//    per 32-bit word (low half first; the writer holds the low half until the high one comes, so every
-//    store is a whole word). The walk visits slots in increasing order (z rows outer, then y rows, each
-//    run ascending; rows are consecutive in hash order), so each step is positive: one entry below 2^15
-//    (steps inside a row and to the next row), else two (bit 15 set, then the low 16 bits: the jumps to
-//    the next z layer of cells, and the first neighbour, whose step is counted from slot 0). Half the
-//    bytes of the int32 list. Needs slot = row (reordered data); through `order` a step may be negative
-//    and the list overflows.
+// them, and forces runs over the note instead of walking the cells again. Two encodings:
+//  - SPH_PAIR_SHORT 0: one int32 row index per neighbour, SPH_PAIR_CAPACITY of them; word q of particle i
+//    at q N + i, so the lanes of a warp, at the same q, touch consecutive words;
+//  - SPH_PAIR_SHORT 1: 16-bit steps between consecutive neighbours' slots, SPH_PAIR_CAPACITY entries. The
+//    walk visits slots in increasing order (z rows outer, then y rows, each run ascending; rows are
+//    consecutive in hash order), so each step is positive: one entry below 2^15 (steps inside a row and to
+//    the next row), else two (bit 15 set, then the low 16 bits: the jumps to the next z layer of cells, and
+//    the first neighbour, whose step is counted from slot 0). Half the bytes of the int32 list. Needs slot
+//    = row (reordered data; the backend keeps the int32 list otherwise). The entries go in groups of
+//    SPH_PAIR_GROUP 32-bit words, two entries per word, low half first: group g of particle i is the
+//    SPH_PAIR_GROUP words at (g N + i) SPH_PAIR_GROUP. The writer holds a group's entries in registers
+//    until it is full, so every store is a whole group: one word (SPH_PAIR_GROUP 1), or one 16-byte vector
+//    store of 8 entries (4).
 // A particle whose neighbours do not fit is marked (count SPH_PAIR_OVERFLOW) and walks in forces.
 #define SPH_PAIR_OVERFLOW 0x7fffffff
 #ifndef SPH_PAIR_SHORT
 #define SPH_PAIR_SHORT 0
 #endif
+#ifndef SPH_PAIR_GROUP
+#define SPH_PAIR_GROUP 1
+#endif
+#define SPH_PAIR_GROUP_ENTRIES (2 * SPH_PAIR_GROUP)
 
 struct PairWriter {
 #if SPH_PAIR_SHORT
-    unsigned int* word;     // the word the next entry goes into
-    unsigned int pending;   // the low half of that word, when `used` is odd
+    unsigned int* group;    // the group the next entry goes into
+#if SPH_PAIR_GROUP == 4
+    unsigned long long low, high;  // its entries so far: 0-3 in low, 4-7 in high, 16 bits each
+#else
+    unsigned int low;       // its low half, when `used` is odd
+#endif
     int used;               // entries written
     int previous;           // slot of the last neighbour written (0 before the first)
     bool fits;
 #else
     int* word;
 #endif
-    long long stride;  // N: from word q to q + 1
+    long long stride;  // words from one group (or word) of a particle to its next
     int found;         // neighbours found (all of them)
 };
 
 SPH_INLINE PairWriter pair_writer(int* pairs, long long n, long long i) {
     PairWriter w;
 #if SPH_PAIR_SHORT
-    w.word = reinterpret_cast<unsigned int*>(pairs) + i;
-    w.pending = 0u;
+    w.group = reinterpret_cast<unsigned int*>(pairs) + i * SPH_PAIR_GROUP;
+#if SPH_PAIR_GROUP == 4
+    w.low = 0ull;
+    w.high = 0ull;
+#else
+    w.low = 0u;
+#endif
     w.used = 0;
     w.previous = 0;
     w.fits = true;
+    w.stride = n * SPH_PAIR_GROUP;
 #else
     w.word = pairs + i;
-#endif
     w.stride = n;
+#endif
     w.found = 0;
     return w;
 }
 
-#if SPH_PAIR_SHORT
+#if SPH_PAIR_SHORT && SPH_PAIR_GROUP == 4
+// Stores the held group (entries not yet given are 0) and starts the next.
+SPH_INLINE void store_group(PairWriter& w) {
+    sph_store_words4(w.group, static_cast<unsigned int>(w.low), static_cast<unsigned int>(w.low >> 32),
+                     static_cast<unsigned int>(w.high), static_cast<unsigned int>(w.high >> 32));
+    w.group += w.stride;
+    w.low = 0ull;
+    w.high = 0ull;
+}
+
+SPH_INLINE void push_entry(PairWriter& w, unsigned int entry) {
+    const int k = w.used & 7;
+    if (k < 4) w.low |= static_cast<unsigned long long>(entry) << (16 * k);
+    else w.high |= static_cast<unsigned long long>(entry) << (16 * (k - 4));
+    w.used += 1;
+    if (k == 7) store_group(w);
+}
+#elif SPH_PAIR_SHORT
+SPH_INLINE void store_group(PairWriter& w) {
+    *w.group = w.low;
+    w.group += w.stride;
+}
+
 SPH_INLINE void push_entry(PairWriter& w, unsigned int entry) {
     if (w.used & 1) {
-        *w.word = w.pending | (entry << 16);
-        w.word += w.stride;
+        *w.group = w.low | (entry << 16);
+        w.group += w.stride;
     } else {
-        w.pending = entry;
+        w.low = entry;
     }
     w.used += 1;
 }
@@ -167,7 +205,7 @@ SPH_INLINE void write_pair(PairWriter& w, int j) {
 // they did not all fit.
 SPH_INLINE int finish_pairs(PairWriter& w) {
 #if SPH_PAIR_SHORT
-    if (w.used & 1) *w.word = w.pending;
+    if (w.used % SPH_PAIR_GROUP_ENTRIES != 0) store_group(w);
     return w.fits ? w.found : SPH_PAIR_OVERFLOW;
 #else
     return w.found <= SPH_PAIR_CAPACITY ? w.found : SPH_PAIR_OVERFLOW;
@@ -181,21 +219,39 @@ template <typename T, typename Body>
 SPH_INLINE void for_each_listed_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT pairs, int listed,
                                           long long n, long long i, T xi, T yi, T zi, Body body) {
 #if SPH_PAIR_SHORT
-    const unsigned int* word = reinterpret_cast<const unsigned int*>(pairs) + i;
-    unsigned int held = 0u;  // the word whose high half is the next entry, when `taken` is odd
+    const unsigned int* group = reinterpret_cast<const unsigned int*>(pairs) + i * SPH_PAIR_GROUP;
+    const long long stride = n * SPH_PAIR_GROUP;
     int taken = 0;
+#if SPH_PAIR_GROUP == 4
+    unsigned long long low = 0ull, high = 0ull;  // the group being read
+    auto next_entry = [&]() -> int {
+        const int k = taken & 7;
+        if (k == 0) {
+            unsigned int a, b, c, d;
+            sph_load_words4(group, a, b, c, d);
+            low = a | (static_cast<unsigned long long>(b) << 32);
+            high = c | (static_cast<unsigned long long>(d) << 32);
+            group += stride;
+        }
+        ++taken;
+        const unsigned long long bits = k < 4 ? low >> (16 * k) : high >> (16 * (k - 4));
+        return static_cast<int>(bits & 0xffffull);
+    };
+#else
+    unsigned int held = 0u;  // the word whose high half is the next entry, when `taken` is odd
     auto next_entry = [&]() -> int {
         unsigned int entry;
         if (taken & 1) {
             entry = held >> 16;
         } else {
-            held = *word;
-            word += n;
+            held = *group;
+            group += stride;
             entry = held & 0xffffu;
         }
         ++taken;
         return static_cast<int>(entry);
     };
+#endif
     int j = 0;
 #else
     const int* word = pairs + i;

@@ -89,6 +89,8 @@
 //                every particle whose neighbours fit (the others walk). SPH_PAIR_SHORT 0: an int32 row per
 //                neighbour, 4 (c + 1) bytes per particle; 1: 16-bit steps between neighbours' slots, about
 //                one entry per neighbour, 2 c + 4 bytes (cells.cuh PairWriter). 0: no list, both passes walk.
+// SPH_PAIR_GROUP  with SPH_PAIR_SHORT: 32-bit words stored at once, 1 (each word as it fills) or 4 (one
+//                16-byte vector store per 8 entries; the list rounds up to whole groups).
 #ifndef SPH_PAIR_CAPACITY
 #define SPH_PAIR_CAPACITY 0
 #endif
@@ -148,9 +150,25 @@ SPH_INLINE void sph_store4(double* p, double x, double y, double z, double w) {
     reinterpret_cast<double2*>(p)[0] = a;
     reinterpret_cast<double2*>(p)[1] = b;
 }
+// Four consecutive 32-bit words of a 16-byte aligned group: one vector load or store.
+SPH_INLINE void sph_load_words4(const unsigned int* p, unsigned int& a, unsigned int& b, unsigned int& c,
+                                unsigned int& d) {
+    const uint4 v = *reinterpret_cast<const uint4*>(p);
+    a = v.x; b = v.y; c = v.z; d = v.w;
+}
+SPH_INLINE void sph_store_words4(unsigned int* p, unsigned int a, unsigned int b, unsigned int c, unsigned int d) {
+    uint4 v;
+    v.x = a; v.y = b; v.z = c; v.w = d;
+    *reinterpret_cast<uint4*>(p) = v;
+}
 #else
 template <typename T>
 SPH_INLINE void sph_load4(const T* p, T& x, T& y, T& z, T& w) { x = p[0]; y = p[1]; z = p[2]; w = p[3]; }
+SPH_INLINE void sph_load_words4(const unsigned int* p, unsigned int& a, unsigned int& b, unsigned int& c,
+                                unsigned int& d) { a = p[0]; b = p[1]; c = p[2]; d = p[3]; }
+SPH_INLINE void sph_store_words4(unsigned int* p, unsigned int a, unsigned int b, unsigned int c, unsigned int d) {
+    p[0] = a; p[1] = b; p[2] = c; p[3] = d;
+}
 template <typename T>
 SPH_INLINE void sph_store4(T* p, T x, T y, T z, T w) { p[0] = x; p[1] = y; p[2] = z; p[3] = w; }
 #endif
