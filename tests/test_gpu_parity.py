@@ -655,10 +655,10 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
         assert set(ids[rows[row, :counts[row]]].tolist()) == set(expected[ids[row]])
 
 
-@pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0},
+@pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0}, {"density_blocks": 6},
                                     {"direct_loop": True}], ids=lambda o: next(iter(o)))
 def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
-    """On the fluid grid the block size, the launch bounds of forces and the approximate row widths (whose
+    """On the fluid grid the block size, the launch bounds of forces and density and the approximate row widths (whose
     error is far inside the loop's margin) change how the loop runs, not which candidates it visits or in
     what order: bit for bit the same results. The loop specialised for reordered data is other machine code,
     where the GPU compiler may fuse a multiply-add differently: there within sph compare's 6-step bounds."""

@@ -43,7 +43,7 @@ walked flat), ``fast_sqrt`` (on, with fast_math: float32 pair distances from rsq
 ``pair_short`` (on: the list as 16-bit steps between slots; with reorder=False or x_window the int32 list),
 ``fast_rows`` (on: the fluid loop's row half-widths from rsqrtf), ``forces_blocks`` (5: launch bounds asking
 for that many blocks per SM in forces); not yet measured: ``pair_vector`` (off: the 16-bit list written and
-read as 16-byte groups of 8 steps).
+read as 16-byte groups of 8 steps), ``density_blocks`` (0: launch bounds on density_pressure).
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
@@ -215,7 +215,8 @@ class CupyBackend:
                  direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = True, forces_blocks: int = 5,
-                 pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, device=None):
+                 pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 0,
+                 device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -256,6 +257,9 @@ class CupyBackend:
         if not 0 <= int(forces_blocks) <= 32:
             raise ValueError(f"forces_blocks must be 0 (no launch bounds) to 32 blocks per SM, got {forces_blocks}")
         self.forces_blocks = int(forces_blocks)
+        if not 0 <= int(density_blocks) <= 32:
+            raise ValueError(f"density_blocks must be 0 (no launch bounds) to 32 blocks per SM, got {density_blocks}")
+        self.density_blocks = int(density_blocks)
         if not 0 <= int(pair_list) <= 256:
             raise ValueError(f"pair_list must be 0 (no list) or a capacity of 1 to 256 neighbours, got {pair_list}")
         self.pair_list = int(pair_list)
@@ -286,7 +290,8 @@ class CupyBackend:
                 "block": self.block, "packed": self.packed, "x_window": self.x_window, "compact": self.compact,
                 "fluid_grid": self.fluid_grid, "subdivision": self.subdivision, "table_cells": self.table_cells,
                 "run_list": self.run_list, "fast_sqrt": self.fast_sqrt, "fast_rows": self.fast_rows,
-                "forces_blocks": self.forces_blocks, "pair_list": self.pair_list,
+                "forces_blocks": self.forces_blocks, "density_blocks": self.density_blocks,
+                "pair_list": self.pair_list,
                 "pair_short": self.pair_short, "pair_vector": self.pair_vector}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
@@ -495,7 +500,8 @@ class CupyBackend:
             defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs, "SPH_PACKED": self.packed,
                        "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
                        "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
-                       "SPH_FORCES_MIN_BLOCKS": self.forces_blocks, "SPH_PAIR_CAPACITY": self.pair_list,
+                       "SPH_FORCES_MIN_BLOCKS": self.forces_blocks, "SPH_DENSITY_MIN_BLOCKS": self.density_blocks,
+                       "SPH_PAIR_CAPACITY": self.pair_list,
                        "SPH_PAIR_SHORT": self.pair_short, "SPH_PAIR_GROUP": 4 if self.pair_vector else 1,
                        # 2 ints per run and thread, within 48 KiB of static shared memory per block: 16 runs
                        # (32 KiB) up to 256 threads per block, 6 at 1024

@@ -31,7 +31,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
                         help="GPU backend option, to measure one optimisation at a time: "
                              + ", ".join(SWITCHES) + " =0|1; block=THREADS, subdivision=1..4 (cells per support "
-                             "radius of the fluid grid), table_cells=CELLS (per particle), forces_blocks=BLOCKS (per SM), "
+                             "radius of the fluid grid), table_cells=CELLS (per particle), forces_blocks=BLOCKS and "
+                             "density_blocks=BLOCKS (per SM), "
                              "pair_list=CAPACITY (neighbours listed for the forces pass, 0 = none)")
     parser.add_argument("--json", type=Path, default=None, help="write the records as JSON")
     parser.add_argument("--plot", type=Path, default=None, help="write iterations/s against particles (PNG)")
@@ -39,7 +40,8 @@ def add_arguments(parser) -> None:
 
 SWITCHES = ("reorder", "graphs", "fast_math", "fast_sqrt", "fast_rows", "fluid_grid", "run_list", "packed", "flat_runs",
             "prune_rows", "direct_loop", "x_window", "compact", "pair_short", "pair_vector")  # CupyBackend's on/off options
-NUMBERS = {"block": int, "subdivision": int, "table_cells": float, "forces_blocks": int, "pair_list": int}  # and its numeric ones
+NUMBERS = {"block": int, "subdivision": int, "table_cells": float, "forces_blocks": int, "density_blocks": int,
+           "pair_list": int}  # and its numeric ones
 
 
 def _options(items) -> dict:

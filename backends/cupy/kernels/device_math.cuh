@@ -81,8 +81,12 @@
 #define SPH_FAST_ROWS 0
 #endif
 // SPH_FORCES_MIN_BLOCKS  n > 0: __launch_bounds__(SPH_BLOCK, n) on the forces kernel; 0: none.
+// SPH_DENSITY_MIN_BLOCKS n > 0: the same on density_pressure; 0: none.
 #ifndef SPH_FORCES_MIN_BLOCKS
 #define SPH_FORCES_MIN_BLOCKS 0
+#endif
+#ifndef SPH_DENSITY_MIN_BLOCKS
+#define SPH_DENSITY_MIN_BLOCKS 0
 #endif
 // SPH_PAIR_CAPACITY  c > 0: density_pressure notes each particle's neighbours in a list of c entries and
 //                their number; forces then runs over that list instead of walking the cells again, for

@@ -20,8 +20,15 @@
 #include "cells.cuh"
 #include "smoothing.cuh"
 
+// SPH_DENSITY_MIN_BLOCKS > 0: launch bounds on density_pressure, as SPH_FORCES_MIN_BLOCKS on forces (below).
+#if SPH_DENSITY_MIN_BLOCKS > 0 && defined(__CUDACC__)
+#define SPH_DENSITY_BOUNDS __launch_bounds__(SPH_BLOCK, SPH_DENSITY_MIN_BLOCKS)
+#else
+#define SPH_DENSITY_BOUNDS
+#endif
+
 template <typename T, int K>
-__global__ void density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
+__global__ void SPH_DENSITY_BOUNDS density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
                                  const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box,
                                  GRID_PARAMS(T), T support_radius,
                                  T radius2, T mass, T stiffness, T rest_density, int clamp,
