@@ -28,13 +28,12 @@
 #endif
 
 template <typename T, int K>
-__global__ void SPH_DENSITY_BOUNDS density_pressure(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
-                                 const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box,
-                                 GRID_PARAMS(T), T support_radius,
-                                 T radius2, T mass, T stiffness, T rest_density, int clamp,
-                                 const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi,
-                                 const int* SPH_RESTRICT bstart, int boundary, T* SPH_RESTRICT density,
-                                 T* SPH_RESTRICT pressure, int* SPH_RESTRICT pairs, int* SPH_RESTRICT pair_count) {
+__global__ void SPH_DENSITY_BOUNDS density_pressure(
+        const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect, const int* SPH_RESTRICT start, int n,
+        const T* SPH_RESTRICT grid_box, GRID_PARAMS(T), T support_radius, T radius2, T mass, T stiffness,
+        T rest_density, int clamp, const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi,
+        const int* SPH_RESTRICT bstart, int boundary, T* SPH_RESTRICT density, T* SPH_RESTRICT pressure,
+        int* SPH_RESTRICT pairs, int* SPH_RESTRICT pair_count) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
@@ -146,7 +145,8 @@ __global__ void SPH_FORCES_BOUNDS forces(const T* SPH_RESTRICT pos, const T* SPH
                        };
 #if SPH_PAIR_CAPACITY > 0
     // The list of this step's density pass (use_pairs: the host knows that density_pressure ran on these
-    // positions since the last build_grid), unless it overflowed: then the walk, as without a list.
+    // rows and positions and no stage has moved them since), unless it overflowed: then the walk, as
+    // without a list.
     const int listed = use_pairs ? pair_count[i] : SPH_PAIR_OVERFLOW;
     if (listed != SPH_PAIR_OVERFLOW) for_each_listed_neighbour(pos, pairs, listed, n, i, xi, yi, zi, add);
     else SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
