@@ -264,13 +264,31 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
         "integrate": lambda: b.integrate(s, p),
         "collide": lambda: b.collide(s, p, solver.terrain),
     }
-    for _ in range(stage_steps):
-        marks = [clock.mark()]
-        for name in STAGES:
-            calls[name]()
-            marks.append(clock.mark())
-        for k, name in enumerate(STAGES):
-            stage_totals[name] += clock.seconds(marks[k], marks[k + 1])
+    # Kernel by kernel too, where the backend says when it launches one (CupyBackend.observe_launches): a mark
+    # after each kernel, so a kernel's time runs from the mark before it (the previous kernel's, or its
+    # stage's start) to its own.
+    kernel_totals: dict[str, float] = {}
+    timeline: list[tuple[str | None, object]] = []
+    observe = getattr(backend, "observe_launches", None)
+    if callable(observe):
+        observe(lambda kernel: timeline.append((kernel, clock.mark())))
+    try:
+        for _ in range(stage_steps):
+            marks = [clock.mark()]
+            timeline.clear()
+            timeline.append((None, marks[0]))
+            for name in STAGES:
+                calls[name]()
+                marks.append(clock.mark())
+                timeline.append((None, marks[-1]))
+            for k, name in enumerate(STAGES):
+                stage_totals[name] += clock.seconds(marks[k], marks[k + 1])
+            for (_, before), (kernel, after) in zip(timeline, timeline[1:]):
+                if kernel is not None:
+                    kernel_totals[kernel] = kernel_totals.get(kernel, 0.0) + clock.seconds(before, after)
+    finally:
+        if callable(observe):
+            observe(None)
     backend.synchronize()
 
     record = {
@@ -295,6 +313,7 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
         "ms_per_step": median / window * 1e3,
         "ms_per_step_min_max": [min(times) / window * 1e3, max(times) / window * 1e3],
         "stage_ms": {name: total / stage_steps * 1e3 for name, total in stage_totals.items()},
+        "kernel_ms": {name: total / stage_steps * 1e3 for name, total in kernel_totals.items()},
         "stage_steps": stage_steps,
         "timing": "CUDA events around Solver.advance" if clock.events else "host clock after synchronize",
     }
@@ -346,6 +365,10 @@ def format_table(records: list[dict], real_time: dict | None = None) -> str:
         lines.append(f"{r['particles']:>11,} {r['steps_per_second']:>10.1f} {r['ns_per_particle_step']:>10.3f} "
                      f"{r['mean_neighbours']:>8.1f} {r['bytes_per_particle']:>8.1f}   "
                      + " ".join(f"{r['stage_ms'][name]:>9.3f}" for name in STAGES))
+    for r in records:
+        if r.get("kernel_ms"):
+            lines.append(f"kernel ms at {r['particles']:,} (direct launches): "
+                         + ", ".join(f"{name} {ms:.3f}" for name, ms in r["kernel_ms"].items()))
     if real_time:
         for rate, entry in real_time.items():
             count = entry["particles"]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from backends.numpy_ref import NumpyBackend
-from sph.bench import measure, parse_counts, real_time_counts, scaled_case
+from sph.bench import format_table, measure, parse_counts, real_time_counts, scaled_case
 from sph.cli import main
 from sph.config import load_case
 from sph.errors import SphError
@@ -48,6 +48,27 @@ def test_measure_on_numpy_has_the_issue_fields(cases_dir):
     assert 10 < record["mean_neighbours"] < 30  # a lattice at Table 2's R: 26 inside, fewer at the surface
     assert record["bytes_per_particle"] > 48  # at least the state in float32
     assert set(record["stage_ms"]) == {"build_grid", "density_pressure", "forces", "integrate", "collide"}
+
+
+def test_measure_times_the_gpu_backends_kernels_one_by_one(cases_dir):
+    """On the GPU backend (here its CPU emulation) the record also times each kernel of the directly launched
+    stages: every kernel of the step appears, and their times add up to the stages'."""
+    from backends.cupy.emulate import compiler, emulated_backend
+
+    if compiler() is None:
+        pytest.skip("no C++ compiler to emulate the kernels")
+    backend = emulated_backend("float32")
+    record = measure(load_case(cases_dir / "sphere_on_terrain.toml"), backend, 2_000, seconds=0.05,
+                     stage_seconds=0.05)
+    kernels = record["kernel_ms"]
+    assert {"bounding_box", "fit_grid", "fill_int", "hash_count", "scan_tiles", "scatter_to_cells",
+            "reorder_by_cell", "density_pressure", "forces", "integrate", "collide_terrain",
+            "collide_box"} <= set(kernels)
+    assert all(ms >= 0 for ms in kernels.values())
+    assert sum(kernels.values()) == pytest.approx(sum(record["stage_ms"].values()), rel=0.05)
+    assert kernels["density_pressure"] <= record["stage_ms"]["density_pressure"] * (1 + 1e-9)
+    assert backend._launch_observer is None  # the bench stops observing
+    assert "kernel ms at" in format_table([record])
 
 
 @pytest.mark.parametrize("radius", [0.05, 0.0931, 0.2])

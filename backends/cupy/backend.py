@@ -278,6 +278,7 @@ class CupyBackend:
         # (workspace, position buffer) of the last density pass, until a stage moves the rows or positions:
         # then forces may read that pass's pair list.
         self._pairs_owner: tuple | None = None
+        self._launch_observer = None
 
     @property
     def stream(self):
@@ -512,7 +513,16 @@ class CupyBackend:
                        "SPH_PRUNE_ROWS": self.prune_rows, "SPH_DIRECT_LOOP": self.direct_loop}
             kernels = self._kernel_sets[kernel_id] = KernelSet(self.device, self.dtype, kernel_id, defines,
                                                                self.block)
+            kernels.observer = self._launch_observer
         return kernels
+
+    def observe_launches(self, observer) -> None:
+        """Call ``observer(kernel_name)`` right after every kernel launch (None: stop). sph bench uses it to
+        put a timing event after each kernel of directly launched stages; within a graph capture the
+        observer would be called at capture time only, so the bench never observes a replay."""
+        self._launch_observer = observer
+        for kernels in self._kernel_sets.values():
+            kernels.observer = observer
 
     def _signature(self, state: ParticleState) -> tuple:
         return tuple(self.device.pointer(a) for a in state.arrays().values())

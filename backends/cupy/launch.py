@@ -39,6 +39,7 @@ class KernelSet:
         self.defines = dict(defines or {})
         self._module = None
         self._functions: dict[str, object] = {}
+        self.observer = None  # called with each kernel's name right after its launch (sph bench's kernel times)
 
     def load(self) -> None:
         """Compile the program (NVRTC; CuPy caches the binary on disk) and look up every kernel now, so that
@@ -90,6 +91,8 @@ class KernelSet:
             block = self.threads_per_block
             blocks = max(1, -(-int(threads) // block))
         self.device.launch(self._function(name), int(blocks), int(block), self.pack(name, args))
+        if self.observer is not None:
+            self.observer(name)
 
 
 class CupyDevice:
