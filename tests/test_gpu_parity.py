@@ -468,6 +468,37 @@ def test_terrain_collision_matches_the_reference(make_backend):
             np.testing.assert_allclose(g.velocity, r_state.velocity, rtol=0, atol=64 * eps)
 
 
+def test_fused_collide_is_terrain_then_walls_bit_for_bit(make_backend):
+    """fused_collide runs the terrain contact and the domain walls in one kernel, particle by particle: the
+    same positions and velocities as the two kernels one after the other, for particles under the terrain,
+    beyond the walls, and both (a tight box clips the terrain's corners)."""
+    from sph.terrain import terrain_from_heights
+
+    from sph.solver import Parameters
+
+    nx, ny = 40, 30
+    uu, vv = np.meshgrid(np.linspace(0, 1, nx), np.linspace(-0.3, 0.5, ny))
+    terrain = terrain_from_heights(0.05 + 0.03 * np.sin(6 * uu) * np.cos(5 * vv), (0.0, -0.3),
+                                   (1 / (nx - 1), 0.8 / (ny - 1)), up=2, restitution=0.3, friction=0.2)
+    rng = np.random.default_rng(17)
+    position = rng.uniform([-0.1, -0.4, -0.1], [1.1, 0.6, 0.3], (4000, 3))
+    velocity = rng.normal(size=(4000, 3))
+    params = Parameters(0.001, 1000.0, 1.0, 0.0, 0.02, "cubic_spline", (0, 0, 0), 1e-4, (0.0, -0.25, 0.06),
+                        (1.0, 0.5, 0.25), 0.5)
+    host = ParticleState.at_rest(position, velocity, 1000.0)
+    results = []
+    for fused in (False, True):
+        backend = make_backend("float32", fused_collide=fused)
+        state = backend.upload(host)
+        backend.collide(state, params, backend.upload_terrain(terrain))
+        results.append(backend.download(state))
+    below = position[:, 2] < 0.08
+    outside = np.any((position < params.domain_min) | (position > params.domain_max), axis=1)
+    assert below.sum() > 500 and outside.sum() > 500 and (below & outside).sum() > 100
+    np.testing.assert_array_equal(results[1].position, results[0].position)
+    np.testing.assert_array_equal(results[1].velocity, results[0].velocity)
+
+
 # --------------------------------------------------------------------------------------------------------
 # Graph replay.
 
@@ -656,11 +687,11 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
 
 
 @pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0}, {"density_blocks": 6},
-                                    {"direct_loop": True}], ids=lambda o: next(iter(o)))
+                                    {"fused_collide": True}, {"direct_loop": True}], ids=lambda o: next(iter(o)))
 def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
-    """On the fluid grid the block size, the launch bounds of forces and density and the approximate row widths (whose
-    error is far inside the loop's margin) change how the loop runs, not which candidates it visits or in
-    what order: bit for bit the same results. The loop specialised for reordered data is other machine code,
+    """On the fluid grid the block size, the launch bounds of forces and density, terrain and walls in one
+    kernel, and the approximate row widths (whose error is far inside the loop's margin) change how the
+    loop runs, not which candidates it visits or in what order: bit for bit the same results. The loop specialised for reordered data is other machine code,
     where the GPU compiler may fuse a multiply-add differently: there within sph compare's 6-step bounds."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=12)

@@ -43,7 +43,8 @@ walked flat), ``fast_sqrt`` (on, with fast_math: float32 pair distances from rsq
 ``pair_short`` (on: the list as 16-bit steps between slots; with reorder=False or x_window the int32 list),
 ``fast_rows`` (on: the fluid loop's row half-widths from rsqrtf), ``forces_blocks`` (5: launch bounds asking
 for that many blocks per SM in forces); not yet measured: ``pair_vector`` (off: the 16-bit list written and
-read as 16-byte groups of 8 steps), ``density_blocks`` (0: launch bounds on density_pressure).
+read as 16-byte groups of 8 steps), ``density_blocks`` (0: launch bounds on density_pressure),
+``fused_collide`` (off: terrain and walls in one kernel).
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
@@ -216,7 +217,7 @@ class CupyBackend:
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = True, forces_blocks: int = 5,
                  pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 0,
-                 device=None):
+                 fused_collide: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -260,6 +261,7 @@ class CupyBackend:
         if not 0 <= int(density_blocks) <= 32:
             raise ValueError(f"density_blocks must be 0 (no launch bounds) to 32 blocks per SM, got {density_blocks}")
         self.density_blocks = int(density_blocks)
+        self.fused_collide = bool(fused_collide)
         if not 0 <= int(pair_list) <= 256:
             raise ValueError(f"pair_list must be 0 (no list) or a capacity of 1 to 256 neighbours, got {pair_list}")
         self.pair_list = int(pair_list)
@@ -293,7 +295,7 @@ class CupyBackend:
                 "run_list": self.run_list, "fast_sqrt": self.fast_sqrt, "fast_rows": self.fast_rows,
                 "forces_blocks": self.forces_blocks, "density_blocks": self.density_blocks,
                 "pair_list": self.pair_list,
-                "pair_short": self.pair_short, "pair_vector": self.pair_vector}
+                "pair_short": self.pair_short, "pair_vector": self.pair_vector, "fused_collide": self.fused_collide}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -633,9 +635,14 @@ class CupyBackend:
                 if entry is None or entry[0] is not terrain:
                     raise ValueError("collide() was given a terrain that upload_terrain() did not return")
                 nx, ny, oa, ob, sa, sb, axis_a, axis_b, up, minus_e, keep = entry[1]
-                k("collide_terrain", n, x, v, n, terrain.heights, terrain.normals,
-                  nx, ny, oa, ob, sa, sb, axis_a, axis_b, up, minus_e, keep)
+                terrain_args = (terrain.heights, terrain.normals, nx, ny, oa, ob, sa, sb, axis_a, axis_b, up,
+                                minus_e, keep)
             lo, hi = params.domain_min, params.domain_max
+            if terrain is not None and self.fused_collide:
+                k("collide_terrain_box", n, x, v, n, *terrain_args, *lo, *hi, -params.wall_restitution)
+                return
+            if terrain is not None:
+                k("collide_terrain", n, x, v, n, *terrain_args)
             k("collide_box", n, x, v, n, *lo, *hi, -params.wall_restitution)
 
     # --- protocol: many steps -----------------------------------------------------------------------------

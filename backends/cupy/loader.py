@@ -53,6 +53,9 @@ SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "collide_box": ("sph.cu", ("T",), ("T*", "T*", "i", "T", "T", "T", "T", "T", "T", "T")),
     "collide_terrain": ("sph.cu", ("T",),
                         ("T*", "T*", "i", "T*", "T*", "i", "i", "T", "T", "T", "T", "i", "i", "i", "T", "T")),
+    "collide_terrain_box": ("sph.cu", ("T",),
+                            ("T*", "T*", "i", "T*", "T*", "i", "i", "T", "T", "T", "T", "i", "i", "i", "T", "T",
+                             "T", "T", "T", "T", "T", "T", "T")),
 }
 
 SOURCES = ("neighbours.cu", "sph.cu", "scan.cu")

@@ -39,7 +39,7 @@ def add_arguments(parser) -> None:
 
 
 SWITCHES = ("reorder", "graphs", "fast_math", "fast_sqrt", "fast_rows", "fluid_grid", "run_list", "packed", "flat_runs",
-            "prune_rows", "direct_loop", "x_window", "compact", "pair_short", "pair_vector")  # CupyBackend's on/off options
+            "prune_rows", "direct_loop", "x_window", "compact", "pair_short", "pair_vector", "fused_collide")  # CupyBackend's on/off options
 NUMBERS = {"block": int, "subdivision": int, "table_cells": float, "forces_blocks": int, "density_blocks": int,
            "pair_list": int}  # and its numeric ones
 

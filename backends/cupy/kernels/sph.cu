@@ -14,6 +14,7 @@
 //   integrate         v += dt a; x += dt v                                                      (7)-(8)
 //   collide_terrain   sph/terrain.py collide_with_terrain, rule 1-2 of its docstring
 //   collide_box       clamp into the domain box, reverse and scale the outward normal velocity
+//   collide_terrain_box  the two above in one pass (fused_collide)
 //
 // Each sum runs over the neighbours in the fixed order of cells.cuh, in registers: no atomics, so a run is
 // repeatable bit for bit. T is float or double, K the smoothing kernel (smoothing.cuh).
@@ -200,10 +201,8 @@ __global__ void integrate(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH
 // Walls of the domain box, axis by axis: a particle past a wall moving outwards has v <- -e v; then x is
 // clamped into [lower, upper]. minus_e = -e.
 template <typename T>
-__global__ void collide_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, T lower_x, T lower_y, T lower_z,
-                            T upper_x, T upper_y, T upper_z, T minus_e) {
-    const long long i = SPH_THREAD_INDEX;
-    if (i >= n) return;
+SPH_INLINE void box_walls(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long i, T lower_x, T lower_y, T lower_z,
+                          T upper_x, T upper_y, T upper_z, T minus_e) {
     const T lower[3] = {lower_x, lower_y, lower_z};
     const T upper[3] = {upper_x, upper_y, upper_z};
 #pragma unroll
@@ -216,6 +215,14 @@ __global__ void collide_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, T l
         if (low) pos[SPH_STRIDE * i + a] = lower[a];
         else if (high) pos[SPH_STRIDE * i + a] = upper[a];
     }
+}
+
+template <typename T>
+__global__ void collide_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, T lower_x, T lower_y, T lower_z,
+                            T upper_x, T upper_y, T upper_z, T minus_e) {
+    const long long i = SPH_THREAD_INDEX;
+    if (i >= n) return;
+    box_walls(pos, vel, i, lower_x, lower_y, lower_z, upper_x, upper_y, upper_z, minus_e);
 }
 
 // Lower pixel index and fraction along one map axis, as sph.terrain._cell: f = clip((x - o) / s, 0, n - 1),
@@ -235,12 +242,10 @@ SPH_INLINE int terrain_cell(T x, T origin, T spacing, int count, T* fraction) {
 // in world axes; axis_a, axis_b the horizontal axes (increasing), axis_up the vertical one.
 // A NaN coordinate is clamped like any other (NaN compares false); the health check reports it.
 template <typename T>
-__global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, const T* SPH_RESTRICT heights,
+SPH_INLINE void terrain_contact(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long p, const T* SPH_RESTRICT heights,
                                 const T* SPH_RESTRICT normals, int nx, int ny, T origin_a, T origin_b,
                                 T spacing_a, T spacing_b, int axis_a, int axis_b, int axis_up, T minus_e,
                                 T keep) {
-    const long long p = SPH_THREAD_INDEX;
-    if (p >= n) return;
     T t, s;
     const int i = terrain_cell(pos[SPH_STRIDE * p + axis_a], origin_a, spacing_a, nx, &t);
     const int j = terrain_cell(pos[SPH_STRIDE * p + axis_b], origin_b, spacing_b, ny, &s);
@@ -267,4 +272,31 @@ __global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n,
     if (v_n < T(0)) v_n = minus_e * v_n;
 #pragma unroll
     for (int c = 0; c < 3; ++c) vel[SPH_STRIDE * p + c] = keep * tangential[c] + v_n * normal[c];
+}
+
+template <typename T>
+__global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, const T* SPH_RESTRICT heights,
+                                const T* SPH_RESTRICT normals, int nx, int ny, T origin_a, T origin_b,
+                                T spacing_a, T spacing_b, int axis_a, int axis_b, int axis_up, T minus_e,
+                                T keep) {
+    const long long p = SPH_THREAD_INDEX;
+    if (p >= n) return;
+    terrain_contact(pos, vel, p, heights, normals, nx, ny, origin_a, origin_b, spacing_a, spacing_b, axis_a, axis_b,
+                    axis_up, minus_e, keep);
+}
+
+// collide_terrain then collide_box in one pass (the fused_collide option): each thread's particle meets the
+// terrain, then the walls, with the same arithmetic as the two kernels; one launch and one pass over the
+// particles instead of two.
+template <typename T>
+__global__ void collide_terrain_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, const T* SPH_RESTRICT heights,
+                                    const T* SPH_RESTRICT normals, int nx, int ny, T origin_a, T origin_b,
+                                    T spacing_a, T spacing_b, int axis_a, int axis_b, int axis_up, T minus_e,
+                                    T keep, T lower_x, T lower_y, T lower_z, T upper_x, T upper_y, T upper_z,
+                                    T minus_e_walls) {
+    const long long p = SPH_THREAD_INDEX;
+    if (p >= n) return;
+    terrain_contact(pos, vel, p, heights, normals, nx, ny, origin_a, origin_b, spacing_a, spacing_b, axis_a, axis_b,
+                    axis_up, minus_e, keep);
+    box_walls(pos, vel, p, lower_x, lower_y, lower_z, upper_x, upper_y, upper_z, minus_e_walls);
 }
