@@ -325,6 +325,10 @@ class NumpyBackend:
             collide_with_terrain(np, state.position, state.velocity, terrain)
         collide_with_box(np, state.position, state.velocity, params)
 
+    def move_particles(self, state: ParticleState, params: Parameters, terrain) -> None:
+        self.integrate(state, params)
+        self.collide(state, params, terrain)
+
 
 def collide_with_box(xp, position, velocity, params: Parameters) -> None:
     """Clamp particles into the domain box; a particle that crossed a wall moving outwards has its normal

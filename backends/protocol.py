@@ -69,3 +69,7 @@ class Backend(Protocol):
 
     def collide(self, state: ParticleState, params: Parameters, terrain) -> None:
         """Terrain collisions (if any), then the domain-box walls."""
+
+    def move_particles(self, state: ParticleState, params: Parameters, terrain) -> None:
+        """``integrate`` then ``collide``: the step's last stage, which the solver calls (a backend may do the
+        two in one pass over the particles, with the same results)."""

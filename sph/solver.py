@@ -136,8 +136,7 @@ class Solver:
         b.build_grid(s, self.grid, w)
         b.density_pressure(s, p, w)
         b.forces(s, p, w)
-        b.integrate(s, p)
-        b.collide(s, p, self.terrain)
+        b.move_particles(s, p, self.terrain)  # integrate, then collide
 
     def advance(self, steps: int) -> None:
         """Take ``steps`` steps. Time is kept as step * dt, so it does not accumulate rounding."""

@@ -499,6 +499,42 @@ def test_fused_collide_is_terrain_then_walls_bit_for_bit(make_backend):
     np.testing.assert_array_equal(results[1].velocity, results[0].velocity)
 
 
+@pytest.mark.parametrize("packed", [False, True], ids=["unpacked", "packed"])
+@pytest.mark.parametrize("with_terrain", [True, False], ids=["terrain", "walls-only"])
+def test_fused_move_is_integrate_then_collide_bit_for_bit(make_backend, packed, with_terrain):
+    """fused_move integrates and collides in one kernel, particle by particle: the same positions and
+    velocities as the integrate and collide kernels one after the other (move_particles without the option),
+    for particles that the step carries under the terrain and beyond the walls."""
+    from sph.terrain import terrain_from_heights
+
+    from sph.solver import Parameters
+
+    nx, ny = 40, 30
+    uu, vv = np.meshgrid(np.linspace(0, 1, nx), np.linspace(-0.3, 0.5, ny))
+    terrain = terrain_from_heights(0.05 + 0.03 * np.sin(6 * uu) * np.cos(5 * vv), (0.0, -0.3),
+                                   (1 / (nx - 1), 0.8 / (ny - 1)), up=2, restitution=0.3, friction=0.2)
+    rng = np.random.default_rng(18)
+    position = rng.uniform([-0.1, -0.4, -0.1], [1.1, 0.6, 0.3], (4000, 3))
+    params = Parameters(0.001, 1000.0, 1.0, 0.0, 0.02, "cubic_spline", (0, 0, 0), 1e-3, (0.0, -0.25, 0.06),
+                        (1.0, 0.5, 0.25), 0.5)
+    host = ParticleState.at_rest(position, rng.normal(size=(4000, 3)), 1000.0)
+    host.acceleration = rng.normal(scale=100.0, size=(4000, 3))
+    results = []
+    for fused in (False, True):
+        backend = make_backend("float32", fused_move=fused, packed=packed)
+        state = backend.upload(host)
+        backend.move_particles(state, params, backend.upload_terrain(terrain) if with_terrain else None)
+        results.append(backend.download(state))
+    moved = np.any(results[0].position != position.astype(np.float32), axis=1)
+    assert moved.all()
+    np.testing.assert_array_equal(results[1].position, results[0].position)
+    np.testing.assert_array_equal(results[1].velocity, results[0].velocity)
+    reference = NumpyBackend("float32")
+    state = reference.upload(host)
+    reference.move_particles(state, params, reference.upload_terrain(terrain) if with_terrain else None)
+    np.testing.assert_allclose(results[1].position, state.position, rtol=0, atol=1e-6)
+
+
 # --------------------------------------------------------------------------------------------------------
 # Graph replay.
 
@@ -687,10 +723,11 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
 
 
 @pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0}, {"density_blocks": 6},
-                                    {"fused_collide": True}, {"direct_loop": True}], ids=lambda o: next(iter(o)))
+                                    {"fused_collide": True}, {"fused_move": True}, {"direct_loop": True}],
+                         ids=lambda o: next(iter(o)))
 def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
-    """On the fluid grid the block size, the launch bounds of forces and density, terrain and walls in one
-    kernel, and the approximate row widths (whose error is far inside the loop's margin) change how the
+    """On the fluid grid the block size, the launch bounds of forces and density, terrain and walls (and the
+    integration) in one kernel, and the approximate row widths (whose error is far inside the loop's margin) change how the
     loop runs, not which candidates it visits or in what order: bit for bit the same results. The loop specialised for reordered data is other machine code,
     where the GPU compiler may fuse a multiply-add differently: there within sph compare's 6-step bounds."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")

@@ -44,7 +44,8 @@ walked flat), ``fast_sqrt`` (on, with fast_math: float32 pair distances from rsq
 ``fast_rows`` (on: the fluid loop's row half-widths from rsqrtf), ``forces_blocks`` (5: launch bounds asking
 for that many blocks per SM in forces); not yet measured: ``pair_vector`` (off: the 16-bit list written and
 read as 16-byte groups of 8 steps), ``density_blocks`` (0: launch bounds on density_pressure),
-``fused_collide`` (off: terrain and walls in one kernel).
+``fused_collide`` (off: terrain and walls in one kernel), ``fused_move`` (off: integrate, terrain and walls in
+one kernel, the solver's move_particles stage).
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
@@ -217,7 +218,7 @@ class CupyBackend:
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = True, forces_blocks: int = 5,
                  pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 0,
-                 fused_collide: bool = False, device=None):
+                 fused_collide: bool = False, fused_move: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -262,6 +263,7 @@ class CupyBackend:
             raise ValueError(f"density_blocks must be 0 (no launch bounds) to 32 blocks per SM, got {density_blocks}")
         self.density_blocks = int(density_blocks)
         self.fused_collide = bool(fused_collide)
+        self.fused_move = bool(fused_move)
         if not 0 <= int(pair_list) <= 256:
             raise ValueError(f"pair_list must be 0 (no list) or a capacity of 1 to 256 neighbours, got {pair_list}")
         self.pair_list = int(pair_list)
@@ -295,7 +297,8 @@ class CupyBackend:
                 "run_list": self.run_list, "fast_sqrt": self.fast_sqrt, "fast_rows": self.fast_rows,
                 "forces_blocks": self.forces_blocks, "density_blocks": self.density_blocks,
                 "pair_list": self.pair_list,
-                "pair_short": self.pair_short, "pair_vector": self.pair_vector, "fused_collide": self.fused_collide}
+                "pair_short": self.pair_short, "pair_vector": self.pair_vector, "fused_collide": self.fused_collide,
+                "fused_move": self.fused_move}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -623,6 +626,34 @@ class CupyBackend:
         with self.device.context():
             k("integrate", n if self.packed else 3 * n, x, v, state.acceleration, n, params.dt)
 
+    def _terrain_args(self, terrain) -> tuple:
+        """The terrain arguments of the collision kernels (maps, sizes, origin, spacing, axes, -e, 1 - f)."""
+        entry = self._terrains.get(id(terrain))
+        if entry is None or entry[0] is not terrain:
+            raise ValueError("collide() was given a terrain that upload_terrain() did not return")
+        return (terrain.heights, terrain.normals, *entry[1])
+
+    def move_particles(self, state: ParticleState, params: Parameters, terrain) -> None:
+        """integrate, then collide; with ``fused_move`` one kernel does both, particle by particle."""
+        if not self.fused_move:
+            self.integrate(state, params)
+            self.collide(state, params, terrain)
+            return
+        self._pairs_owner = None  # positions move
+        self._note(state)
+        k = self._kernels()
+        n = state.count
+        x, v, _, _ = self._arrays(state)
+        with self.device.context():
+            if terrain is not None:
+                terrain_args = self._terrain_args(terrain)
+            else:  # placeholders the kernel never reads (terrain flag 0)
+                w = state.acceleration
+                terrain_args = (w, w, 2, 2, 0.0, 0.0, 1.0, 1.0, 0, 1, 2, 0.0, 1.0)
+            lo, hi = params.domain_min, params.domain_max
+            k("integrate_collide", n, x, v, state.acceleration, n, params.dt, int(terrain is not None),
+              *terrain_args, *lo, *hi, -params.wall_restitution)
+
     def collide(self, state: ParticleState, params: Parameters, terrain) -> None:
         self._pairs_owner = None  # positions move
         self._note(state)
@@ -631,12 +662,7 @@ class CupyBackend:
         x, v, _, _ = self._arrays(state)
         with self.device.context():
             if terrain is not None:
-                entry = self._terrains.get(id(terrain))
-                if entry is None or entry[0] is not terrain:
-                    raise ValueError("collide() was given a terrain that upload_terrain() did not return")
-                nx, ny, oa, ob, sa, sb, axis_a, axis_b, up, minus_e, keep = entry[1]
-                terrain_args = (terrain.heights, terrain.normals, nx, ny, oa, ob, sa, sb, axis_a, axis_b, up,
-                                minus_e, keep)
+                terrain_args = self._terrain_args(terrain)
             lo, hi = params.domain_min, params.domain_max
             if terrain is not None and self.fused_collide:
                 k("collide_terrain_box", n, x, v, n, *terrain_args, *lo, *hi, -params.wall_restitution)

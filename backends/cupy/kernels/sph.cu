@@ -15,6 +15,7 @@
 //   collide_terrain   sph/terrain.py collide_with_terrain, rule 1-2 of its docstring
 //   collide_box       clamp into the domain box, reverse and scale the outward normal velocity
 //   collide_terrain_box  the two above in one pass (fused_collide)
+//   integrate_collide    integrate and both collisions in one pass (fused_move)
 //
 // Each sum runs over the neighbours in the fixed order of cells.cuh, in registers: no atomics, so a run is
 // repeatable bit for bit. T is float or double, K the smoothing kernel (smoothing.cuh).
@@ -298,5 +299,30 @@ __global__ void collide_terrain_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, in
     if (p >= n) return;
     terrain_contact(pos, vel, p, heights, normals, nx, ny, origin_a, origin_b, spacing_a, spacing_b, axis_a, axis_b,
                     axis_up, minus_e, keep);
+    box_walls(pos, vel, p, lower_x, lower_y, lower_z, upper_x, upper_y, upper_z, minus_e_walls);
+}
+
+// integrate, then collide_terrain (terrain = 1) and collide_box, in one pass (the fused_move option): each
+// thread moves its particle by semi-implicit Euler with integrate's arithmetic, then meets the terrain and the
+// walls as the collide kernels do; one launch and one pass over the particles instead of three.
+template <typename T>
+__global__ void integrate_collide(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH_RESTRICT acceleration,
+                                  int n, T dt, int terrain, const T* SPH_RESTRICT heights,
+                                  const T* SPH_RESTRICT normals, int nx, int ny, T origin_a, T origin_b,
+                                  T spacing_a, T spacing_b, int axis_a, int axis_b, int axis_up, T minus_e,
+                                  T keep, T lower_x, T lower_y, T lower_z, T upper_x, T upper_y, T upper_z,
+                                  T minus_e_walls) {
+    const long long p = SPH_THREAD_INDEX;
+    if (p >= n) return;
+#pragma unroll
+    for (int a = 0; a < 3; ++a) {
+        const T v = vel[SPH_STRIDE * p + a] + dt * acceleration[3 * p + a];
+        vel[SPH_STRIDE * p + a] = v;
+        pos[SPH_STRIDE * p + a] = pos[SPH_STRIDE * p + a] + dt * v;
+    }
+    if (terrain) {
+        terrain_contact(pos, vel, p, heights, normals, nx, ny, origin_a, origin_b, spacing_a, spacing_b, axis_a,
+                        axis_b, axis_up, minus_e, keep);
+    }
     box_walls(pos, vel, p, lower_x, lower_y, lower_z, upper_x, upper_y, upper_z, minus_e_walls);
 }
