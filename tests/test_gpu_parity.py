@@ -107,7 +107,10 @@ def assert_within_step_bounds(case, host, steps, test, reference):
 def _cuda_parameter_tokens(text: str, kernel: str) -> list[str]:
     match = re.search(r"__global__\s+void\s+(?:SPH_\w+_BOUNDS\s+)?" + kernel + r"\s*\((.*?)\)\s*\{", text, re.S)
     assert match, f"kernel {kernel} not found"
-    parameters = match.group(1).replace("GRID_PARAMS(T)", "T a, T b, T c, T d, int e, int f, int g")
+    parameters = (match.group(1).replace("GRID_PARAMS(T)", "T a, T b, T c, T d, int e, int f, int g")
+                  .replace("TERRAIN_PARAMS(T)", "T* a, T* b, int c, int d, T e, T f, T g, T h, int i, int j, int k, "
+                                                "T l, T m")
+                  .replace("WALL_PARAMS(T)", "T a, T b, T c, T d, T e, T f, T g"))
     tokens = []
     for parameter in parameters.split(","):
         words = parameter.replace("SPH_RESTRICT", "").replace("const", "").split()
@@ -468,24 +471,30 @@ def test_terrain_collision_matches_the_reference(make_backend):
             np.testing.assert_allclose(g.velocity, r_state.velocity, rtol=0, atol=64 * eps)
 
 
-def test_fused_collide_is_terrain_then_walls_bit_for_bit(make_backend):
-    """fused_collide runs the terrain contact and the domain walls in one kernel, particle by particle: the
-    same positions and velocities as the two kernels one after the other, for particles under the terrain,
-    beyond the walls, and both (a tight box clips the terrain's corners)."""
-    from sph.terrain import terrain_from_heights
-
+def bumpy_terrain_in_a_tight_box(seed: int, dt: float):
+    """A bumpy terrain (heights 0.02-0.08 m over 1 x 0.8 m), a domain box that clips its corners (z from 0.06 m)
+    and 4000 particles scattered around both with random velocities: many under the terrain, many beyond
+    the walls, some both. (terrain, params, host state)."""
     from sph.solver import Parameters
+    from sph.terrain import terrain_from_heights
 
     nx, ny = 40, 30
     uu, vv = np.meshgrid(np.linspace(0, 1, nx), np.linspace(-0.3, 0.5, ny))
     terrain = terrain_from_heights(0.05 + 0.03 * np.sin(6 * uu) * np.cos(5 * vv), (0.0, -0.3),
                                    (1 / (nx - 1), 0.8 / (ny - 1)), up=2, restitution=0.3, friction=0.2)
-    rng = np.random.default_rng(17)
+    rng = np.random.default_rng(seed)
     position = rng.uniform([-0.1, -0.4, -0.1], [1.1, 0.6, 0.3], (4000, 3))
-    velocity = rng.normal(size=(4000, 3))
-    params = Parameters(0.001, 1000.0, 1.0, 0.0, 0.02, "cubic_spline", (0, 0, 0), 1e-4, (0.0, -0.25, 0.06),
+    params = Parameters(0.001, 1000.0, 1.0, 0.0, 0.02, "cubic_spline", (0, 0, 0), dt, (0.0, -0.25, 0.06),
                         (1.0, 0.5, 0.25), 0.5)
-    host = ParticleState.at_rest(position, velocity, 1000.0)
+    return terrain, params, ParticleState.at_rest(position, rng.normal(size=(4000, 3)), 1000.0)
+
+
+def test_fused_collide_is_terrain_then_walls_bit_for_bit(make_backend):
+    """fused_collide runs the terrain contact and the domain walls in one kernel, particle by particle: the
+    same positions and velocities as the two kernels one after the other, for particles under the terrain,
+    beyond the walls, and both (a tight box clips the terrain's corners)."""
+    terrain, params, host = bumpy_terrain_in_a_tight_box(seed=17, dt=1e-4)
+    position = host.position
     results = []
     for fused in (False, True):
         backend = make_backend("float32", fused_collide=fused)
@@ -505,20 +514,9 @@ def test_fused_move_is_integrate_then_collide_bit_for_bit(make_backend, packed, 
     """fused_move integrates and collides in one kernel, particle by particle: the same positions and
     velocities as the integrate and collide kernels one after the other (move_particles without the option),
     for particles that the step carries under the terrain and beyond the walls."""
-    from sph.terrain import terrain_from_heights
-
-    from sph.solver import Parameters
-
-    nx, ny = 40, 30
-    uu, vv = np.meshgrid(np.linspace(0, 1, nx), np.linspace(-0.3, 0.5, ny))
-    terrain = terrain_from_heights(0.05 + 0.03 * np.sin(6 * uu) * np.cos(5 * vv), (0.0, -0.3),
-                                   (1 / (nx - 1), 0.8 / (ny - 1)), up=2, restitution=0.3, friction=0.2)
-    rng = np.random.default_rng(18)
-    position = rng.uniform([-0.1, -0.4, -0.1], [1.1, 0.6, 0.3], (4000, 3))
-    params = Parameters(0.001, 1000.0, 1.0, 0.0, 0.02, "cubic_spline", (0, 0, 0), 1e-3, (0.0, -0.25, 0.06),
-                        (1.0, 0.5, 0.25), 0.5)
-    host = ParticleState.at_rest(position, rng.normal(size=(4000, 3)), 1000.0)
-    host.acceleration = rng.normal(scale=100.0, size=(4000, 3))
+    terrain, params, host = bumpy_terrain_in_a_tight_box(seed=18, dt=1e-3)
+    host.acceleration = np.random.default_rng(19).normal(scale=100.0, size=host.position.shape)
+    position = host.position
     results = []
     for fused in (False, True):
         backend = make_backend("float32", fused_move=fused, packed=packed)

@@ -199,11 +199,21 @@ __global__ void integrate(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH
 #endif
 }
 
-// Walls of the domain box, axis by axis: a particle past a wall moving outwards has v <- -e v; then x is
-// clamped into [lower, upper]. minus_e = -e.
+// The terrain's and the walls' scalars as the collision kernels take them (as GRID_PARAMS in cells.cuh):
+// the height map (ny, nx) and the normal map (ny, nx, 3) in world axes, their size, the map's origin and pixel
+// spacing along its two horizontal axes (axis_a, axis_b; axis_up vertical), -e and 1 - f of the terrain; the
+// domain box and -e of its walls.
+#define TERRAIN_PARAMS(T) const T* SPH_RESTRICT heights, const T* SPH_RESTRICT normals, int nx, int ny, \
+    T origin_a, T origin_b, T spacing_a, T spacing_b, int axis_a, int axis_b, int axis_up, T minus_e, T keep
+#define TERRAIN_ARGS heights, normals, nx, ny, origin_a, origin_b, spacing_a, spacing_b, axis_a, axis_b, axis_up, \
+    minus_e, keep
+#define WALL_PARAMS(T) T lower_x, T lower_y, T lower_z, T upper_x, T upper_y, T upper_z, T minus_e_walls
+#define WALL_ARGS lower_x, lower_y, lower_z, upper_x, upper_y, upper_z, minus_e_walls
+
+// Walls of the domain box, axis by axis, for particle i: a particle past a wall moving outwards has
+// v <- -e v; then x is clamped into [lower, upper]. minus_e_walls = -e.
 template <typename T>
-SPH_INLINE void box_walls(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long i, T lower_x, T lower_y, T lower_z,
-                          T upper_x, T upper_y, T upper_z, T minus_e) {
+SPH_INLINE void box_walls(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long i, WALL_PARAMS(T)) {
     const T lower[3] = {lower_x, lower_y, lower_z};
     const T upper[3] = {upper_x, upper_y, upper_z};
 #pragma unroll
@@ -212,18 +222,17 @@ SPH_INLINE void box_walls(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long i,
         const T v = vel[SPH_STRIDE * i + a];
         const bool low = x < lower[a];
         const bool high = x > upper[a];
-        if ((low && v < T(0)) || (high && v > T(0))) vel[SPH_STRIDE * i + a] = minus_e * v;
+        if ((low && v < T(0)) || (high && v > T(0))) vel[SPH_STRIDE * i + a] = minus_e_walls * v;
         if (low) pos[SPH_STRIDE * i + a] = lower[a];
         else if (high) pos[SPH_STRIDE * i + a] = upper[a];
     }
 }
 
 template <typename T>
-__global__ void collide_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, T lower_x, T lower_y, T lower_z,
-                            T upper_x, T upper_y, T upper_z, T minus_e) {
+__global__ void collide_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, WALL_PARAMS(T)) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
-    box_walls(pos, vel, i, lower_x, lower_y, lower_z, upper_x, upper_y, upper_z, minus_e);
+    box_walls(pos, vel, i, WALL_ARGS);
 }
 
 // Lower pixel index and fraction along one map axis, as sph.terrain._cell: f = clip((x - o) / s, 0, n - 1),
@@ -243,10 +252,7 @@ SPH_INLINE int terrain_cell(T x, T origin, T spacing, int count, T* fraction) {
 // in world axes; axis_a, axis_b the horizontal axes (increasing), axis_up the vertical one.
 // A NaN coordinate is clamped like any other (NaN compares false); the health check reports it.
 template <typename T>
-SPH_INLINE void terrain_contact(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long p, const T* SPH_RESTRICT heights,
-                                const T* SPH_RESTRICT normals, int nx, int ny, T origin_a, T origin_b,
-                                T spacing_a, T spacing_b, int axis_a, int axis_b, int axis_up, T minus_e,
-                                T keep) {
+SPH_INLINE void terrain_contact(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long p, TERRAIN_PARAMS(T)) {
     T t, s;
     const int i = terrain_cell(pos[SPH_STRIDE * p + axis_a], origin_a, spacing_a, nx, &t);
     const int j = terrain_cell(pos[SPH_STRIDE * p + axis_b], origin_b, spacing_b, ny, &s);
@@ -276,30 +282,22 @@ SPH_INLINE void terrain_contact(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long l
 }
 
 template <typename T>
-__global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, const T* SPH_RESTRICT heights,
-                                const T* SPH_RESTRICT normals, int nx, int ny, T origin_a, T origin_b,
-                                T spacing_a, T spacing_b, int axis_a, int axis_b, int axis_up, T minus_e,
-                                T keep) {
+__global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, TERRAIN_PARAMS(T)) {
     const long long p = SPH_THREAD_INDEX;
     if (p >= n) return;
-    terrain_contact(pos, vel, p, heights, normals, nx, ny, origin_a, origin_b, spacing_a, spacing_b, axis_a, axis_b,
-                    axis_up, minus_e, keep);
+    terrain_contact(pos, vel, p, TERRAIN_ARGS);
 }
 
 // collide_terrain then collide_box in one pass (the fused_collide option): each thread's particle meets the
 // terrain, then the walls, with the same arithmetic as the two kernels; one launch and one pass over the
 // particles instead of two.
 template <typename T>
-__global__ void collide_terrain_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, const T* SPH_RESTRICT heights,
-                                    const T* SPH_RESTRICT normals, int nx, int ny, T origin_a, T origin_b,
-                                    T spacing_a, T spacing_b, int axis_a, int axis_b, int axis_up, T minus_e,
-                                    T keep, T lower_x, T lower_y, T lower_z, T upper_x, T upper_y, T upper_z,
-                                    T minus_e_walls) {
+__global__ void collide_terrain_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, TERRAIN_PARAMS(T),
+                                    WALL_PARAMS(T)) {
     const long long p = SPH_THREAD_INDEX;
     if (p >= n) return;
-    terrain_contact(pos, vel, p, heights, normals, nx, ny, origin_a, origin_b, spacing_a, spacing_b, axis_a, axis_b,
-                    axis_up, minus_e, keep);
-    box_walls(pos, vel, p, lower_x, lower_y, lower_z, upper_x, upper_y, upper_z, minus_e_walls);
+    terrain_contact(pos, vel, p, TERRAIN_ARGS);
+    box_walls(pos, vel, p, WALL_ARGS);
 }
 
 // integrate, then collide_terrain (terrain = 1) and collide_box, in one pass (the fused_move option): each
@@ -307,11 +305,7 @@ __global__ void collide_terrain_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, in
 // walls as the collide kernels do; one launch and one pass over the particles instead of three.
 template <typename T>
 __global__ void integrate_collide(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH_RESTRICT acceleration,
-                                  int n, T dt, int terrain, const T* SPH_RESTRICT heights,
-                                  const T* SPH_RESTRICT normals, int nx, int ny, T origin_a, T origin_b,
-                                  T spacing_a, T spacing_b, int axis_a, int axis_b, int axis_up, T minus_e,
-                                  T keep, T lower_x, T lower_y, T lower_z, T upper_x, T upper_y, T upper_z,
-                                  T minus_e_walls) {
+                                  int n, T dt, int terrain, TERRAIN_PARAMS(T), WALL_PARAMS(T)) {
     const long long p = SPH_THREAD_INDEX;
     if (p >= n) return;
 #pragma unroll
@@ -321,8 +315,7 @@ __global__ void integrate_collide(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, cons
         pos[SPH_STRIDE * p + a] = pos[SPH_STRIDE * p + a] + dt * v;
     }
     if (terrain) {
-        terrain_contact(pos, vel, p, heights, normals, nx, ny, origin_a, origin_b, spacing_a, spacing_b, axis_a,
-                        axis_b, axis_up, minus_e, keep);
+        terrain_contact(pos, vel, p, TERRAIN_ARGS);
     }
-    box_walls(pos, vel, p, lower_x, lower_y, lower_z, upper_x, upper_y, upper_z, minus_e_walls);
+    box_walls(pos, vel, p, WALL_ARGS);
 }
