@@ -497,25 +497,30 @@ class CupyBackend:
 
     # --- protocol: the step ---------------------------------------------------------------------------------
 
+    def compile_defines(self) -> dict:
+        """The compile-time choices of this backend's options, as the CUDA sources read them (device_math.cuh
+        lists them): what ``KernelSet`` compiles with."""
+        return {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs, "SPH_PACKED": self.packed,
+                "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
+                "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
+                "SPH_FORCES_MIN_BLOCKS": self.forces_blocks, "SPH_DENSITY_MIN_BLOCKS": self.density_blocks,
+                "SPH_PAIR_CAPACITY": self.pair_list,
+                "SPH_PAIR_SHORT": self.pair_short, "SPH_PAIR_GROUP": 4 if self.pair_vector else 1,
+                # 2 ints per run and thread, within 48 KiB of static shared memory per block: 16 runs
+                # (32 KiB) up to 256 threads per block, 6 at 1024
+                "SPH_RUN_CAPACITY": min(16, 6144 // self.block),
+                "SPH_X_WINDOW": self.x_window, "SPH_COMPACT": self.compact, "SPH_BLOCK": self.block,
+                # 48 KiB of static shared memory at most: 32 rows per thread up to 384 threads
+                "SPH_COMPACT_CAPACITY": min(32, 12288 // self.block),
+                "SPH_PRUNE_ROWS": self.prune_rows, "SPH_DIRECT_LOOP": self.direct_loop}
+
     def _kernels(self, params: Parameters | None = None) -> KernelSet:
         """The kernels compiled for the smoothing kernel of ``params`` (or of the last ``allocate``: the stages
         that use no smoothing kernel take whichever set is compiled already)."""
         kernel_id = loader.KERNEL_IDS[params.kernel] if params is not None else self._kernel_id
         kernels = self._kernel_sets.get(kernel_id)
         if kernels is None:
-            defines = {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs, "SPH_PACKED": self.packed,
-                       "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
-                       "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
-                       "SPH_FORCES_MIN_BLOCKS": self.forces_blocks, "SPH_DENSITY_MIN_BLOCKS": self.density_blocks,
-                       "SPH_PAIR_CAPACITY": self.pair_list,
-                       "SPH_PAIR_SHORT": self.pair_short, "SPH_PAIR_GROUP": 4 if self.pair_vector else 1,
-                       # 2 ints per run and thread, within 48 KiB of static shared memory per block: 16 runs
-                       # (32 KiB) up to 256 threads per block, 6 at 1024
-                       "SPH_RUN_CAPACITY": min(16, 6144 // self.block),
-                       "SPH_X_WINDOW": self.x_window, "SPH_COMPACT": self.compact, "SPH_BLOCK": self.block,
-                       # 48 KiB of static shared memory at most: 32 rows per thread up to 384 threads
-                       "SPH_COMPACT_CAPACITY": min(32, 12288 // self.block),
-                       "SPH_PRUNE_ROWS": self.prune_rows, "SPH_DIRECT_LOOP": self.direct_loop}
+            defines = self.compile_defines()
             kernels = self._kernel_sets[kernel_id] = KernelSet(self.device, self.dtype, kernel_id, defines,
                                                                self.block)
             kernels.observer = self._launch_observer

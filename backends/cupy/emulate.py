@@ -8,9 +8,9 @@ loops over blocks and threads, and calls it through ctypes on NumPy arrays. The 
 capture records the launches with their arguments, as CUDA does, and replays them, so the buffer
 bookkeeping of ``CupyBackend.repeat`` is exercised too.
 
-What it cannot show: races between threads (they run one after another), NVRTC-specific compile errors,
-and float rounding of the GPU's fused multiply-adds. The device machine's tests cover those
-(tools/gpu_tests.sh).
+What it cannot show: races between threads (they run one after another), NVRTC-specific compile errors
+(tests/test_nvrtc.py compiles the same sources with NVRTC itself, without a GPU), and float rounding of the
+GPU's fused multiply-adds. The device machine's tests cover those (tools/gpu_tests.sh).
 """
 
 from __future__ import annotations

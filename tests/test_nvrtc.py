@@ -1,0 +1,115 @@
+"""The GPU backend's CUDA sources compiled by NVRTC, the compiler CuPy uses, on a machine without a GPU.
+
+The CPU emulation (backends/cupy/emulate.py) runs the kernels' logic through g++, which accepts code that
+NVRTC may refuse (CUDA built-ins, vector types, launch bounds, device qualifiers). Here every configuration
+of options that changes the compiled program goes through NVRTC itself (NVIDIA's nvidia-cuda-nvrtc wheel, a
+test dependency on x86-64 Linux), for Hopper's virtual architecture, with the name expressions the backend
+asks for: a program that would fail to compile on the device machine fails here first. Needs no driver and
+no GPU; skipped where the wheel is not installed.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backends.cupy import loader
+
+
+def _nvrtc():
+    try:
+        import nvidia.cuda_nvrtc as package
+    except ImportError:
+        return None
+    for folder in package.__path__:
+        for path in sorted((Path(folder) / "lib").glob("libnvrtc.so*")):
+            try:
+                return ctypes.CDLL(str(path))
+            except OSError:
+                continue
+    return None
+
+
+NVRTC = _nvrtc()
+pytestmark = pytest.mark.skipif(NVRTC is None, reason="NVRTC (pip install nvidia-cuda-nvrtc-cu12) not installed")
+
+
+def compile_with_nvrtc(defines: dict, dtype, kernel_id: int) -> tuple[int, str]:
+    """NVRTC's result code (0: success) and its log for the backend's program with ``defines``."""
+    program = ctypes.c_void_p()
+    code = loader.program_text(defines=defines).encode()
+    assert NVRTC.nvrtcCreateProgram(ctypes.byref(program), code, b"sph_program.cu", 0, None, None) == 0
+    try:
+        for expression in loader.all_name_expressions(dtype, kernel_id):
+            assert NVRTC.nvrtcAddNameExpression(program, expression.encode()) == 0
+        options = [b"--gpu-architecture=compute_90"]
+        result = NVRTC.nvrtcCompileProgram(program, len(options), (ctypes.c_char_p * len(options))(*options))
+        size = ctypes.c_size_t()
+        NVRTC.nvrtcGetProgramLogSize(program, ctypes.byref(size))
+        log = ctypes.create_string_buffer(max(size.value, 1))
+        NVRTC.nvrtcGetProgramLog(program, log)
+        return result, log.value.decode(errors="replace")
+    finally:
+        NVRTC.nvrtcDestroyProgram(ctypes.byref(program))
+
+
+class _NoDevice:
+    """Enough of a device for CupyBackend to state its compile-time choices (nothing is launched)."""
+
+    xp = np
+
+
+def defines_of(dtype: str, **options) -> dict:
+    from backends.cupy import CupyBackend
+
+    return CupyBackend(dtype, device=_NoDevice(), **options).compile_defines()
+
+
+# Every option that changes the program, each on its own, and the combinations the backend allows.
+CONFIGURATIONS = {
+    "defaults": {},
+    "no-pair-list": {"pair_list": 0},
+    "int32-pairs": {"pair_short": False},
+    "pair-vector": {"pair_vector": True},
+    "launch-bounds": {"density_blocks": 6, "forces_blocks": 0},
+    "packed": {"packed": True},
+    "run-list": {"run_list": True, "fast_rows": False},
+    "direct-loop": {"direct_loop": True},
+    "exact-math": {"fast_math": False},
+    "block-1024": {"block": 1024},
+    "domain-grid": {"fluid_grid": False, "flat_runs": True, "prune_rows": True},
+    "x-window": {"fluid_grid": False, "x_window": True, "packed": True},
+    "compact": {"fluid_grid": False, "compact": True},
+}
+
+
+@pytest.mark.parametrize("name", list(CONFIGURATIONS))
+def test_the_program_compiles_with_nvrtc(name):
+    defines = defines_of("float32", **CONFIGURATIONS[name])
+    result, log = compile_with_nvrtc(defines, np.float32, loader.KERNEL_IDS["cubic_spline"])
+    assert result == 0, f"{name}: NVRTC refused the program\n{log[:4000]}"
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("kernel", list(loader.KERNEL_IDS))
+def test_every_float_type_and_smoothing_kernel_compiles(dtype, kernel):
+    result, log = compile_with_nvrtc(defines_of(dtype), np.dtype(dtype), loader.KERNEL_IDS[kernel])
+    assert result == 0, f"{dtype}, {kernel}: NVRTC refused the program\n{log[:4000]}"
+
+
+def test_a_broken_program_is_refused(monkeypatch):
+    """The check can fail: NVRTC rejects the program once one kernel calls a function that does not exist."""
+    original = loader.read_source
+
+    def broken(name: str) -> str:
+        text = original(name)
+        return text.replace("const T p = stiffness * (rho - rest_density);",
+                            "const T p = stiffness * no_such_function(rho - rest_density);")
+
+    monkeypatch.setattr(loader, "read_source", broken)
+    assert "no_such_function" in loader.program_text(defines=defines_of("float32"))
+    result, log = compile_with_nvrtc(defines_of("float32"), np.float32, 0)
+    assert result != 0 and "no_such_function" in log
