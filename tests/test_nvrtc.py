@@ -113,3 +113,20 @@ def test_a_broken_program_is_refused(monkeypatch):
     assert "no_such_function" in loader.program_text(defines=defines_of("float32"))
     result, log = compile_with_nvrtc(defines_of("float32"), np.float32, 0)
     assert result != 0 and "no_such_function" in log
+
+
+def test_launch_bounds_hold_the_register_counts():
+    """ptxas's report through tools/kernel_registers.py: the launch bounds ask for registers that fit
+    forces_blocks (density_blocks) blocks of 256 threads on one SM's 65 536, and get them; without the
+    pair list the density pass needs fewer registers than with it (the list's writer holds its own)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "tools" / "kernel_registers.py"
+    spec = importlib.util.spec_from_file_location("kernel_registers", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    defaults = tool.report(NVRTC, {})
+    assert defaults["forces"][0] <= 65536 // (5 * 256)
+    assert tool.report(NVRTC, {"density_blocks": 6})["density_pressure"][0] <= 65536 // (6 * 256)
+    assert tool.report(NVRTC, {"pair_list": 0})["density_pressure"][0] < defaults["density_pressure"][0]
+    assert tool.report(NVRTC, {"forces_blocks": 0})["forces"][0] > defaults["forces"][0]
