@@ -156,3 +156,23 @@ def test_candidate_count_tool_on_a_lattice():
     inner = np.all((x > 0.05 + 2 * s) & (x < 0.05 + 17 * s), axis=1)
     assert counts["neighbours"][inner].mean() == pytest.approx(4 / 3 * np.pi * 1.74**3, rel=0.1)
     assert counts["fluid_grid"][inner].mean() < 0.5 * counts["in_27_cells"][inner].mean()
+
+
+def test_every_gpu_backend_option_can_be_given_to_the_bench():
+    """`sph bench --option NAME=VALUE` takes each of CupyBackend's keyword options (read from its signature,
+    so a new option cannot be forgotten), with the value's type, and refuses anything else with one message
+    naming the options."""
+    import inspect
+
+    from backends.cupy.backend import CupyBackend
+    from sph.commands.bench import NUMBERS, SWITCHES, _options
+
+    keywords = {name for name, p in inspect.signature(CupyBackend.__init__).parameters.items()
+                if p.kind is inspect.Parameter.KEYWORD_ONLY and name != "device"}
+    assert keywords == set(SWITCHES) | set(NUMBERS)
+    assert {"fused_move", "pair_vector", "fused_collide"} <= set(SWITCHES)
+    assert _options(["fused_move=1", "pair_list=0", "table_cells=3.5", "graphs=0"]) == {
+        "fused_move": True, "pair_list": 0, "table_cells": 3.5, "graphs": False}
+    for bad in ("fused_move=2", "no_such_option=1", "pair_list=many", "block"):
+        with pytest.raises(SphError, match="expected NAME=0 or NAME=1 .* fused_move.* NAME=NUMBER .* pair_list"):
+            _options([bad])

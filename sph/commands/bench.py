@@ -38,10 +38,24 @@ def add_arguments(parser) -> None:
     parser.add_argument("--plot", type=Path, default=None, help="write iterations/s against particles (PNG)")
 
 
-SWITCHES = ("reorder", "graphs", "fast_math", "fast_sqrt", "fast_rows", "fluid_grid", "run_list", "packed", "flat_runs",
-            "prune_rows", "direct_loop", "x_window", "compact", "pair_short", "pair_vector", "fused_collide")  # CupyBackend's on/off options
-NUMBERS = {"block": int, "subdivision": int, "table_cells": float, "forces_blocks": int, "density_blocks": int,
-           "pair_list": int}  # and its numeric ones
+def _backend_options() -> tuple[tuple[str, ...], dict]:
+    """CupyBackend's keyword options, from its signature: the on/off ones (bool defaults) and the numeric
+    ones (int or float defaults) with their types, so that every option the backend takes can be measured."""
+    import inspect
+
+    from backends.cupy.backend import CupyBackend
+
+    switches, numbers = [], {}
+    for name, parameter in inspect.signature(CupyBackend.__init__).parameters.items():
+        default = parameter.default
+        if isinstance(default, bool):
+            switches.append(name)
+        elif isinstance(default, (int, float)) and parameter.kind is inspect.Parameter.KEYWORD_ONLY:
+            numbers[name] = type(default)
+    return tuple(switches), numbers
+
+
+SWITCHES, NUMBERS = _backend_options()
 
 
 def _options(items) -> dict:
@@ -58,7 +72,7 @@ def _options(items) -> dict:
         except ValueError:
             pass
         raise SphError(f"--option {item}: expected NAME=0 or NAME=1 with NAME one of {', '.join(SWITCHES)}, or "
-                       "block=THREADS, subdivision=K or table_cells=CELLS")
+                       f"NAME=NUMBER with NAME one of {', '.join(NUMBERS)}")
     return options
 
 
