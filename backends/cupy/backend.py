@@ -203,6 +203,14 @@ def _pressure_form(params: Parameters) -> int:
     return forms[params.pressure_force]
 
 
+def option_names() -> tuple[str, ...]:
+    """CupyBackend's keyword options (all but ``device``), in the order of its signature."""
+    import inspect
+
+    return tuple(name for name, parameter in inspect.signature(CupyBackend.__init__).parameters.items()
+                 if parameter.kind is inspect.Parameter.KEYWORD_ONLY and name != "device")
+
+
 class CupyBackend:
     """Every stage of the reference on the GPU (see backends/protocol.py for the contract).
 
@@ -290,15 +298,9 @@ class CupyBackend:
         return getattr(self.device, "stream", None)
 
     def options(self) -> dict:
-        return {"reorder": self.reorder, "graphs": self.graphs, "fast_math": self.fast_math,
-                "flat_runs": self.flat_runs, "prune_rows": self.prune_rows, "direct_loop": self.direct_loop,
-                "block": self.block, "packed": self.packed, "x_window": self.x_window, "compact": self.compact,
-                "fluid_grid": self.fluid_grid, "subdivision": self.subdivision, "table_cells": self.table_cells,
-                "run_list": self.run_list, "fast_sqrt": self.fast_sqrt, "fast_rows": self.fast_rows,
-                "forces_blocks": self.forces_blocks, "density_blocks": self.density_blocks,
-                "pair_list": self.pair_list,
-                "pair_short": self.pair_short, "pair_vector": self.pair_vector, "fused_collide": self.fused_collide,
-                "fused_move": self.fused_move}
+        """Every keyword option of the constructor with the value in effect (some follow from others, such
+        as pair_short without the reorder)."""
+        return {name: getattr(self, name) for name in option_names()}
 
     # --- protocol: memory ---------------------------------------------------------------------------------
 
@@ -622,12 +624,16 @@ class CupyBackend:
         has moved rows or positions since (build_grid, integrate, collide): forces may then use its list."""
         return self._pairs_owner == (id(workspace), self.device.pointer(self._arrays(state)[0]))
 
-    def integrate(self, state: ParticleState, params: Parameters) -> None:
-        self._pairs_owner = None  # positions move
+    def _moving(self, state: ParticleState):
+        """What a stage that moves the particles needs: the kernels, N, and the position and velocity arrays.
+        The pair list of the last density pass no longer applies."""
+        self._pairs_owner = None
         self._note(state)
-        k = self._kernels()
-        n = state.count
         x, v, _, _ = self._arrays(state)
+        return self._kernels(), state.count, x, v
+
+    def integrate(self, state: ParticleState, params: Parameters) -> None:
+        k, n, x, v = self._moving(state)
         with self.device.context():
             k("integrate", n if self.packed else 3 * n, x, v, state.acceleration, n, params.dt)
 
@@ -644,11 +650,7 @@ class CupyBackend:
             self.integrate(state, params)
             self.collide(state, params, terrain)
             return
-        self._pairs_owner = None  # positions move
-        self._note(state)
-        k = self._kernels()
-        n = state.count
-        x, v, _, _ = self._arrays(state)
+        k, n, x, v = self._moving(state)
         with self.device.context():
             if terrain is not None:
                 terrain_args = self._terrain_args(terrain)
@@ -660,11 +662,7 @@ class CupyBackend:
               *terrain_args, *lo, *hi, -params.wall_restitution)
 
     def collide(self, state: ParticleState, params: Parameters, terrain) -> None:
-        self._pairs_owner = None  # positions move
-        self._note(state)
-        k = self._kernels()
-        n = state.count
-        x, v, _, _ = self._arrays(state)
+        k, n, x, v = self._moving(state)
         with self.device.context():
             if terrain is not None:
                 terrain_args = self._terrain_args(terrain)

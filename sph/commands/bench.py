@@ -43,16 +43,13 @@ def _backend_options() -> tuple[tuple[str, ...], dict]:
     ones (int or float defaults) with their types, so that every option the backend takes can be measured."""
     import inspect
 
-    from backends.cupy.backend import CupyBackend
+    from backends.cupy.backend import CupyBackend, option_names
 
-    switches, numbers = [], {}
-    for name, parameter in inspect.signature(CupyBackend.__init__).parameters.items():
-        default = parameter.default
-        if isinstance(default, bool):
-            switches.append(name)
-        elif isinstance(default, (int, float)) and parameter.kind is inspect.Parameter.KEYWORD_ONLY:
-            numbers[name] = type(default)
-    return tuple(switches), numbers
+    parameters = inspect.signature(CupyBackend.__init__).parameters
+    defaults = {name: parameters[name].default for name in option_names()}
+    switches = tuple(name for name, default in defaults.items() if isinstance(default, bool))
+    numbers = {name: type(default) for name, default in defaults.items() if not isinstance(default, bool)}
+    return switches, numbers
 
 
 SWITCHES, NUMBERS = _backend_options()

@@ -68,17 +68,26 @@ SPH_INLINE void load_candidate(const T* SPH_RESTRICT pos, int j, T& x, T& y, T& 
 #endif
 }
 
+// The separation x_i - x_j of particle i from row j, its squared length (returned) and row j's fourth column
+// w: one expression for every loop that hands pairs to a body, so that the pair list's loop sees the walk's
+// numbers bit for bit.
+template <typename T>
+SPH_INLINE T separation(const T* SPH_RESTRICT pos, int j, T xi, T yi, T zi, T& dx, T& dy, T& dz, T& wj) {
+    T xj, yj, zj;
+    load_candidate(pos, j, xj, yj, zj, wj);
+    dx = xi - xj;
+    dy = yi - yj;
+    dz = zi - zj;
+    return dx * dx + dy * dy + dz * dz;
+}
+
 // Candidate in sorted slot k (row order[k] when indirect): body(j, dx, dy, dz, r2, w) if r2 < radius2.
 template <int MODE, typename T, typename Body>
 SPH_INLINE void visit_candidate(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect, int k, T xi,
                                 T yi, T zi, T radius2, Body& body) {
     const int j = MODE == 1 ? k : (MODE == 2 ? order[k] : (indirect ? order[k] : k));
-    T xj, yj, zj, wj;
-    load_candidate(pos, j, xj, yj, zj, wj);
-    const T dx = xi - xj;
-    const T dy = yi - yj;
-    const T dz = zi - zj;
-    const T r2 = dx * dx + dy * dy + dz * dz;
+    T dx, dy, dz, wj;
+    const T r2 = separation(pos, j, xi, yi, zi, dx, dy, dz, wj);
     if (r2 < radius2) body(j, dx, dy, dz, r2, wj);
 }
 
@@ -213,8 +222,8 @@ SPH_INLINE int finish_pairs(PairWriter& w) {
 }
 
 // body(j, dx, dy, dz, r2, w) for the `listed` neighbours of particle i that density_pressure noted, in its
-// order, with r2 computed by visit_candidate's expressions: the forces pass sees the walk's pairs in the
-// walk's order with the walk's numbers.
+// order, with r2 from visit_candidate's `separation`: the forces pass sees the walk's pairs in the walk's
+// order with the walk's numbers.
 template <typename T, typename Body>
 SPH_INLINE void for_each_listed_neighbour(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT pairs, int listed,
                                           long long n, long long i, T xi, T yi, T zi, Body body) {
@@ -265,12 +274,8 @@ SPH_INLINE void for_each_listed_neighbour(const T* SPH_RESTRICT pos, const int* 
         const int j = *word;
         word += n;
 #endif
-        T xj, yj, zj, wj;
-        load_candidate(pos, j, xj, yj, zj, wj);
-        const T dx = xi - xj;
-        const T dy = yi - yj;
-        const T dz = zi - zj;
-        const T r2 = dx * dx + dy * dy + dz * dz;
+        T dx, dy, dz, wj;
+        const T r2 = separation(pos, j, xi, yi, zi, dx, dy, dz, wj);
         body(j, dx, dy, dz, r2, wj);
     }
 }
