@@ -61,7 +61,7 @@ def test_measure_times_the_gpu_backends_kernels_one_by_one(cases_dir):
     record = measure(load_case(cases_dir / "sphere_on_terrain.toml"), backend, 2_000, seconds=0.05,
                      stage_seconds=0.05)
     kernels = record["kernel_ms"]
-    assert {"bounding_box", "fit_grid", "fill_int", "hash_count", "scan_tiles", "scatter_to_cells",
+    assert {"bounding_box", "fit_grid", "clear_table", "hash_count", "scan_tiles", "scatter_to_cells",
             "reorder_by_cell", "density_pressure", "forces", "integrate", "collide_terrain",
             "collide_box"} <= set(kernels)
     assert all(ms >= 0 for ms in kernels.values())

@@ -213,6 +213,10 @@ def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
         cells_needed = np.prod(np.floor((x.max(axis=0) - x.min(axis=0)) / (radius / backend.subdivision)) + 1)
         if cells_needed <= workspace.capacity:
             assert table.cell_size == pytest.approx(radius / backend.subdivision, rel=1e-12)
+            # The box's upper corner too (bounding_box keeps it as float32): the grid ends at its cell.
+            lo, hi = x.min(axis=0).astype(np.float32), x.max(axis=0).astype(np.float32)
+            expected = np.floor((hi.astype(float) - lo.astype(float)) / table.cell_size) + 1
+            assert tuple(table.dims) == tuple(expected.astype(int))
         else:
             assert table.cell_size > radius / backend.subdivision
 
@@ -254,8 +258,9 @@ def test_fluid_grid_coarser_than_the_support_radius_finds_every_neighbour(make_b
 @pytest.mark.parametrize("fluid_grid", [True, False], ids=["fluid-grid", "domain-grid"])
 def test_cell_table_and_order_are_a_stable_sort(make_backend, fluid_grid):
     """After build_grid without reorder, ``order`` is the stable sort of the rows by cell hash and
-    ``cell_start`` the first slot of every cell (start[C] = N; with the fluid's grid, N up to the table's
-    capacity). The hash is the reference's (backends.numpy_ref) on the table's grid."""
+    ``cell_start`` the first slot of every cell of the table's grid, start[C] = N, with C + 1 the entries in
+    use that ``table_used`` reports (with the fluid's grid, fewer than the table's capacity: the entries past
+    them are not cleared or scanned). The hash is the reference's (backends.numpy_ref) on the table's grid."""
     case = small_case_with_dense_domain()
     backend = make_backend("float32", reorder=False, fluid_grid=fluid_grid)
     solver = Solver(case, backend, state=stirred(case))
@@ -273,9 +278,37 @@ def test_cell_table_and_order_are_a_stable_sort(make_backend, fluid_grid):
     grid = dataclasses.replace(grid, origin=tuple(np.float32(grid.origin)), cell_size=np.float32(grid.cell_size))
     hashes = cell_hash(cell_coordinates(x, grid), grid)
     np.testing.assert_array_equal(backend.to_numpy(solver.workspace.order), np.argsort(hashes, kind="stable"))
-    counts = np.bincount(hashes, minlength=solver.workspace.capacity)
+    used = int(backend.to_numpy(solver.workspace.table_used)[0])
+    assert used == grid.cell_count + 1
+    if fluid_grid:
+        assert used < solver.workspace.capacity + 1  # the test covers a table only partly in use
+    counts = np.bincount(hashes, minlength=grid.cell_count)
     start = np.concatenate([[0], np.cumsum(counts)])
-    np.testing.assert_array_equal(backend.to_numpy(solver.workspace.cell_start), start)
+    np.testing.assert_array_equal(backend.to_numpy(solver.workspace.cell_start)[:used], start)
+
+
+@pytest.mark.parametrize("size, used", [(1, 1), (7, 7), (2048, 2048), (2049, 2049), (10_003, 10_003),
+                                        (10_003, 4_097), (10_003, 2_050), (10_003, 99_999), (1_000_001, 777_777)])
+def test_exclusive_scan_is_cumsum_over_the_entries_in_use(make_backend, size, used):
+    """scan.cu, in place: the first min(size, used) entries become the exclusive prefix sum of the counts
+    (np.cumsum), across tile edges, a tail that is no whole int4 and a tile only partly in use; the entries past
+    them keep what they held (the scan must not touch them)."""
+    from backends.cupy import loader
+
+    backend = make_backend("float32")
+    xp = backend.xp
+    rng = np.random.default_rng(size + used)
+    counts = rng.integers(0, 9, size=size).astype(np.int32)
+    table = xp.asarray(counts.copy())
+    tiles = -(-size // loader.SCAN_TILE)
+    backend._kernel_id = 0
+    kernels = backend._kernels()
+    backend._exclusive_scan(kernels, table, table, xp.zeros(tiles, dtype=np.int32),
+                            xp.asarray(np.array([used], dtype=np.int32)))
+    scanned = backend.to_numpy(table)
+    end = min(size, used)
+    np.testing.assert_array_equal(scanned[:end], (np.cumsum(counts[:end]) - counts[:end]).astype(np.int32))
+    np.testing.assert_array_equal(scanned[end:], counts[end:])
 
 
 def test_x_window_sorts_each_cell_by_x(make_backend):

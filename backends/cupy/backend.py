@@ -93,6 +93,8 @@ class Workspace:
                  (m), nx, ny, nz; with fluid_grid rewritten on the device every step by fit_grid, else the
                  domain's grid, written once
     bounds:      (6,) int32, the particles' box as float keys (neighbours.cu bounding_box), fluid_grid only
+    table_used:  (1,) int32, the entries of cell_start this step's grid uses (nx ny nz + 1): written by fit_grid
+                 every step with fluid_grid, else once by the host; clear_table and the scan stop there
     capacity:    cells the table holds (cell_start has capacity + 1 entries): the domain grid's cell count,
                  or with fluid_grid max(table_cells x N, 4096)
     fit_cell:    smallest cell of the fluid's grid, R / subdivision (m)
@@ -121,6 +123,7 @@ class Workspace:
     boundary_count: int = 0
     grid_box: Any = None
     bounds: Any = None
+    table_used: Any = None
     capacity: int = 0
     fit_cell: float = 0.0
     domain_box: tuple = ()
@@ -394,6 +397,7 @@ class CupyBackend:
                 indirect=0 if self.reorder else 1,
                 grid_box=xp.array(np.array([*grid.origin, grid.cell_size, *grid.dims], dtype=self.dtype)),
                 bounds=xp.zeros(6, dtype=np.int32),
+                table_used=xp.array(np.array([capacity + 1], dtype=np.int32)),
                 capacity=capacity,
                 fit_cell=params.support_radius / self.subdivision,
                 domain_box=(tuple(params.domain_min), tuple(params.domain_max)),
@@ -565,10 +569,12 @@ class CupyBackend:
                 # the grid at every replayed step. A grid-stride loop of at most 2^18 threads.
                 k("bounding_box", min(n, 1 << 18), x, n, w.bounds)
                 lower, upper = w.domain_box
-                k("fit_grid", 1, w.bounds, *lower, *upper, w.fit_cell, w.capacity, g)
-            k("fill_int", table.shape[0], table, table.shape[0], 0)
+                k("fit_grid", 1, w.bounds, *lower, *upper, w.fit_cell, w.capacity, g, w.table_used)
+            # Launched over the table's capacity (a captured graph keeps its launch sizes); the kernels read
+            # from table_used how much of it this step's grid covers.
+            k("clear_table", table.shape[0], table, table.shape[0], w.table_used)
             k("hash_count", n, x, n, g, table)
-            self._exclusive_scan(k, table, table, w.tile_sums)
+            self._exclusive_scan(k, table, table, w.tile_sums, w.table_used)
             k("scatter_to_cells", n, x, n, g, table, w.slots)
             if self.reorder:
                 k("reorder_by_cell", n, w.slots, table, n, g, 1, x, v, state.id,
@@ -586,14 +592,15 @@ class CupyBackend:
                 k("reorder_by_cell", n, w.slots, table, n, g, 0, x, v, state.id, x, v, state.id, w.order)
 
     @staticmethod
-    def _exclusive_scan(k: KernelSet, count, start, tile_sums) -> None:
-        """start = exclusive prefix sum of count (length C + 1, may be the same array), three launches."""
+    def _exclusive_scan(k: KernelSet, count, start, tile_sums, used) -> None:
+        """start = exclusive prefix sum of count (length C + 1, may be the same array) over its first used[0]
+        entries (``used`` a (1,) device array), three launches sized for all of it."""
         size = int(count.shape[0])
         tiles = int(tile_sums.shape[0])
         threads = loader.SCAN_THREADS
-        k("scan_tile_sums", 0, count, size, tile_sums, blocks=tiles, block=threads)
-        k("scan_tile_offsets", 0, tile_sums, tiles, blocks=1, block=threads)
-        k("scan_tiles", 0, count, size, tile_sums, start, blocks=tiles, block=threads)
+        k("scan_tile_sums", 0, count, size, used, tile_sums, blocks=tiles, block=threads)
+        k("scan_tile_offsets", 0, tile_sums, size, used, blocks=1, block=threads)
+        k("scan_tiles", 0, count, size, used, tile_sums, start, blocks=tiles, block=threads)
 
     def density_pressure(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         self._note(state, workspace)

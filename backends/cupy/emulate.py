@@ -180,22 +180,26 @@ class EmulatedDevice:
 
 # --- NumPy stand-ins for scan.cu, same arguments and results -----------------------------------------------
 
-def _scan_tile_sums(count, n, tile_sums):
-    n = int(n)
-    tiles = len(tile_sums)
+def _used(n, used) -> int:
+    return min(int(n), int(used[0]))
+
+
+def _scan_tile_sums(count, n, used, tile_sums):
+    n = _used(n, used)
+    tiles = -(-n // loader.SCAN_TILE)
     padded = np.zeros(tiles * loader.SCAN_TILE, dtype=np.int64)
     padded[:n] = count[:n]
-    tile_sums[:] = padded.reshape(tiles, loader.SCAN_TILE).sum(axis=1)
+    tile_sums[:tiles] = padded.reshape(tiles, loader.SCAN_TILE).sum(axis=1)
 
 
-def _scan_tile_offsets(tile_sums, tiles):
-    tiles = int(tiles)
+def _scan_tile_offsets(tile_sums, n, used):
+    tiles = -(-_used(n, used) // loader.SCAN_TILE)
     values = tile_sums[:tiles].astype(np.int64)
     tile_sums[:tiles] = np.cumsum(values) - values
 
 
-def _scan_tiles(count, n, tile_offsets, start):
-    n = int(n)
+def _scan_tiles(count, n, used, tile_offsets, start):
+    n = _used(n, used)
     values = count[:n].astype(np.int64)
     inclusive = np.cumsum(values)
     tile = np.arange(n) // loader.SCAN_TILE

@@ -31,7 +31,7 @@ BOUNDARY = ("T*", "T*", "i*", "i")
 
 # Kernel name -> (source file, template parameters, parameter tokens).
 SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
-    "fill_int": ("neighbours.cu", (), ("i*", "i", "i")),
+    "clear_table": ("neighbours.cu", (), ("i*", "i", "i*")),
     "hash_count": ("neighbours.cu", ("T",), ("T*", "i", "T*", "i*")),
     "scatter_to_cells": ("neighbours.cu", ("T",), ("T*", "i", "T*", "i*", "i*")),
     "reorder_by_cell": ("neighbours.cu", ("T",),
@@ -39,10 +39,10 @@ SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "neighbour_list": ("neighbours.cu", ("T",), ("T*", "i*", "i", "i*", "i", "T*", "T", "i", "i*", "i*")),
     "bounding_box": ("neighbours.cu", ("T",), ("T*", "i", "i*")),
     "clear_bounds": ("neighbours.cu", (), ("i*",)),
-    "fit_grid": ("neighbours.cu", ("T",), ("i*", "T", "T", "T", "T", "T", "T", "T", "i", "T*")),
-    "scan_tile_sums": ("scan.cu", (), ("i*", "i", "i*")),
-    "scan_tile_offsets": ("scan.cu", (), ("i*", "i")),
-    "scan_tiles": ("scan.cu", (), ("i*", "i", "i*", "i*")),
+    "fit_grid": ("neighbours.cu", ("T",), ("i*", "T", "T", "T", "T", "T", "T", "T", "i", "T*", "i*")),
+    "scan_tile_sums": ("scan.cu", (), ("i*", "i", "i*", "i*")),
+    "scan_tile_offsets": ("scan.cu", (), ("i*", "i", "i*")),
+    "scan_tiles": ("scan.cu", (), ("i*", "i", "i*", "i*", "i*")),
     "density_pressure": ("sph.cu", ("T", "K"),
                          ("T*", "i*", "i", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "i", *BOUNDARY, "T*", "T*",
                           "i*", "i*")),

@@ -7,7 +7,7 @@
 //                       when that many would not fit the table; written to `grid_box` in device memory,
 //                       which every later kernel of the step reads (without it, grid_box holds the
 //                       domain's grid of cells R, written once by the host)
-//   0. fill_int:        table = 0
+//   0. clear_table:     table = 0 over the entries in use (nx ny nz + 1; fit_grid writes the number)
 //   1. hash_count:      table[hash(x_i) + 1] += 1 (atomic): table[c + 1] = particles in cell c
 //   2. exclusive scan:  in place (scan.cu), so table[c + 1] = first slot of cell c, table[0] = 0
 //   3. scatter:         each particle takes slot table[hash + 1]++ (atomic); afterwards table[c + 1] is the
@@ -36,7 +36,8 @@ SPH_INLINE float key_float(int key) { return sph_int_as_float(key >= 0 ? key : k
 
 // bounds[0..2] = min over particles of x, y, z, bounds[3..5] = max, as float keys (rounded to float: the box
 // need not be exact, cell_coordinate clamps whatever lies outside the grid into its edge cells). NaN
-// coordinates are skipped. Grid-stride loop over any number of threads; fit_grid resets `bounds` after use.
+// coordinates are skipped. Grid-stride loop over any number of threads, in blocks of at most 1024; fit_grid
+// resets `bounds` after use.
 template <typename T>
 __global__ void bounding_box(const T* SPH_RESTRICT pos, int n, int* SPH_RESTRICT bounds) {
     float lower[3] = {SPH_FLOAT_MAX, SPH_FLOAT_MAX, SPH_FLOAT_MAX};
@@ -51,15 +52,34 @@ __global__ void bounding_box(const T* SPH_RESTRICT pos, int n, int* SPH_RESTRICT
         }
     }
 #ifdef __CUDACC__
-    // A warp's minimum and maximum first (butterfly shuffles), then one atomic per warp and bound.
+    // The block's minimum and maximum (butterfly shuffles in each warp, then the warps' results through
+    // shared memory), then one atomic per block and bound: the atomics on six addresses were the kernel's
+    // cost when each warp made its own (docs/performance.md, round 5).
+    __shared__ float warp_bounds[6][32];
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, warps = (blockDim.x + 31) >> 5;
 #pragma unroll
     for (int a = 0; a < 3; ++a) {
         for (int offset = 16; offset > 0; offset >>= 1) {
             lower[a] = fminf(lower[a], __shfl_xor_sync(0xffffffffu, lower[a], offset));
             upper[a] = fmaxf(upper[a], __shfl_xor_sync(0xffffffffu, upper[a], offset));
         }
+        if (lane == 0) {
+            warp_bounds[a][warp] = lower[a];
+            warp_bounds[3 + a][warp] = upper[a];
+        }
     }
-    if ((threadIdx.x & 31) != 0) return;
+    __syncthreads();
+    if (warp != 0) return;
+#pragma unroll
+    for (int a = 0; a < 3; ++a) {
+        lower[a] = lane < warps ? warp_bounds[a][lane] : SPH_FLOAT_MAX;
+        upper[a] = lane < warps ? warp_bounds[3 + a][lane] : -SPH_FLOAT_MAX;
+        for (int offset = 16; offset > 0; offset >>= 1) {
+            lower[a] = fminf(lower[a], __shfl_xor_sync(0xffffffffu, lower[a], offset));
+            upper[a] = fmaxf(upper[a], __shfl_xor_sync(0xffffffffu, upper[a], offset));
+        }
+    }
+    if (lane != 0) return;
 #endif
     for (int a = 0; a < 3; ++a) {
         atomicMin(bounds + a, float_key(lower[a]));
@@ -82,10 +102,13 @@ __global__ void clear_bounds(int* SPH_RESTRICT bounds) {
 // One thread: the fluid's grid over the particles' box (clipped to the domain box [lower, upper]) with cells
 // of `cell_size` (R / subdivision), enlarged by steps of at least 1 % until nx ny nz <= capacity cells and
 // each axis has at most 2^24 (the table has capacity + 1 entries). Writes grid_box (load_grid's layout) and
-// resets `bounds` for the next step. No particle with a finite position: one cell at the domain's corner.
+// table_used[0] = nx ny nz + 1, the table's entries that this step's grid uses (clear_table and the scan
+// touch only those), and resets `bounds` for the next step. No particle with a finite position: one cell at
+// the domain's corner.
 template <typename T>
 __global__ void fit_grid(int* SPH_RESTRICT bounds, T lower_x, T lower_y, T lower_z, T upper_x, T upper_y, T upper_z,
-                         T cell_size, int capacity, T* SPH_RESTRICT grid_box) {
+                         T cell_size, int capacity, T* SPH_RESTRICT grid_box,
+                         int* SPH_RESTRICT table_used) {
     if (SPH_THREAD_INDEX != 0) return;
     const double domain_lower[3] = {double(lower_x), double(lower_y), double(lower_z)};
     const double domain_upper[3] = {double(upper_x), double(upper_y), double(upper_z)};
@@ -100,9 +123,9 @@ __global__ void fit_grid(int* SPH_RESTRICT bounds, T lower_x, T lower_y, T lower
     }
     reset_bounds(bounds);
     double cell = double(cell_size);
-    double dims[3];
+    double dims[3], cells = 1.0;
     for (int attempt = 0; attempt < 200; ++attempt) {
-        double cells = 1.0;
+        cells = 1.0;
         bool fits = true;
         for (int a = 0; a < 3; ++a) {
             dims[a] = sph_floor(extent[a] / cell) + 1.0;
@@ -118,11 +141,14 @@ __global__ void fit_grid(int* SPH_RESTRICT bounds, T lower_x, T lower_y, T lower
     for (int a = 0; a < 3; ++a) grid_box[a] = T(lower[a]);
     grid_box[3] = T(cell);
     for (int a = 0; a < 3; ++a) grid_box[4 + a] = T(dims[a]);
+    table_used[0] = static_cast<int>(cells < double(capacity) ? cells : double(capacity)) + 1;
 }
 
-__global__ void fill_int(int* SPH_RESTRICT values, int n, int value) {
+// table[k] = 0 for the entries this step's grid uses, k < table_used[0] (at most n): the counts that
+// hash_count adds to. The entries past them keep whatever they held; nothing reads them.
+__global__ void clear_table(int* SPH_RESTRICT table, int n, const int* SPH_RESTRICT table_used) {
     const long long k = SPH_THREAD_INDEX;
-    if (k < n) values[k] = value;
+    if (k < n && k < table_used[0]) table[k] = 0;
 }
 
 template <typename T>
