@@ -329,6 +329,10 @@ class NumpyBackend:
         self.integrate(state, params)
         self.collide(state, params, terrain)
 
+    def forces_and_move(self, state: ParticleState, params: Parameters, workspace, terrain) -> None:
+        self.forces(state, params, workspace)
+        self.move_particles(state, params, terrain)
+
 
 def collide_with_box(xp, position, velocity, params: Parameters) -> None:
     """Clamp particles into the domain box; a particle that crossed a wall moving outwards has its normal

@@ -71,5 +71,10 @@ class Backend(Protocol):
         """Terrain collisions (if any), then the domain-box walls."""
 
     def move_particles(self, state: ParticleState, params: Parameters, terrain) -> None:
-        """``integrate`` then ``collide``: the step's last stage, which the solver calls (a backend may do the
-        two in one pass over the particles, with the same results)."""
+        """``integrate`` then ``collide`` (a backend may do the two in one pass over the particles, with the
+        same results)."""
+
+    def forces_and_move(self, state: ParticleState, params: Parameters, workspace, terrain) -> None:
+        """``forces`` then ``move_particles``: the step's last stage, which the solver calls (a backend may do
+        it in one pass over the particles, with the same results; the state's arrays may then be other
+        buffers afterwards, as after ``build_grid``)."""

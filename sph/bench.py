@@ -40,7 +40,9 @@ from .solver import Solver
 
 CASES = Path(__file__).resolve().parent.parent / "cases"
 DEFAULT_COUNTS = (1e4, 1e5, 1e6, 4e6, 1.6e7)
-STAGES = ("build_grid", "density_pressure", "forces", "integrate", "collide")
+# The solver's stages (Solver._stages), timed one by one; the GPU backend times each kernel in them too.
+STAGES = ("build_grid", "density_pressure", "forces_and_move")
+STAGE_LABELS = {"build_grid": "grid", "density_pressure": "density", "forces_and_move": "forces+mv"}
 REAL_TIME_RATES = (30.0, 60.0)
 
 # Iteration rates cited by the paper (Shapovalova & Forsyuk 2012): (particles, iterations/s, label).
@@ -260,9 +262,7 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
     calls = {
         "build_grid": lambda: b.build_grid(s, solver.grid, w),
         "density_pressure": lambda: b.density_pressure(s, p, w),
-        "forces": lambda: b.forces(s, p, w),
-        "integrate": lambda: b.integrate(s, p),
-        "collide": lambda: b.collide(s, p, solver.terrain),
+        "forces_and_move": lambda: b.forces_and_move(s, p, w, solver.terrain),
     }
     # Kernel by kernel too, where the backend says when it launches one (CupyBackend.observe_launches): a mark
     # after each kernel, so a kernel's time runs from the mark before it (the previous kernel's, or its
@@ -360,7 +360,7 @@ def format_table(records: list[dict], real_time: dict | None = None) -> str:
     lines = [f"{first['backend']} ({first['dtype']}) on {first['device']}; support radius "
              f"{first['support_radius']:.7g} m, spacing {first['spacing'] * 1e3:.3f} mm; options {first['options']}",
              f"{'particles':>11} {'steps/s':>10} {'ns/p-step':>10} {'neighb.':>8} {'B/part.':>8}   "
-             + " ".join(f"{name[:9]:>9}" for name in STAGES) + "  (stage ms, direct launches)"]
+             + " ".join(f"{STAGE_LABELS[name]:>9}" for name in STAGES) + "  (stage ms, direct launches)"]
     for r in records:
         lines.append(f"{r['particles']:>11,} {r['steps_per_second']:>10.1f} {r['ns_per_particle_step']:>10.3f} "
                      f"{r['mean_neighbours']:>8.1f} {r['bytes_per_particle']:>8.1f}   "

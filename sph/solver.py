@@ -135,8 +135,7 @@ class Solver:
         b, s, w, p = self.backend, self.state, self.workspace, self.params
         b.build_grid(s, self.grid, w)
         b.density_pressure(s, p, w)
-        b.forces(s, p, w)
-        b.move_particles(s, p, self.terrain)  # integrate, then collide
+        b.forces_and_move(s, p, w, self.terrain)  # forces, integrate, then collide
 
     def advance(self, steps: int) -> None:
         """Take ``steps`` steps. Time is kept as step * dt, so it does not accumulate rounding."""

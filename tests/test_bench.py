@@ -47,23 +47,24 @@ def test_measure_on_numpy_has_the_issue_fields(cases_dir):
     assert record["ns_per_particle_step"] == pytest.approx(1e9 / record["steps_per_second"] / record["particles"])
     assert 10 < record["mean_neighbours"] < 30  # a lattice at Table 2's R: 26 inside, fewer at the surface
     assert record["bytes_per_particle"] > 48  # at least the state in float32
-    assert set(record["stage_ms"]) == {"build_grid", "density_pressure", "forces", "integrate", "collide"}
+    assert set(record["stage_ms"]) == {"build_grid", "density_pressure", "forces_and_move"}
 
 
-def test_measure_times_the_gpu_backends_kernels_one_by_one(cases_dir):
+@pytest.mark.parametrize("fused", [False, True], ids=["stage-by-stage", "fused-forces"])
+def test_measure_times_the_gpu_backends_kernels_one_by_one(cases_dir, fused):
     """On the GPU backend (here its CPU emulation) the record also times each kernel of the directly launched
     stages: every kernel of the step appears, and their times add up to the stages'."""
     from backends.cupy.emulate import compiler, emulated_backend
 
     if compiler() is None:
         pytest.skip("no C++ compiler to emulate the kernels")
-    backend = emulated_backend("float32")
+    backend = emulated_backend("float32", fused_forces=fused)
     record = measure(load_case(cases_dir / "sphere_on_terrain.toml"), backend, 2_000, seconds=0.05,
                      stage_seconds=0.05)
     kernels = record["kernel_ms"]
+    moving = {"forces_move"} if fused else {"forces", "integrate", "collide_terrain", "collide_box"}
     assert {"bounding_box", "fit_grid", "clear_table", "hash_count", "scan_tiles", "scatter_to_cells",
-            "reorder_by_cell", "density_pressure", "forces", "integrate", "collide_terrain",
-            "collide_box"} <= set(kernels)
+            "reorder_by_cell", "density_pressure"} | moving == set(kernels) - {"scan_tile_sums", "scan_tile_offsets"}
     assert all(ms >= 0 for ms in kernels.values())
     assert sum(kernels.values()) == pytest.approx(sum(record["stage_ms"].values()), rel=0.05)
     assert kernels["density_pressure"] <= record["stage_ms"]["density_pressure"] * (1 + 1e-9)

@@ -104,13 +104,20 @@ def assert_within_step_bounds(case, host, steps, test, reference):
 # Host-side checks of the sources (no device needed).
 
 
+def _parameter_macros() -> dict[str, str]:
+    """The sources' parameter-list macros (``#define NAME_PARAMS(T) ...``, continued lines joined)."""
+    text = loader.program_text().replace("\\\n", " ")
+    return dict(re.findall(r"#define (\w+_PARAMS)\(T\) (.*)", text))
+
+
 def _cuda_parameter_tokens(text: str, kernel: str) -> list[str]:
     match = re.search(r"__global__\s+void\s+(?:SPH_\w+_BOUNDS\s+)?" + kernel + r"\s*\((.*?)\)\s*\{", text, re.S)
     assert match, f"kernel {kernel} not found"
-    parameters = (match.group(1).replace("GRID_PARAMS(T)", "T a, T b, T c, T d, int e, int f, int g")
-                  .replace("TERRAIN_PARAMS(T)", "T* a, T* b, int c, int d, T e, T f, T g, T h, int i, int j, int k, "
-                                                "T l, T m")
-                  .replace("WALL_PARAMS(T)", "T a, T b, T c, T d, T e, T f, T g"))
+    parameters = match.group(1)
+    macros = _parameter_macros()
+    while "_PARAMS(T)" in parameters:  # macros may use macros (FORCE_PARAMS holds GRID_PARAMS)
+        name = re.search(r"(\w+_PARAMS)\(T\)", parameters).group(1)
+        parameters = parameters.replace(f"{name}(T)", macros[name])
     tokens = []
     for parameter in parameters.split(","):
         words = parameter.replace("SPH_RESTRICT", "").replace("const", "").split()
@@ -566,6 +573,40 @@ def test_fused_move_is_integrate_then_collide_bit_for_bit(make_backend, packed, 
     np.testing.assert_allclose(results[1].position, state.position, rtol=0, atol=1e-6)
 
 
+@pytest.mark.parametrize("packed", [False, True], ids=["unpacked", "packed"])
+@pytest.mark.parametrize("with_terrain", [True, False], ids=["terrain", "walls-only"])
+def test_fused_forces_is_forces_then_move_bit_for_bit(make_backend, packed, with_terrain):
+    """fused_forces sums the forces, integrates and collides in one kernel (forces_move), writing the moved
+    particles to the second buffers: the same acceleration, positions and velocities (and the density and
+    pressure the state keeps) as forces and then move_particles, for a dense cloud whose step carries many
+    particles under the terrain and beyond the walls; and within rounding of the reference's step."""
+    import dataclasses
+
+    from sph.solver import Grid
+
+    terrain, params, host = bumpy_terrain_in_a_tight_box(seed=21, dt=1e-3)
+    rng = np.random.default_rng(22)
+    host.position = rng.uniform([-0.05, -0.3, 0.0], [1.05, 0.55, 0.12], host.position.shape)
+    params = dataclasses.replace(params, particle_mass=0.02, stiffness=10.0, viscosity=0.1, support_radius=0.05,
+                                 gravity=(0.0, 0.0, -9.81))
+    grid = Grid.for_domain(params.domain_min, params.domain_max, params.support_radius)
+    results = []
+    for backend in (make_backend("float32", fused_forces=False, packed=packed),
+                    make_backend("float32", fused_forces=True, packed=packed), NumpyBackend("float32")):
+        state = backend.upload(host)
+        workspace = backend.allocate(state.count, grid, params)
+        backend.build_grid(state, grid, workspace)
+        backend.density_pressure(state, params, workspace)
+        backend.forces_and_move(state, params, workspace, backend.upload_terrain(terrain) if with_terrain else None)
+        results.append(by_id(backend, state))
+    separate, fused, reference = results
+    assert_bit_for_bit(fused, separate)
+    assert np.median(np.linalg.norm(separate.acceleration, axis=1)) > 20  # the forces matter, not just gravity
+    outside = np.any((host.position < params.domain_min) | (host.position > params.domain_max), axis=1)
+    assert outside.mean() > 0.1  # the walls acted (and the terrain: heights 0.02-0.08 m over z from 0)
+    np.testing.assert_allclose(fused.position, reference.position, rtol=0, atol=2e-5)
+
+
 # --------------------------------------------------------------------------------------------------------
 # Graph replay.
 
@@ -754,7 +795,8 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
 
 
 @pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0}, {"density_blocks": 6},
-                                    {"fused_collide": True}, {"fused_move": True}, {"direct_loop": True}],
+                                    {"fused_collide": True}, {"fused_move": True}, {"fused_forces": True},
+                                    {"direct_loop": True}],
                          ids=lambda o: next(iter(o)))
 def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
     """On the fluid grid the block size, the launch bounds of forces and density, terrain and walls (and the

@@ -45,7 +45,9 @@ walked flat), ``fast_sqrt`` (on, with fast_math: float32 pair distances from rsq
 for that many blocks per SM in forces); not yet measured: ``pair_vector`` (off: the 16-bit list written and
 read as 16-byte groups of 8 steps), ``density_blocks`` (0: launch bounds on density_pressure),
 ``fused_collide`` (off: terrain and walls in one kernel), ``fused_move`` (off: integrate, terrain and walls in
-one kernel, the solver's move_particles stage).
+one kernel, the move_particles stage). Round 5: ``fused_forces`` (forces, integrate, terrain and walls in one
+kernel, the solver's forces_and_move stage; with reorder only, since the moved particles go to the reorder's
+second buffers).
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
@@ -229,7 +231,7 @@ class CupyBackend:
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = True, forces_blocks: int = 5,
                  pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 0,
-                 fused_collide: bool = False, fused_move: bool = False, device=None):
+                 fused_collide: bool = False, fused_move: bool = False, fused_forces: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -275,6 +277,8 @@ class CupyBackend:
         self.density_blocks = int(density_blocks)
         self.fused_collide = bool(fused_collide)
         self.fused_move = bool(fused_move)
+        # forces_move writes the moved particles to the reorder's second buffers: none without reorder.
+        self.fused_forces = bool(fused_forces) and self.reorder
         if not 0 <= int(pair_list) <= 256:
             raise ValueError(f"pair_list must be 0 (no list) or a capacity of 1 to 256 neighbours, got {pair_list}")
         self.pair_list = int(pair_list)
@@ -579,14 +583,7 @@ class CupyBackend:
             if self.reorder:
                 k("reorder_by_cell", n, w.slots, table, n, g, 1, x, v, state.id,
                   w.spare_position, w.spare_velocity, w.spare_id, w.order)
-                if self.packed:
-                    x4, v4 = w.spare_position, w.spare_velocity
-                    state.position, state.density = x4[:, :3], x4[:, 3]
-                    state.velocity, state.pressure = v4[:, :3], v4[:, 3]
-                    w.spare_position, w.spare_velocity = x, v
-                else:
-                    state.position, w.spare_position = w.spare_position, state.position
-                    state.velocity, w.spare_velocity = w.spare_velocity, state.velocity
+                self._swap_moved(state, w, x, v)
                 state.id, w.spare_id = w.spare_id, state.id
             else:
                 k("reorder_by_cell", n, w.slots, table, n, g, 0, x, v, state.id, x, v, state.id, w.order)
@@ -614,17 +611,49 @@ class CupyBackend:
               w.pairs, w.pair_count)
         self._pairs_owner = (id(w), self.device.pointer(x)) if self.pair_list else None
 
+    def _force_inputs(self, state: ParticleState, params: Parameters, w: Workspace) -> tuple:
+        """The arguments of forces and forces_move up to the acceleration (loader.FORCE_INPUTS)."""
+        R, g = params.support_radius, params.gravity
+        x, v, rho, p = self._arrays(state)
+        return (x, v, rho, p, w.order, w.indirect, w.cell_start, state.count, w.grid_box, *self._grid_args(w.grid),
+                R, w.grid.cell_size ** 2, params.particle_mass, params.viscosity * params.particle_mass,
+                g[0], g[1], g[2], _pressure_form(params), *w.boundary_args, w.pairs, w.pair_count,
+                int(self.pair_list_current(state, w)))
+
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         self._note(state, workspace)
         k = self._kernels(params)
-        n, w, R = state.count, workspace, params.support_radius
-        g = params.gravity
-        x, v, rho, p = self._arrays(state)
         with self.device.context():
-            k("forces", n, x, v, rho, p, w.order, w.indirect,
-              w.cell_start, n, w.grid_box, *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass,
-              params.viscosity * params.particle_mass, g[0], g[1], g[2], _pressure_form(params),
-              *w.boundary_args, w.pairs, w.pair_count, int(self.pair_list_current(state, w)), state.acceleration)
+            k("forces", state.count, *self._force_inputs(state, params, workspace), state.acceleration)
+
+    def forces_and_move(self, state: ParticleState, params: Parameters, workspace: Workspace, terrain) -> None:
+        """forces, then move_particles; with ``fused_forces`` one kernel (forces_move) does all of it, particle
+        by particle, writing the moved particles to the second set of buffers, which become the state's."""
+        if not self.fused_forces:
+            self.forces(state, params, workspace)
+            self.move_particles(state, params, terrain)
+            return
+        self._note(state, workspace)
+        k = self._kernels(params)
+        w = workspace
+        x, v, _, _ = self._arrays(state)
+        with self.device.context():
+            k("forces_move", state.count, *self._force_inputs(state, params, w), state.acceleration, params.dt,
+              int(terrain is not None), *self._terrain_args_or_placeholders(terrain, state),
+              *params.domain_min, *params.domain_max, -params.wall_restitution, w.spare_position, w.spare_velocity)
+        self._pairs_owner = None  # the particles moved
+        self._swap_moved(state, w, x, v)
+
+    def _swap_moved(self, state: ParticleState, w: Workspace, x, v) -> None:
+        """The second buffers, which hold the moved particles, become the state's; the old ones the spares."""
+        if self.packed:
+            x4, v4 = w.spare_position, w.spare_velocity
+            state.position, state.density = x4[:, :3], x4[:, 3]
+            state.velocity, state.pressure = v4[:, :3], v4[:, 3]
+            w.spare_position, w.spare_velocity = x, v
+        else:
+            state.position, w.spare_position = w.spare_position, state.position
+            state.velocity, w.spare_velocity = w.spare_velocity, state.velocity
 
     def pair_list_current(self, state: ParticleState, workspace: Workspace) -> bool:
         """True when the last density pass ran on this workspace and this state's position buffer and no stage
@@ -651,6 +680,13 @@ class CupyBackend:
             raise ValueError("collide() was given a terrain that upload_terrain() did not return")
         return (terrain.heights, terrain.normals, *entry[1])
 
+    def _terrain_args_or_placeholders(self, terrain, state: ParticleState) -> tuple:
+        """The terrain arguments, or without terrain placeholders that the kernels never read (terrain flag 0)."""
+        if terrain is not None:
+            return self._terrain_args(terrain)
+        a = state.acceleration
+        return (a, a, 2, 2, 0.0, 0.0, 1.0, 1.0, 0, 1, 2, 0.0, 1.0)
+
     def move_particles(self, state: ParticleState, params: Parameters, terrain) -> None:
         """integrate, then collide; with ``fused_move`` one kernel does both, particle by particle."""
         if not self.fused_move:
@@ -659,14 +695,9 @@ class CupyBackend:
             return
         k, n, x, v = self._moving(state)
         with self.device.context():
-            if terrain is not None:
-                terrain_args = self._terrain_args(terrain)
-            else:  # placeholders the kernel never reads (terrain flag 0)
-                w = state.acceleration
-                terrain_args = (w, w, 2, 2, 0.0, 0.0, 1.0, 1.0, 0, 1, 2, 0.0, 1.0)
             lo, hi = params.domain_min, params.domain_max
             k("integrate_collide", n, x, v, state.acceleration, n, params.dt, int(terrain is not None),
-              *terrain_args, *lo, *hi, -params.wall_restitution)
+              *self._terrain_args_or_placeholders(terrain, state), *lo, *hi, -params.wall_restitution)
 
     def collide(self, state: ParticleState, params: Parameters, terrain) -> None:
         k, n, x, v = self._moving(state)

@@ -29,6 +29,17 @@ GRID = ("T", "T", "T", "T", "i", "i", "i")
 # cell table (C + 1,), and the flag that they exist (else the arrays are one-element placeholders).
 BOUNDARY = ("T*", "T*", "i*", "i")
 
+# sph.cu FORCE_PARAMS: the inputs of the force sum (positions, velocities, densities, pressures, order, the
+# indirect flag, the cell table, N, the fluid's grid, the domain's grid, R, R^2, m, mu m, gravity, the
+# pressure form, the boundary, the pair list, its count per particle and the flag that it is current).
+FORCE_INPUTS = ("T*", "T*", "T*", "T*", "i*", "i", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "T", "T", "i",
+                *BOUNDARY, "i*", "i*", "i")
+
+# sph.cu TERRAIN_PARAMS (height and normal maps, their size, origin and spacing along the two horizontal axes,
+# the three axes, -e and 1 - f) and WALL_PARAMS (the domain box and -e of its walls).
+TERRAIN = ("T*", "T*", "i", "i", "T", "T", "T", "T", "i", "i", "i", "T", "T")
+WALLS = ("T", "T", "T", "T", "T", "T", "T")
+
 # Kernel name -> (source file, template parameters, parameter tokens).
 SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "clear_table": ("neighbours.cu", (), ("i*", "i", "i*")),
@@ -46,19 +57,13 @@ SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "density_pressure": ("sph.cu", ("T", "K"),
                          ("T*", "i*", "i", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "i", *BOUNDARY, "T*", "T*",
                           "i*", "i*")),
-    "forces": ("sph.cu", ("T", "K"),
-               ("T*", "T*", "T*", "T*", "i*", "i", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "T", "T", "i", *BOUNDARY,
-                "i*", "i*", "i", "T*")),
+    "forces": ("sph.cu", ("T", "K"), (*FORCE_INPUTS, "T*")),
+    "forces_move": ("sph.cu", ("T", "K"), (*FORCE_INPUTS, "T*", "T", "i", *TERRAIN, *WALLS, "T*", "T*")),
     "integrate": ("sph.cu", ("T",), ("T*", "T*", "T*", "i", "T")),
-    "collide_box": ("sph.cu", ("T",), ("T*", "T*", "i", "T", "T", "T", "T", "T", "T", "T")),
-    "collide_terrain": ("sph.cu", ("T",),
-                        ("T*", "T*", "i", "T*", "T*", "i", "i", "T", "T", "T", "T", "i", "i", "i", "T", "T")),
-    "integrate_collide": ("sph.cu", ("T",),
-                          ("T*", "T*", "T*", "i", "T", "i", "T*", "T*", "i", "i", "T", "T", "T", "T", "i", "i", "i",
-                           "T", "T", "T", "T", "T", "T", "T", "T", "T")),
-    "collide_terrain_box": ("sph.cu", ("T",),
-                            ("T*", "T*", "i", "T*", "T*", "i", "i", "T", "T", "T", "T", "i", "i", "i", "T", "T",
-                             "T", "T", "T", "T", "T", "T", "T")),
+    "collide_box": ("sph.cu", ("T",), ("T*", "T*", "i", *WALLS)),
+    "collide_terrain": ("sph.cu", ("T",), ("T*", "T*", "i", *TERRAIN)),
+    "integrate_collide": ("sph.cu", ("T",), ("T*", "T*", "T*", "i", "T", "i", *TERRAIN, *WALLS)),
+    "collide_terrain_box": ("sph.cu", ("T",), ("T*", "T*", "i", *TERRAIN, *WALLS)),
 }
 
 SOURCES = ("neighbours.cu", "sph.cu", "scan.cu")

@@ -16,6 +16,7 @@
 //   collide_box       clamp into the domain box, reverse and scale the outward normal velocity
 //   collide_terrain_box  the two above in one pass (fused_collide)
 //   integrate_collide    integrate and both collisions in one pass (fused_move)
+//   forces_move          forces, integrate and both collisions in one pass (fused_forces)
 //
 // Each sum runs over the neighbours in the fixed order of cells.cuh, in registers: no atomics, so a run is
 // repeatable bit for bit. T is float or double, K the smoothing kernel (smoothing.cuh).
@@ -80,17 +81,23 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
 #define SPH_FORCES_BOUNDS
 #endif
 
+// The inputs of the force sum, as forces and forces_move take them: the fluid's positions, velocities,
+// densities and pressures (rows in cell order, or reached through `order`), its cell table and grid, the
+// boundary particles', and this step's pair list (use_pairs: the host knows that density_pressure ran on
+// these rows and positions and no stage has moved them since).
+#define FORCE_PARAMS(T) const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, const T* SPH_RESTRICT density, \
+    const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT order, int indirect, const int* SPH_RESTRICT start, \
+    int n, const T* SPH_RESTRICT grid_box, GRID_PARAMS(T), T support_radius, T radius2, T mass, T viscosity_mass, \
+    T gravity_x, T gravity_y, T gravity_z, int monaghan, const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi, \
+    const int* SPH_RESTRICT bstart, int boundary, const int* SPH_RESTRICT pairs, const int* SPH_RESTRICT pair_count, \
+    int use_pairs
+#define FORCE_ARGS pos, vel, density, pressure, order, indirect, start, n, grid_box, grid_origin_x, grid_origin_y, \
+    grid_origin_z, grid_cell_size, grid_nx, grid_ny, grid_nz, support_radius, radius2, mass, viscosity_mass, \
+    gravity_x, gravity_y, gravity_z, monaghan, bpos, bpsi, bstart, boundary, pairs, pair_count, use_pairs
+
+// a = the acceleration (6) of particle row i, gravity included.
 template <typename T, int K>
-__global__ void SPH_FORCES_BOUNDS forces(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, const T* SPH_RESTRICT density,
-                       const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT order, int indirect,
-                       const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box, GRID_PARAMS(T),
-                       T support_radius, T radius2,
-                       T mass, T viscosity_mass, T gravity_x, T gravity_y, T gravity_z, int monaghan,
-                       const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi, const int* SPH_RESTRICT bstart,
-                       int boundary, const int* SPH_RESTRICT pairs, const int* SPH_RESTRICT pair_count,
-                       int use_pairs, T* SPH_RESTRICT acceleration) {
-    const long long i = SPH_THREAD_INDEX;
-    if (i >= n) return;
+SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), long long i, T a[3]) {
     const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
     const GridSpec<T> domain_grid = GRID_SPEC;     // the boundary's static table
     const T vxi = vel[SPH_STRIDE * i], vyi = vel[SPH_STRIDE * i + 1], vzi = vel[SPH_STRIDE * i + 2];
@@ -146,9 +153,8 @@ __global__ void SPH_FORCES_BOUNDS forces(const T* SPH_RESTRICT pos, const T* SPH
                            az += pressure_coeff * dz + viscous_coeff * (vzj - vzi);
                        };
 #if SPH_PAIR_CAPACITY > 0
-    // The list of this step's density pass (use_pairs: the host knows that density_pressure ran on these
-    // rows and positions and no stage has moved them since), unless it overflowed: then the walk, as
-    // without a list.
+    // The list of this step's density pass (use_pairs), unless it overflowed: then the walk, as without a
+    // list.
     const int listed = use_pairs ? pair_count[i] : SPH_PAIR_OVERFLOW;
     if (listed != SPH_PAIR_OVERFLOW) for_each_listed_neighbour(pos, pairs, listed, n, i, xi, yi, zi, add);
     else SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
@@ -169,9 +175,19 @@ __global__ void SPH_FORCES_BOUNDS forces(const T* SPH_RESTRICT pos, const T* SPH
         ay -= p_over_rho2_i * by;
         az -= p_over_rho2_i * bz;
     }
-    acceleration[3 * i] = ax + gravity_x;
-    acceleration[3 * i + 1] = ay + gravity_y;
-    acceleration[3 * i + 2] = az + gravity_z;
+    a[0] = ax + gravity_x;
+    a[1] = ay + gravity_y;
+    a[2] = az + gravity_z;
+}
+
+template <typename T, int K>
+__global__ void SPH_FORCES_BOUNDS forces(FORCE_PARAMS(T), T* SPH_RESTRICT acceleration) {
+    const long long i = SPH_THREAD_INDEX;
+    if (i >= n) return;
+    T a[3];
+    particle_acceleration<T, K>(FORCE_ARGS, i, a);
+#pragma unroll
+    for (int c = 0; c < 3; ++c) acceleration[3 * i + c] = a[c];
 }
 
 // Semi-implicit Euler: the new velocity moves the particle.
@@ -318,4 +334,35 @@ __global__ void integrate_collide(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, cons
         terrain_contact(pos, vel, p, TERRAIN_ARGS);
     }
     box_walls(pos, vel, p, WALL_ARGS);
+}
+
+// forces, integrate, collide_terrain (terrain = 1) and collide_box in one pass (the fused_forces option): each
+// thread sums its particle's acceleration as forces does (and stores it, for the output), moves the particle
+// by semi-implicit Euler with integrate's arithmetic and meets the terrain and the walls as the collide kernels
+// do. The neighbours' positions and velocities are still being read by other threads, so the moved particle
+// goes to the second set of buffers (pos_out, vel_out; with SPH_PACKED the rows keep density and pressure),
+// which the host then makes the state's. One launch and one pass over the particles instead of four.
+template <typename T, int K>
+__global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT acceleration, T dt, int terrain,
+                                              TERRAIN_PARAMS(T), WALL_PARAMS(T), T* SPH_RESTRICT pos_out,
+                                              T* SPH_RESTRICT vel_out) {
+    const long long i = SPH_THREAD_INDEX;
+    if (i >= n) return;
+    T a[3];
+    particle_acceleration<T, K>(FORCE_ARGS, i, a);
+#pragma unroll
+    for (int c = 0; c < 3; ++c) {
+        acceleration[3 * i + c] = a[c];
+        const T v = vel[SPH_STRIDE * i + c] + dt * a[c];
+        vel_out[SPH_STRIDE * i + c] = v;
+        pos_out[SPH_STRIDE * i + c] = pos[SPH_STRIDE * i + c] + dt * v;
+    }
+#if SPH_PACKED
+    pos_out[4 * i + 3] = pos[4 * i + 3];
+    vel_out[4 * i + 3] = vel[4 * i + 3];
+#endif
+    if (terrain) {
+        terrain_contact(pos_out, vel_out, i, TERRAIN_ARGS);
+    }
+    box_walls(pos_out, vel_out, i, WALL_ARGS);
 }
