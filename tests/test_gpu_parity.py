@@ -794,8 +794,9 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
         assert set(ids[rows[row, :counts[row]]].tolist()) == set(expected[ids[row]])
 
 
-@pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0}, {"density_blocks": 6},
-                                    {"fused_collide": True}, {"fused_move": True}, {"fused_forces": True},
+@pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0}, {"density_blocks": 0},
+                                    {"fused_collide": True, "fused_forces": False},
+                                    {"fused_move": True, "fused_forces": False}, {"fused_forces": False},
                                     {"direct_loop": True}],
                          ids=lambda o: next(iter(o)))
 def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):

@@ -74,7 +74,7 @@ CONFIGURATIONS = {
     "no-pair-list": {"pair_list": 0},
     "int32-pairs": {"pair_short": False},
     "pair-vector": {"pair_vector": True},
-    "launch-bounds": {"density_blocks": 6, "forces_blocks": 0},
+    "no-launch-bounds": {"density_blocks": 0, "forces_blocks": 0},
     "packed": {"packed": True},
     "run-list": {"run_list": True, "fast_rows": False},
     "direct-loop": {"direct_loop": True},
@@ -125,8 +125,10 @@ def test_launch_bounds_hold_the_register_counts():
     spec = importlib.util.spec_from_file_location("kernel_registers", path)
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
-    defaults = tool.report(NVRTC, {})
-    assert defaults["forces"][0] <= 65536 // (5 * 256)
-    assert tool.report(NVRTC, {"density_blocks": 6})["density_pressure"][0] <= 65536 // (6 * 256)
-    assert tool.report(NVRTC, {"pair_list": 0})["density_pressure"][0] < defaults["density_pressure"][0]
-    assert tool.report(NVRTC, {"forces_blocks": 0})["forces"][0] > defaults["forces"][0]
+    defaults = tool.report(NVRTC, {})  # forces_blocks 5, density_blocks 6
+    assert defaults["forces"][0] <= 65536 // (5 * 256) and defaults["forces_move"][0] <= 65536 // (5 * 256)
+    assert defaults["density_pressure"][0] <= 65536 // (6 * 256)
+    unbounded = tool.report(NVRTC, {"density_blocks": 0, "forces_blocks": 0})
+    assert tool.report(NVRTC, {"pair_list": 0, "density_blocks": 0})["density_pressure"][0] < unbounded["density_pressure"][0]
+    assert unbounded["forces"][0] > defaults["forces"][0]
+    assert unbounded["density_pressure"][0] > defaults["density_pressure"][0]

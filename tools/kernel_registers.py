@@ -7,7 +7,7 @@ and spills. Needs the nvidia-cuda-nvrtc wheel (a test dependency on x86-64 Linux
 may allocate a few registers differently; the occupancy a count allows is what matters:
 65 536 registers per SM / (registers x threads per block) blocks.
 
-    python tools/kernel_registers.py "" "pair_list=0" "density_blocks=6" [--kernels density_pressure,forces]
+    python tools/kernel_registers.py "" "pair_list=0" "density_blocks=6" [--kernels density_pressure,forces,forces_move]
 """
 
 from __future__ import annotations
@@ -82,7 +82,7 @@ def report(library, options: dict, dtype=np.float32, kernel_id: int = 0) -> dict
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("configurations", nargs="*", default=[""])
-    parser.add_argument("--kernels", default="density_pressure,forces")
+    parser.add_argument("--kernels", default="density_pressure,forces,forces_move")
     args = parser.parse_args(argv)
     library = nvrtc()
     wanted = [k for k in args.kernels.split(",") if k]

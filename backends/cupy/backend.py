@@ -42,12 +42,13 @@ walked flat), ``fast_sqrt`` (on, with fast_math: float32 pair distances from rsq
 (36: entries of the list of neighbours that the density pass notes and the forces pass runs over; 0: none),
 ``pair_short`` (on: the list as 16-bit steps between slots; with reorder=False or x_window the int32 list),
 ``fast_rows`` (on: the fluid loop's row half-widths from rsqrtf), ``forces_blocks`` (5: launch bounds asking
-for that many blocks per SM in forces); not yet measured: ``pair_vector`` (off: the 16-bit list written and
-read as 16-byte groups of 8 steps), ``density_blocks`` (0: launch bounds on density_pressure),
-``fused_collide`` (off: terrain and walls in one kernel), ``fused_move`` (off: integrate, terrain and walls in
-one kernel, the move_particles stage). Round 5: ``fused_forces`` (forces, integrate, terrain and walls in one
-kernel, the solver's forces_and_move stage; with reorder only, since the moved particles go to the reorder's
-second buffers).
+for that many blocks per SM in forces). Round 5, measured in docs/performance.md: ``fused_forces`` (on:
+forces, integrate, terrain and walls in one kernel, the solver's forces_and_move stage; with reorder only,
+since the moved particles go to the reorder's second buffers), ``density_blocks`` (6: launch bounds on
+density_pressure; 0: none), ``pair_vector`` (off: the 16-bit list written and read as 16-byte groups of 8
+steps, +0.7 % for 8 bytes per particle), ``fused_collide`` (off: terrain and walls in one kernel) and
+``fused_move`` (off: integrate, terrain and walls in one kernel, the move_particles stage), both outdone by
+fused_forces.
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
@@ -230,8 +231,8 @@ class CupyBackend:
                  direct_loop: bool = False, block: int = 256, packed: bool = False, x_window: bool = False,
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = True, forces_blocks: int = 5,
-                 pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 0,
-                 fused_collide: bool = False, fused_move: bool = False, fused_forces: bool = False, device=None):
+                 pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 6,
+                 fused_collide: bool = False, fused_move: bool = False, fused_forces: bool = True, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -576,7 +577,7 @@ class CupyBackend:
                 k("fit_grid", 1, w.bounds, *lower, *upper, w.fit_cell, w.capacity, g, w.table_used)
             # Launched over the table's capacity (a captured graph keeps its launch sizes); the kernels read
             # from table_used how much of it this step's grid covers.
-            k("clear_table", table.shape[0], table, table.shape[0], w.table_used)
+            k("clear_table", -(-table.shape[0] // 4), table, table.shape[0], w.table_used)
             k("hash_count", n, x, n, g, table)
             self._exclusive_scan(k, table, table, w.tile_sums, w.table_used)
             k("scatter_to_cells", n, x, n, g, table, w.slots)

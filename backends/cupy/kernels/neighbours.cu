@@ -145,10 +145,20 @@ __global__ void fit_grid(int* SPH_RESTRICT bounds, T lower_x, T lower_y, T lower
 }
 
 // table[k] = 0 for the entries this step's grid uses, k < table_used[0] (at most n): the counts that
-// hash_count adds to. The entries past them keep whatever they held; nothing reads them.
+// hash_count adds to. The entries past them keep whatever they held; nothing reads them. Each thread clears
+// four entries with one 16-byte store (threads: n / 4 rounded up; the table is 256-byte aligned): one
+// store per thread, waiting on the load of table_used, made the kernel latency-bound (docs/performance.md).
 __global__ void clear_table(int* SPH_RESTRICT table, int n, const int* SPH_RESTRICT table_used) {
-    const long long k = SPH_THREAD_INDEX;
-    if (k < n && k < table_used[0]) table[k] = 0;
+    const long long first = 4 * static_cast<long long>(SPH_THREAD_INDEX);
+    const int used = table_used[0] < n ? table_used[0] : n;
+    if (first >= used) return;
+#ifdef __CUDACC__
+    if (first + 4 <= used) {
+        *reinterpret_cast<int4*>(table + first) = make_int4(0, 0, 0, 0);
+        return;
+    }
+#endif
+    for (long long k = first; k < used && k < first + 4; ++k) table[k] = 0;
 }
 
 template <typename T>
