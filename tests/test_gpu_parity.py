@@ -228,6 +228,36 @@ def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
             assert table.cell_size > radius / backend.subdivision
 
 
+@pytest.mark.parametrize("n", [1, 3, 4, 4001, 4002, 4003, 70_001])
+@pytest.mark.parametrize("dtype, packed", [("float32", False), ("float32", True), ("float64", False)])
+def test_bounding_box_is_the_particles_box_whatever_their_count(make_backend, n, dtype, packed):
+    """bounding_box reads groups of four particles as vector loads and the n % 4 left one by one: the fluid's
+    grid starts at the particles' minimum and ends at the cell of their maximum, NaN coordinates skipped
+    (a corner that only a tail particle holds, and a NaN row, are placed among the groups and the tail)."""
+    from sph.solver import Grid, Parameters
+
+    rng = np.random.default_rng(n)
+    lower, upper = np.zeros(3), np.ones(3)
+    x = rng.uniform(0.3, 0.6, size=(n, 3))
+    x[-1] = [0.05, 0.95, 0.2] if n > 1 else x[-1]      # the last particle (a tail one unless n % 4 == 0)
+    if n > 4:
+        x[1, 2] = 0.01                                   # in the first group
+        x[n // 2, 0] = np.nan                            # a NaN coordinate: not part of the box
+    finite = np.where(np.isnan(x), np.inf, x).min(axis=0), np.where(np.isnan(x), -np.inf, x).max(axis=0)
+    backend = make_backend(dtype, packed=packed)
+    radius = 0.05
+    params = Parameters(0.001, 1000.0, 1.0, 0.0, radius, "cubic_spline", (0, 0, 0), 1e-4, tuple(lower),
+                        tuple(upper), 0.5)
+    grid = Grid.for_domain(lower, upper, radius)
+    state = backend.upload(ParticleState.at_rest(x, np.zeros_like(x), 1000.0))
+    workspace = backend.allocate(n, grid, params)
+    backend.build_grid(state, grid, workspace)
+    table = backend.table_grid(workspace)
+    lo, hi = finite[0].astype(np.float32).astype(float), finite[1].astype(np.float32).astype(float)
+    np.testing.assert_array_equal(np.array(table.origin), lo.astype(backend.dtype).astype(float))
+    assert tuple(table.dims) == tuple((np.floor((hi - lo) / table.cell_size) + 1).astype(int))
+
+
 @pytest.mark.parametrize("table_cells", [0.5, 4.0])
 def test_fluid_grid_coarser_than_the_support_radius_finds_every_neighbour(make_backend, table_cells):
     """Points spread thinly over a box of 1 m^3 with tight clusters: cells of R/2 would need 1.25e5 cells,

@@ -37,19 +37,39 @@ SPH_INLINE float key_float(int key) { return sph_int_as_float(key >= 0 ? key : k
 // bounds[0..2] = min over particles of x, y, z, bounds[3..5] = max, as float keys (rounded to float: the box
 // need not be exact, cell_coordinate clamps whatever lies outside the grid into its edge cells). NaN
 // coordinates are skipped. Grid-stride loop over any number of threads, in blocks of at most 1024; fit_grid
-// resets `bounds` after use.
+// resets `bounds` after use. Each thread reads whole groups of four particles (4 x SPH_STRIDE values, 16-byte
+// aligned: three or four vector loads), then the n % 4 particles left one by one (all of them one by one if
+// the array is not 16-byte aligned): one 4-byte load per coordinate at a stride of 12 bytes left the pass at
+// a third of the memory's bandwidth (docs/performance.md, round 5).
+template <typename T>
+SPH_INLINE void widen_box(float lower[3], float upper[3], int a, T value) {
+    const float x = static_cast<float>(value);
+    if (x < lower[a]) lower[a] = x;  // NaN fails both tests
+    if (x > upper[a]) upper[a] = x;
+}
+
 template <typename T>
 __global__ void bounding_box(const T* SPH_RESTRICT pos, int n, int* SPH_RESTRICT bounds) {
     float lower[3] = {SPH_FLOAT_MAX, SPH_FLOAT_MAX, SPH_FLOAT_MAX};
     float upper[3] = {-SPH_FLOAT_MAX, -SPH_FLOAT_MAX, -SPH_FLOAT_MAX};
     const long long stride = static_cast<long long>(gridDim.x) * blockDim.x;
-    for (long long i = SPH_THREAD_INDEX; i < n; i += stride) {
+    const bool aligned = (reinterpret_cast<unsigned long long>(pos) & 15) == 0;
+    const long long groups = aligned ? n / 4 : 0;
+    for (long long g = SPH_THREAD_INDEX; g < groups; g += stride) {
+        T v[4 * SPH_STRIDE];
 #pragma unroll
-        for (int a = 0; a < 3; ++a) {
-            const float x = static_cast<float>(pos[SPH_STRIDE * i + a]);
-            if (x < lower[a]) lower[a] = x;  // NaN fails both tests
-            if (x > upper[a]) upper[a] = x;
+        for (int q = 0; q < SPH_STRIDE; ++q) {
+            sph_load4(pos + 4 * SPH_STRIDE * g + 4 * q, v[4 * q], v[4 * q + 1], v[4 * q + 2], v[4 * q + 3]);
         }
+#pragma unroll
+        for (int particle = 0; particle < 4; ++particle) {
+#pragma unroll
+            for (int a = 0; a < 3; ++a) widen_box(lower, upper, a, v[SPH_STRIDE * particle + a]);
+        }
+    }
+    for (long long i = 4 * groups + SPH_THREAD_INDEX; i < n; i += stride) {
+#pragma unroll
+        for (int a = 0; a < 3; ++a) widen_box(lower, upper, a, pos[SPH_STRIDE * i + a]);
     }
 #ifdef __CUDACC__
     // The block's minimum and maximum (butterfly shuffles in each warp, then the warps' results through
