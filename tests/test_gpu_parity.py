@@ -162,6 +162,7 @@ def test_program_text_inlines_each_header_once():
                                     {"run_list": True, "block": 1024, "subdivision": 4}, {"block": 1024},
                                     {"subdivision": 1}, {"subdivision": 3},
                                     {"subdivision": 4, "packed": True}, {"table_cells": 0.5},
+                                    {"prefetch_rows": True, "subdivision": 3},
                                     {"fluid_grid": False}, {"fluid_grid": False, "packed": True},
                                     {"fluid_grid": False, "x_window": True},
                                     {"fluid_grid": False, "x_window": True, "packed": True},
@@ -170,7 +171,8 @@ def test_program_text_inlines_each_header_once():
                          ids=["fluid-grid", "fluid-grid-packed", "fluid-grid-run-list", "fluid-grid-direct-fast-rows",
                               "fluid-grid-run-list-block-1024-cells-R/4", "fluid-grid-block-1024",
                               "fluid-grid-cells-R", "fluid-grid-cells-R/3",
-                              "fluid-grid-cells-R/4-packed", "fluid-grid-small-table", "domain-grid",
+                              "fluid-grid-cells-R/4-packed", "fluid-grid-small-table",
+                              "fluid-grid-prefetch-rows-cells-R/3", "domain-grid",
                               "domain-grid-packed", "x-window", "x-window-packed", "compact",
                               "compact-x-window-packed"])
 @pytest.mark.parametrize("reorder", [True, False])
@@ -827,7 +829,7 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
 @pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0}, {"density_blocks": 0},
                                     {"fused_collide": True, "fused_forces": False},
                                     {"fused_move": True, "fused_forces": False}, {"fused_forces": False},
-                                    {"direct_loop": True}],
+                                    {"prefetch_rows": True}, {"direct_loop": True}],
                          ids=lambda o: next(iter(o)))
 def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
     """On the fluid grid the block size, the launch bounds of forces and density, terrain and walls (and the

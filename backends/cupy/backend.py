@@ -48,7 +48,8 @@ since the moved particles go to the reorder's second buffers), ``density_blocks`
 density_pressure; 0: none), ``pair_vector`` (off: the 16-bit list written and read as 16-byte groups of 8
 steps, +0.7 % for 8 bytes per particle), ``fused_collide`` (off: terrain and walls in one kernel) and
 ``fused_move`` (off: integrate, terrain and walls in one kernel, the move_particles stage), both outdone by
-fused_forces.
+fused_forces; not yet measured: ``prefetch_rows`` (off: the pruned loop loads the next row's run before
+walking the current one).
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
@@ -232,7 +233,8 @@ class CupyBackend:
                  compact: bool = False, fluid_grid: bool = True, subdivision: int = 2, table_cells: float = 4.0,
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = True, forces_blocks: int = 5,
                  pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 6,
-                 fused_collide: bool = False, fused_move: bool = False, fused_forces: bool = True, device=None):
+                 fused_collide: bool = False, fused_move: bool = False, fused_forces: bool = True,
+                 prefetch_rows: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -278,6 +280,10 @@ class CupyBackend:
         self.density_blocks = int(density_blocks)
         self.fused_collide = bool(fused_collide)
         self.fused_move = bool(fused_move)
+        if prefetch_rows and (not self.fluid_grid or run_list):
+            raise ValueError("prefetch_rows is an option of the fluid grid's nested row loop: not with "
+                             "fluid_grid=False or run_list")
+        self.prefetch_rows = bool(prefetch_rows)
         # forces_move writes the moved particles to the reorder's second buffers: none without reorder.
         self.fused_forces = bool(fused_forces) and self.reorder
         if not 0 <= int(pair_list) <= 256:
@@ -514,6 +520,7 @@ class CupyBackend:
         return {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs, "SPH_PACKED": self.packed,
                 "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
                 "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
+                "SPH_PREFETCH_ROWS": self.prefetch_rows,
                 "SPH_FORCES_MIN_BLOCKS": self.forces_blocks, "SPH_DENSITY_MIN_BLOCKS": self.density_blocks,
                 "SPH_PAIR_CAPACITY": self.pair_list,
                 "SPH_PAIR_SHORT": self.pair_short, "SPH_PAIR_GROUP": 4 if self.pair_vector else 1,

@@ -506,6 +506,38 @@ SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* 
     const int slab = y_hi - y_lo + 1;
     int count = 0;
 #endif
+#if SPH_PREFETCH_ROWS && !SPH_RUN_LIST
+    // The rows within reach, one at a time: next_row moves (z, y) to the next row whose cells come within
+    // reach and loads its run [begin, end); the run after is loaded before the current one is walked.
+    int z = z_lo, y = y_lo;
+    auto next_row = [&](int& begin, int& end) -> bool {
+        for (; z <= z_hi; ++z, y = y_lo) {
+            const T gap_z = cell_gap(fz, z, g.nz);
+            const T left_z = reach2 - gap_z * gap_z;
+            for (; y <= y_hi; ++y) {
+                const T gap_y = cell_gap(fy, y, g.ny);
+                const T half_width2 = left_z - gap_y * gap_y;
+                if (!(half_width2 > T(0))) continue;
+                const T half_width = sph_positive_sqrt(half_width2);
+                const int row = g.nx * (y + g.ny * z);
+                begin = start[row + clamped_cell(fx - half_width, g.nx)];
+                end = start[row + clamped_cell(fx + half_width, g.nx) + 1];
+                ++y;
+                return true;
+            }
+        }
+        return false;
+    };
+    int begin = 0, end = 0;
+    bool more = next_row(begin, end);
+    while (more) {
+        int next_begin = 0, next_end = 0;
+        more = next_row(next_begin, next_end);
+        for (int k = begin; k < end; ++k) visit_candidate<MODE>(pos, order, indirect, k, xi, yi, zi, radius2, body);
+        begin = next_begin;
+        end = next_end;
+    }
+#else
     for (int z = z_lo; z <= z_hi; ++z) {
         const T gap_z = cell_gap(fz, z, g.nz);
         const T left_z = reach2 - gap_z * gap_z;
@@ -541,6 +573,7 @@ SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* 
 #if SPH_RUN_LIST
     walk_runs<MODE>(runs, count, pos, order, indirect, xi, yi, zi, radius2, body);
 #endif
+#endif  // SPH_PREFETCH_ROWS
 }
 
 // The loop as the kernels call it: specialised for direct and indirect rows (SPH_DIRECT_LOOP), or one loop.

@@ -75,6 +75,13 @@
 #ifndef SPH_FAST_SQRT
 #define SPH_FAST_SQRT 0
 #endif
+// SPH_PREFETCH_ROWS 1: the fluid grid's pruned loop loads the next row's first and last slot from the start
+//                table before it walks the current row's candidates, so that those two loads wait behind the
+//                walk instead of in front of it (the same rows and candidates, in the same order); 0: each
+//                row's loads, then its walk.
+#ifndef SPH_PREFETCH_ROWS
+#define SPH_PREFETCH_ROWS 0
+#endif
 // SPH_FAST_ROWS  1: the fluid grid's row half-widths from the approximate reciprocal square root (float32,
 //                CUDA); its error, ~1e-6 cell, is far inside the loop's margin. 0: IEEE sqrt.
 #ifndef SPH_FAST_ROWS
