@@ -258,6 +258,22 @@ def test_bounding_box_is_the_particles_box_whatever_their_count(make_backend, n,
     lo, hi = finite[0].astype(np.float32).astype(float), finite[1].astype(np.float32).astype(float)
     np.testing.assert_array_equal(np.array(table.origin), lo.astype(backend.dtype).astype(float))
     assert tuple(table.dims) == tuple((np.floor((hi - lo) / table.cell_size) + 1).astype(int))
+    # hash_count and scatter_to_cells take groups of four particles too: every particle counted and placed once,
+    # in its cell (the reorder then gathered whole rows).
+    from backends.numpy_ref import cell_coordinates, cell_hash
+
+    used = int(backend.to_numpy(workspace.table_used)[0])
+    start = backend.to_numpy(workspace.cell_start)[:used]
+    ids = backend.to_numpy(state.id)
+    assert start[-1] == n and sorted(ids.tolist()) == list(range(n))
+    rows = backend.to_numpy(state.position)
+    np.testing.assert_array_equal(rows, x[ids].astype(backend.dtype))
+    finite_rows = ~np.isnan(rows).any(axis=1)
+    table32 = dataclasses.replace(table, origin=tuple(np.array(table.origin, dtype=backend.dtype)),
+                                  cell_size=backend.dtype.type(table.cell_size))
+    hashes = cell_hash(cell_coordinates(rows[finite_rows], table32), table32)
+    slots = np.flatnonzero(finite_rows)
+    assert np.all((start[hashes] <= slots) & (slots < start[hashes + 1]))
 
 
 @pytest.mark.parametrize("table_cells", [0.5, 4.0])

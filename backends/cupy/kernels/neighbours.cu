@@ -181,22 +181,52 @@ __global__ void clear_table(int* SPH_RESTRICT table, int n, const int* SPH_RESTR
     for (long long k = first; k < used && k < first + 4; ++k) table[k] = 0;
 }
 
+// The positions of group g, particles 4 g .. 4 g + 3 (fewer in the last group): v[SPH_STRIDE * p + a] is
+// coordinate a of particle 4 g + p. A whole group of a 16-byte aligned array comes as three or four vector
+// loads, as in bounding_box; returns the group's particle count.
 template <typename T>
-__global__ void hash_count(const T* SPH_RESTRICT pos, int n, const T* SPH_RESTRICT grid_box, int* SPH_RESTRICT table) {
-    const long long i = SPH_THREAD_INDEX;
-    if (i >= n) return;
-    const GridSpec<T> grid = load_grid(grid_box);
-    atomicAdd(table + cell_hash(pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], grid) + 1, 1);
+SPH_INLINE int load_group(const T* SPH_RESTRICT pos, long long g, int n, T v[4 * SPH_STRIDE]) {
+    const long long first = 4 * g;
+    const int count = n - first < 4 ? static_cast<int>(n - first) : 4;
+    if (count == 4 && (reinterpret_cast<unsigned long long>(pos) & 15) == 0) {
+#pragma unroll
+        for (int q = 0; q < SPH_STRIDE; ++q) {
+            sph_load4(pos + 4 * SPH_STRIDE * g + 4 * q, v[4 * q], v[4 * q + 1], v[4 * q + 2], v[4 * q + 3]);
+        }
+        return 4;
+    }
+    for (int p = 0; p < count; ++p) {
+        for (int a = 0; a < SPH_STRIDE; ++a) v[SPH_STRIDE * p + a] = pos[SPH_STRIDE * (first + p) + a];
+    }
+    return count;
 }
 
+// One thread per group of four particles (n / 4 rounded up): table[hash(x_i) + 1] += 1.
+template <typename T>
+__global__ void hash_count(const T* SPH_RESTRICT pos, int n, const T* SPH_RESTRICT grid_box, int* SPH_RESTRICT table) {
+    const long long g = SPH_THREAD_INDEX;
+    if (4 * g >= n) return;
+    const GridSpec<T> grid = load_grid(grid_box);
+    T v[4 * SPH_STRIDE];
+    const int count = load_group(pos, g, n, v);
+    for (int p = 0; p < count; ++p) {
+        atomicAdd(table + cell_hash(v[SPH_STRIDE * p], v[SPH_STRIDE * p + 1], v[SPH_STRIDE * p + 2], grid) + 1, 1);
+    }
+}
+
+// One thread per group of four particles: each particle takes slot table[hash + 1]++ (atomic).
 template <typename T>
 __global__ void scatter_to_cells(const T* SPH_RESTRICT pos, int n, const T* SPH_RESTRICT grid_box,
                                  int* SPH_RESTRICT table, int* SPH_RESTRICT slots) {
-    const long long i = SPH_THREAD_INDEX;
-    if (i >= n) return;
+    const long long g = SPH_THREAD_INDEX;
+    if (4 * g >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);
-    const int c = cell_hash(pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], grid);
-    slots[atomicAdd(table + c + 1, 1)] = static_cast<int>(i);
+    T v[4 * SPH_STRIDE];
+    const int count = load_group(pos, g, n, v);
+    for (int p = 0; p < count; ++p) {
+        const int c = cell_hash(v[SPH_STRIDE * p], v[SPH_STRIDE * p + 1], v[SPH_STRIDE * p + 2], grid);
+        slots[atomicAdd(table + c + 1, 1)] = static_cast<int>(4 * g + p);
+    }
 }
 
 // gather = 1: pos/vel/id -> pos_out/vel_out/id_out in sorted order (order untouched);
