@@ -233,9 +233,10 @@ def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
 @pytest.mark.parametrize("n", [1, 3, 4, 4001, 4002, 4003, 70_001])
 @pytest.mark.parametrize("dtype, packed", [("float32", False), ("float32", True), ("float64", False)])
 def test_bounding_box_is_the_particles_box_whatever_their_count(make_backend, n, dtype, packed):
-    """bounding_box reads groups of four particles as vector loads and the n % 4 left one by one: the fluid's
-    grid starts at the particles' minimum and ends at the cell of their maximum, NaN coordinates skipped
-    (a corner that only a tail particle holds, and a NaN row, are placed among the groups and the tail)."""
+    """The fluid's grid starts at the particles' minimum and ends at the cell of their maximum, NaN coordinates
+    skipped, for counts around multiples of four and of the block (a corner that only the last particle
+    holds, one in the first rows, a NaN row; a vectorised reading of the positions, tried in round 5, had a
+    tail of n % 4 particles), and the counting sort places every particle once, in its cell."""
     from sph.solver import Grid, Parameters
 
     rng = np.random.default_rng(n)
@@ -258,8 +259,7 @@ def test_bounding_box_is_the_particles_box_whatever_their_count(make_backend, n,
     lo, hi = finite[0].astype(np.float32).astype(float), finite[1].astype(np.float32).astype(float)
     np.testing.assert_array_equal(np.array(table.origin), lo.astype(backend.dtype).astype(float))
     assert tuple(table.dims) == tuple((np.floor((hi - lo) / table.cell_size) + 1).astype(int))
-    # hash_count and scatter_to_cells take groups of four particles too: every particle counted and placed once,
-    # in its cell (the reorder then gathered whole rows).
+    # Every particle counted and placed once, in its cell (the reorder then gathered whole rows).
     from backends.numpy_ref import cell_coordinates, cell_hash
 
     used = int(backend.to_numpy(workspace.table_used)[0])

@@ -585,10 +585,9 @@ class CupyBackend:
             # Launched over the table's capacity (a captured graph keeps its launch sizes); the kernels read
             # from table_used how much of it this step's grid covers.
             k("clear_table", -(-table.shape[0] // 4), table, table.shape[0], w.table_used)
-            groups = -(-n // 4)  # hash_count and scatter_to_cells: a thread per four particles
-            k("hash_count", groups, x, n, g, table)
+            k("hash_count", n, x, n, g, table)
             self._exclusive_scan(k, table, table, w.tile_sums, w.table_used)
-            k("scatter_to_cells", groups, x, n, g, table, w.slots)
+            k("scatter_to_cells", n, x, n, g, table, w.slots)
             if self.reorder:
                 k("reorder_by_cell", n, w.slots, table, n, g, 1, x, v, state.id,
                   w.spare_position, w.spare_velocity, w.spare_id, w.order)

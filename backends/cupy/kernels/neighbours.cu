@@ -37,39 +37,19 @@ SPH_INLINE float key_float(int key) { return sph_int_as_float(key >= 0 ? key : k
 // bounds[0..2] = min over particles of x, y, z, bounds[3..5] = max, as float keys (rounded to float: the box
 // need not be exact, cell_coordinate clamps whatever lies outside the grid into its edge cells). NaN
 // coordinates are skipped. Grid-stride loop over any number of threads, in blocks of at most 1024; fit_grid
-// resets `bounds` after use. Each thread reads whole groups of four particles (4 x SPH_STRIDE values, 16-byte
-// aligned: three or four vector loads), then the n % 4 particles left one by one (all of them one by one if
-// the array is not 16-byte aligned): one 4-byte load per coordinate at a stride of 12 bytes left the pass at
-// a third of the memory's bandwidth (docs/performance.md, round 5).
-template <typename T>
-SPH_INLINE void widen_box(float lower[3], float upper[3], int a, T value) {
-    const float x = static_cast<float>(value);
-    if (x < lower[a]) lower[a] = x;  // NaN fails both tests
-    if (x > upper[a]) upper[a] = x;
-}
-
+// resets `bounds` after use.
 template <typename T>
 __global__ void bounding_box(const T* SPH_RESTRICT pos, int n, int* SPH_RESTRICT bounds) {
     float lower[3] = {SPH_FLOAT_MAX, SPH_FLOAT_MAX, SPH_FLOAT_MAX};
     float upper[3] = {-SPH_FLOAT_MAX, -SPH_FLOAT_MAX, -SPH_FLOAT_MAX};
     const long long stride = static_cast<long long>(gridDim.x) * blockDim.x;
-    const bool aligned = (reinterpret_cast<unsigned long long>(pos) & 15) == 0;
-    const long long groups = aligned ? n / 4 : 0;
-    for (long long g = SPH_THREAD_INDEX; g < groups; g += stride) {
-        T v[4 * SPH_STRIDE];
+    for (long long i = SPH_THREAD_INDEX; i < n; i += stride) {
 #pragma unroll
-        for (int q = 0; q < SPH_STRIDE; ++q) {
-            sph_load4(pos + 4 * SPH_STRIDE * g + 4 * q, v[4 * q], v[4 * q + 1], v[4 * q + 2], v[4 * q + 3]);
+        for (int a = 0; a < 3; ++a) {
+            const float x = static_cast<float>(pos[SPH_STRIDE * i + a]);
+            if (x < lower[a]) lower[a] = x;  // NaN fails both tests
+            if (x > upper[a]) upper[a] = x;
         }
-#pragma unroll
-        for (int particle = 0; particle < 4; ++particle) {
-#pragma unroll
-            for (int a = 0; a < 3; ++a) widen_box(lower, upper, a, v[SPH_STRIDE * particle + a]);
-        }
-    }
-    for (long long i = 4 * groups + SPH_THREAD_INDEX; i < n; i += stride) {
-#pragma unroll
-        for (int a = 0; a < 3; ++a) widen_box(lower, upper, a, pos[SPH_STRIDE * i + a]);
     }
 #ifdef __CUDACC__
     // The block's minimum and maximum (butterfly shuffles in each warp, then the warps' results through
@@ -181,52 +161,22 @@ __global__ void clear_table(int* SPH_RESTRICT table, int n, const int* SPH_RESTR
     for (long long k = first; k < used && k < first + 4; ++k) table[k] = 0;
 }
 
-// The positions of group g, particles 4 g .. 4 g + 3 (fewer in the last group): v[SPH_STRIDE * p + a] is
-// coordinate a of particle 4 g + p. A whole group of a 16-byte aligned array comes as three or four vector
-// loads, as in bounding_box; returns the group's particle count.
-template <typename T>
-SPH_INLINE int load_group(const T* SPH_RESTRICT pos, long long g, int n, T v[4 * SPH_STRIDE]) {
-    const long long first = 4 * g;
-    const int count = n - first < 4 ? static_cast<int>(n - first) : 4;
-    if (count == 4 && (reinterpret_cast<unsigned long long>(pos) & 15) == 0) {
-#pragma unroll
-        for (int q = 0; q < SPH_STRIDE; ++q) {
-            sph_load4(pos + 4 * SPH_STRIDE * g + 4 * q, v[4 * q], v[4 * q + 1], v[4 * q + 2], v[4 * q + 3]);
-        }
-        return 4;
-    }
-    for (int p = 0; p < count; ++p) {
-        for (int a = 0; a < SPH_STRIDE; ++a) v[SPH_STRIDE * p + a] = pos[SPH_STRIDE * (first + p) + a];
-    }
-    return count;
-}
-
-// One thread per group of four particles (n / 4 rounded up): table[hash(x_i) + 1] += 1.
 template <typename T>
 __global__ void hash_count(const T* SPH_RESTRICT pos, int n, const T* SPH_RESTRICT grid_box, int* SPH_RESTRICT table) {
-    const long long g = SPH_THREAD_INDEX;
-    if (4 * g >= n) return;
+    const long long i = SPH_THREAD_INDEX;
+    if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);
-    T v[4 * SPH_STRIDE];
-    const int count = load_group(pos, g, n, v);
-    for (int p = 0; p < count; ++p) {
-        atomicAdd(table + cell_hash(v[SPH_STRIDE * p], v[SPH_STRIDE * p + 1], v[SPH_STRIDE * p + 2], grid) + 1, 1);
-    }
+    atomicAdd(table + cell_hash(pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], grid) + 1, 1);
 }
 
-// One thread per group of four particles: each particle takes slot table[hash + 1]++ (atomic).
 template <typename T>
 __global__ void scatter_to_cells(const T* SPH_RESTRICT pos, int n, const T* SPH_RESTRICT grid_box,
                                  int* SPH_RESTRICT table, int* SPH_RESTRICT slots) {
-    const long long g = SPH_THREAD_INDEX;
-    if (4 * g >= n) return;
+    const long long i = SPH_THREAD_INDEX;
+    if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);
-    T v[4 * SPH_STRIDE];
-    const int count = load_group(pos, g, n, v);
-    for (int p = 0; p < count; ++p) {
-        const int c = cell_hash(v[SPH_STRIDE * p], v[SPH_STRIDE * p + 1], v[SPH_STRIDE * p + 2], grid);
-        slots[atomicAdd(table + c + 1, 1)] = static_cast<int>(4 * g + p);
-    }
+    const int c = cell_hash(pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], grid);
+    slots[atomicAdd(table + c + 1, 1)] = static_cast<int>(i);
 }
 
 // gather = 1: pos/vel/id -> pos_out/vel_out/id_out in sorted order (order untouched);
