@@ -75,6 +75,12 @@
 #ifndef SPH_FAST_SQRT
 #define SPH_FAST_SQRT 0
 #endif
+// SPH_RSQRT_FTZ  1: the approximate reciprocal square roots of SPH_FAST_SQRT and SPH_FAST_ROWS as the bare
+//                hardware instruction (flush-to-zero), without rsqrtf's handling of denormal arguments;
+//                0: rsqrtf.
+#ifndef SPH_RSQRT_FTZ
+#define SPH_RSQRT_FTZ 0
+#endif
 // SPH_PREFETCH_ROWS 1: the fluid grid's pruned loop loads the next row's first and last slot from the start
 //                table before it walks the current row's candidates, so that those two loads wait behind the
 //                walk instead of in front of it (the same rows and candidates, in the same order); 0: each
@@ -189,13 +195,30 @@ SPH_INLINE void sph_store4(T* p, T x, T y, T z, T w) { p[0] = x; p[1] = y; p[2] 
 SPH_INLINE double sph_distance(double r2) { return sph_sqrt(r2); }
 // sqrt(w2) for w2 > 0: exact, or under SPH_FAST_ROWS (float32, CUDA) w2 times its approximate rsqrt.
 SPH_INLINE double sph_positive_sqrt(double w2) { return sph_sqrt(w2); }
+// The approximate reciprocal square root: rsqrtf, or under SPH_RSQRT_FTZ the hardware's instruction alone
+// (PTX rsqrt.approx.ftz.f32): rsqrtf without flush-to-zero also scales a denormal argument around it, six
+// more instructions per call in the SASS, for arguments below 1.2e-38 that the callers here never give it
+// (they test r2 against that bound instead of against 0). For normal arguments the two are the same bits.
+#if SPH_RSQRT_FTZ && defined(__CUDACC__)
+SPH_INLINE float sph_rsqrt(float x) {
+    float y;
+    asm("rsqrt.approx.ftz.f32 %0, %1;" : "=f"(y) : "f"(x));
+    return y;
+}
+#define SPH_SMALLEST_R2 1.17549435e-38f  // FLT_MIN: below it the flushed argument would give infinity
+#elif defined(__CUDACC__)
+SPH_INLINE float sph_rsqrt(float x) { return rsqrtf(x); }
+#define SPH_SMALLEST_R2 0.0f
+#endif
 #if SPH_FAST_ROWS && defined(__CUDACC__)
-SPH_INLINE float sph_positive_sqrt(float w2) { return w2 * rsqrtf(w2); }
+// (A denormal w2 would give an infinite half-width under SPH_RSQRT_FTZ: the whole row, a superset of the
+// candidates, whose neighbours and their order are the same.)
+SPH_INLINE float sph_positive_sqrt(float w2) { return w2 * sph_rsqrt(w2); }
 #else
 SPH_INLINE float sph_positive_sqrt(float w2) { return sph_sqrt(w2); }
 #endif
 #if SPH_FAST_SQRT && defined(__CUDACC__)
-SPH_INLINE float sph_distance(float r2) { return r2 > 0.0f ? r2 * rsqrtf(r2) : 0.0f; }
+SPH_INLINE float sph_distance(float r2) { return r2 > SPH_SMALLEST_R2 ? r2 * sph_rsqrt(r2) : 0.0f; }
 #else
 SPH_INLINE float sph_distance(float r2) { return sph_sqrt(r2); }
 #endif
