@@ -8,14 +8,23 @@ may allocate a few registers differently; the occupancy a count allows is what m
 65 536 registers per SM / (registers x threads per block) blocks.
 
     python tools/kernel_registers.py "" "pair_list=0" "density_blocks=6" [--kernels density_pressure,forces,forces_move]
+
+With --sass it also disassembles the sm_90 binary (cuobjdump and nvdisasm: on the PATH, or from the
+nvidia-cuda-cuobjdump and nvidia-cuda-nvdisasm wheels, `pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm`)
+and prints each kernel's static instruction count: the length of its machine code, not the instructions a
+particle executes, but a change that removes instructions from the inner loops shows there.
 """
 
 from __future__ import annotations
 
 import argparse
 import ctypes
+import os
 import re
+import shutil
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +55,11 @@ def parse_options(text: str) -> dict:
 
 def report(library, options: dict, dtype=np.float32, kernel_id: int = 0) -> dict[str, tuple[int, int, int]]:
     """kernel name -> (registers, stack frame bytes, spill store bytes)."""
+    return compile_report(library, options, dtype, kernel_id)[0]
+
+
+def compile_report(library, options: dict, dtype=np.float32, kernel_id: int = 0):
+    """(report's table, the sm_90 binary) for one configuration."""
     from backends.cupy import CupyBackend
 
     class NoDevice:
@@ -63,6 +77,12 @@ def report(library, options: dict, dtype=np.float32, kernel_id: int = 0) -> dict
     library.nvrtcGetProgramLogSize(program, ctypes.byref(size))
     log = ctypes.create_string_buffer(max(size.value, 1))
     library.nvrtcGetProgramLog(program, log)
+    binary = b""
+    if result == 0:
+        library.nvrtcGetCUBINSize(program, ctypes.byref(size))
+        cubin = ctypes.create_string_buffer(size.value)
+        library.nvrtcGetCUBIN(program, cubin)
+        binary = cubin.raw
     library.nvrtcDestroyProgram(ctypes.byref(program))
     if result != 0:
         raise SystemExit(f"NVRTC refused the program for {options}:\n{log.value.decode()[:3000]}")
@@ -76,22 +96,61 @@ def report(library, options: dict, dtype=np.float32, kernel_id: int = 0) -> dict
         elif (match := USED.search(line)) and name:
             kernels[name] = (int(match.group(1)), frame[0], frame[1])
             name = None
-    return kernels
+    return kernels, binary
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("configurations", nargs="*", default=[""])
     parser.add_argument("--kernels", default="density_pressure,forces,forces_move")
+    parser.add_argument("--sass", action="store_true", help="also the static SASS instruction count per kernel")
     args = parser.parse_args(argv)
     library = nvrtc()
     wanted = [k for k in args.kernels.split(",") if k]
     for text in args.configurations or [""]:
-        kernels = report(library, parse_options(text))
+        kernels, binary = compile_report(library, parse_options(text))
+        lengths = sass_lengths(binary) if args.sass else {}
         cells = [f"{k} {kernels[k][0]} registers" + (f" ({kernels[k][2]} B spilled)" if kernels[k][2] else "")
-                 for k in wanted if k in kernels]
+                 + (f", {lengths[k]} instructions" if k in lengths else "") for k in wanted if k in kernels]
         print(f"{text or 'defaults'}: " + ", ".join(cells))
     return 0
+
+
+def _nvidia_tool(name: str) -> str | None:
+    """A CUDA binary tool on the PATH, or in one of the nvidia-* wheels (nvidia/cu*/bin)."""
+    found = shutil.which(name)
+    if found:
+        return found
+    try:
+        import nvidia
+    except ImportError:
+        return None
+    for folder in nvidia.__path__:
+        for path in sorted(Path(folder).glob(f"*/bin/{name}")):
+            return str(path)
+    return None
+
+
+def sass_lengths(cubin: bytes) -> dict[str, int]:
+    """kernel name -> static SASS instructions, from cuobjdump -sass of the sm_90 binary."""
+    cuobjdump, nvdisasm = _nvidia_tool("cuobjdump"), _nvidia_tool("nvdisasm")
+    if cuobjdump is None or nvdisasm is None:
+        raise SystemExit("--sass needs cuobjdump and nvdisasm: pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm")
+    for tool in (cuobjdump, nvdisasm):
+        if not os.access(tool, os.X_OK):
+            os.chmod(tool, 0o755)  # wheels may unpack them without the executable bit
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "program.cubin"
+        path.write_bytes(cubin)
+        environment = {**os.environ, "PATH": f"{Path(nvdisasm).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+        text = subprocess.run([cuobjdump, "-sass", str(path)], capture_output=True, text=True, check=True,
+                              env=environment).stdout
+    lengths = {}
+    for block in re.split(r"\n\s+Function : ", text)[1:]:
+        name = re.match(r"_Z\d+(\w+?)I|_Z\d+(\w+)", block)
+        kernel = name.group(1) or name.group(2)
+        lengths[kernel] = len(re.findall(r"/\*[0-9a-f]{4,}\*/\s+[^;]+;", block))
+    return lengths
 
 
 if __name__ == "__main__":
