@@ -845,12 +845,12 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
 @pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0}, {"density_blocks": 0},
                                     {"fused_collide": True, "fused_forces": False},
                                     {"fused_move": True, "fused_forces": False}, {"fused_forces": False},
-                                    {"prefetch_rows": True}, {"rsqrt_ftz": True}, {"direct_loop": True}],
+                                    {"prefetch_rows": True}, {"ftz_approx": True}, {"direct_loop": True}],
                          ids=lambda o: next(iter(o)))
 def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
     """On the fluid grid the block size, the launch bounds of forces and density, terrain and walls (and the
-    integration, and the forces) in one kernel, loading the next row's run early, the bare rsqrt instruction
-    (the same bits as rsqrtf for every r^2 above 1.2e-38 m^2) and the approximate row widths (whose error is
+    integration, and the forces) in one kernel, loading the next row's run early, the flush-to-zero approximate
+    rsqrt and division (the same bits for normal operands: r^2 above 1.2e-38 m^2) and the approximate row widths (whose error is
     far inside the loop's margin) change how the loop runs, not which candidates it visits or in what order:
     bit for bit the same results. The loop specialised for reordered data is other machine code, where the
     GPU compiler may fuse a multiply-add differently: there within sph compare's 6-step bounds."""

@@ -75,7 +75,7 @@ CONFIGURATIONS = {
     "int32-pairs": {"pair_short": False},
     "pair-vector": {"pair_vector": True},
     "prefetch-rows": {"prefetch_rows": True},
-    "rsqrt-ftz": {"rsqrt_ftz": True},
+    "ftz-approx": {"ftz_approx": True},
     "no-launch-bounds": {"density_blocks": 0, "forces_blocks": 0},
     "packed": {"packed": True},
     "run-list": {"run_list": True, "fast_rows": False},

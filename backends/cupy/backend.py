@@ -49,8 +49,9 @@ density_pressure; 0: none), ``pair_vector`` (off: the 16-bit list written and re
 steps, +0.7 % for 8 bytes per particle), ``fused_collide`` (off: terrain and walls in one kernel) and
 ``fused_move`` (off: integrate, terrain and walls in one kernel, the move_particles stage), both outdone by
 fused_forces, and ``prefetch_rows`` (off, slower: the pruned loop loads the next row's run before walking the
-current one); not yet measured: ``rsqrt_ftz`` (off: the approximate reciprocal square roots of fast_sqrt and
-fast_rows as the bare hardware instruction, without rsqrtf's handling of denormal arguments).
+current one); not yet measured: ``ftz_approx`` (off: the approximate reciprocal square roots of fast_sqrt and
+fast_rows and fast_math's division in their flush-to-zero forms, without the compiler's handling of denormal
+operands around them).
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
@@ -235,7 +236,7 @@ class CupyBackend:
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = True, forces_blocks: int = 5,
                  pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 6,
                  fused_collide: bool = False, fused_move: bool = False, fused_forces: bool = True,
-                 prefetch_rows: bool = False, rsqrt_ftz: bool = False, device=None):
+                 prefetch_rows: bool = False, ftz_approx: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -285,7 +286,7 @@ class CupyBackend:
             raise ValueError("prefetch_rows is an option of the fluid grid's nested row loop: not with "
                              "fluid_grid=False or run_list")
         self.prefetch_rows = bool(prefetch_rows)
-        self.rsqrt_ftz = bool(rsqrt_ftz) and self.fast_math  # a fast-math option, as fast_sqrt
+        self.ftz_approx = bool(ftz_approx) and self.fast_math  # a fast-math option, as fast_sqrt
         # forces_move writes the moved particles to the reorder's second buffers: none without reorder.
         self.fused_forces = bool(fused_forces) and self.reorder
         if not 0 <= int(pair_list) <= 256:
@@ -522,7 +523,7 @@ class CupyBackend:
         return {"SPH_FAST_MATH": self.fast_math, "SPH_FLAT_RUNS": self.flat_runs, "SPH_PACKED": self.packed,
                 "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
                 "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
-                "SPH_PREFETCH_ROWS": self.prefetch_rows, "SPH_RSQRT_FTZ": self.rsqrt_ftz,
+                "SPH_PREFETCH_ROWS": self.prefetch_rows, "SPH_FTZ_APPROX": self.ftz_approx,
                 "SPH_FORCES_MIN_BLOCKS": self.forces_blocks, "SPH_DENSITY_MIN_BLOCKS": self.density_blocks,
                 "SPH_PAIR_CAPACITY": self.pair_list,
                 "SPH_PAIR_SHORT": self.pair_short, "SPH_PAIR_GROUP": 4 if self.pair_vector else 1,

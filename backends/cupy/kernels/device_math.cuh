@@ -75,11 +75,12 @@
 #ifndef SPH_FAST_SQRT
 #define SPH_FAST_SQRT 0
 #endif
-// SPH_RSQRT_FTZ  1: the approximate reciprocal square roots of SPH_FAST_SQRT and SPH_FAST_ROWS as the bare
-//                hardware instruction (flush-to-zero), without rsqrtf's handling of denormal arguments;
-//                0: rsqrtf.
-#ifndef SPH_RSQRT_FTZ
-#define SPH_RSQRT_FTZ 0
+// SPH_FTZ_APPROX 1: the approximate reciprocal square roots of SPH_FAST_SQRT and SPH_FAST_ROWS and the fast
+//                division of SPH_FAST_MATH in their flush-to-zero PTX forms (rsqrt.approx.ftz.f32,
+//                div.approx.ftz.f32), without the compiler's handling of denormal operands around them (the
+//                same bits for normal operands and results); 0: rsqrtf and __fdividef.
+#ifndef SPH_FTZ_APPROX
+#define SPH_FTZ_APPROX 0
 #endif
 // SPH_PREFETCH_ROWS 1: the fluid grid's pruned loop loads the next row's first and last slot from the start
 //                table before it walks the current row's candidates, so that those two loads wait behind the
@@ -195,11 +196,12 @@ SPH_INLINE void sph_store4(T* p, T x, T y, T z, T w) { p[0] = x; p[1] = y; p[2] 
 SPH_INLINE double sph_distance(double r2) { return sph_sqrt(r2); }
 // sqrt(w2) for w2 > 0: exact, or under SPH_FAST_ROWS (float32, CUDA) w2 times its approximate rsqrt.
 SPH_INLINE double sph_positive_sqrt(double w2) { return sph_sqrt(w2); }
-// The approximate reciprocal square root: rsqrtf, or under SPH_RSQRT_FTZ the hardware's instruction alone
-// (PTX rsqrt.approx.ftz.f32): rsqrtf without flush-to-zero also scales a denormal argument around it, six
-// more instructions per call in the SASS, for arguments below 1.2e-38 that the callers here never give it
-// (they test r2 against that bound instead of against 0). For normal arguments the two are the same bits.
-#if SPH_RSQRT_FTZ && defined(__CUDACC__)
+// The approximate reciprocal square root: rsqrtf, or under SPH_FTZ_APPROX the flush-to-zero form of the
+// same PTX instruction (rsqrt.approx.ftz.f32): without flush-to-zero the compiler wraps the hardware's
+// instruction in a scaling of denormal arguments, six more SASS instructions per call, for arguments below
+// 1.2e-38 that the callers here never give it (the distance tests r2 against that bound instead of 0). For
+// normal arguments both give the same bits.
+#if SPH_FTZ_APPROX && defined(__CUDACC__)
 SPH_INLINE float sph_rsqrt(float x) {
     float y;
     asm("rsqrt.approx.ftz.f32 %0, %1;" : "=f"(y) : "f"(x));
@@ -211,7 +213,7 @@ SPH_INLINE float sph_rsqrt(float x) { return rsqrtf(x); }
 #define SPH_SMALLEST_R2 0.0f
 #endif
 #if SPH_FAST_ROWS && defined(__CUDACC__)
-// (A denormal w2 would give an infinite half-width under SPH_RSQRT_FTZ: the whole row, a superset of the
+// (A denormal w2 would give an infinite half-width under SPH_FTZ_APPROX: the whole row, a superset of the
 // candidates, whose neighbours and their order are the same.)
 SPH_INLINE float sph_positive_sqrt(float w2) { return w2 * sph_rsqrt(w2); }
 #else
@@ -225,7 +227,15 @@ SPH_INLINE float sph_distance(float r2) { return sph_sqrt(r2); }
 
 // a / b: exact, or the fast float32 division under SPH_FAST_MATH.
 SPH_INLINE double sph_div(double a, double b) { return a / b; }
-#if SPH_FAST_MATH
+#if SPH_FAST_MATH && SPH_FTZ_APPROX && defined(__CUDACC__)
+// __fdividef is div.approx.f32; its flush-to-zero form drops the scaling of denormal operands (three SASS
+// instructions per call: the divisors here are densities and q >= 1, the dividends far from 1e-38).
+SPH_INLINE float sph_div(float a, float b) {
+    float y;
+    asm("div.approx.ftz.f32 %0, %1, %2;" : "=f"(y) : "f"(a), "f"(b));
+    return y;
+}
+#elif SPH_FAST_MATH
 SPH_INLINE float sph_div(float a, float b) { return __fdividef(a, b); }
 #else
 SPH_INLINE float sph_div(float a, float b) { return a / b; }
