@@ -222,6 +222,9 @@ def _restore(solver: Solver, snapshot: dict, step: int, sim_time: float) -> None
     """Put the saved values back into the state's own buffers (a captured graph keeps pointing at them)."""
     for name, saved in snapshot.items():
         getattr(solver.state, name)[...] = saved
+    forget = getattr(solver.backend, "positions_changed", None)
+    if callable(forget):  # the GPU backend may hold the box of the positions just overwritten
+        forget(solver.state)
     solver.state.step, solver.state.time = step, sim_time
 
 

@@ -655,6 +655,51 @@ def test_fused_forces_is_forces_then_move_bit_for_bit(make_backend, packed, with
     np.testing.assert_allclose(fused.position, reference.position, rtol=0, atol=2e-5)
 
 
+@pytest.mark.parametrize("dtype, packed", [("float32", False), ("float32", True), ("float64", False)])
+def test_box_in_move_hands_the_moved_box_to_the_next_grid(make_backend, cases_dir, dtype, packed):
+    """With box_in_move, forces_move leaves the moved particles' box per block and tags it with their array;
+    the next build_grid lays the grid over that box instead of reading the positions again: the same grid
+    and results as without it, step after step (graphs replayed). The tagged box is what the grid uses (a
+    planted box moves the grid), and a change of the positions by another stage, by an upload or by the
+    caller (positions_changed) makes the next grid read the positions again."""
+    case = small_case(cases_dir, "sphere_on_terrain.toml")
+    host = stirred(case, seed=31)
+    runs = []
+    for box_in_move in (False, True):
+        backend = make_backend(dtype, packed=packed, box_in_move=box_in_move)
+        solver = Solver(case, backend, state=host)
+        solver.advance(5)
+        runs.append((backend, solver))
+    (plain, plain_solver), (taking, solver) = runs
+    assert_bit_for_bit(by_id(taking, solver.state), by_id(plain, plain_solver.state))
+    w = solver.workspace
+    tag = taking.to_numpy(w.box_tag).astype(np.int64) & 0xFFFFFFFF
+    address = taking.device.pointer(taking._arrays(solver.state)[0])
+    assert tag[0] + (tag[1] << 32) == address  # the box of the positions the state now holds
+    grid_of = lambda: (taking.build_grid(solver.state, solver.grid, w), taking.table_grid(w))[1]
+    true_grid = (plain.build_grid(plain_solver.state, plain_solver.grid, plain_solver.workspace),
+                 plain.table_grid(plain_solver.workspace))[1]
+    # A planted box (the domain's lower corner to the particles' upper one) is what the next grid uses.
+    x = taking.to_numpy(solver.state.position).astype(np.float64)
+    planted = np.tile(np.concatenate([np.array(case.domain.min) + 1e-6, x.max(axis=0)]), w.box_blocks)
+    w.box_partials[...] = taking.xp.asarray(planted.astype(taking.dtype))
+    assert grid_of().origin[0] < true_grid.origin[0] - 10 * true_grid.cell_size
+    # After build_grid the rows are in the other buffers: the tag names none of them, the positions are read.
+    assert grid_of() == true_grid
+    # Positions changed by another stage, by the caller, or a new upload: the tag is forgotten.
+    for change in ("move_particles", "caller", "upload"):
+        solver.advance(1)  # forces_move tags its box again
+        assert taking.to_numpy(w.box_tag).any()
+        if change == "move_particles":
+            params = dataclasses.replace(solver.params, dt=0.0)  # moves nothing, but runs in place
+            taking.move_particles(solver.state, params, solver.terrain)
+        elif change == "caller":
+            taking.positions_changed(solver.state)
+        else:
+            taking.upload(host)
+        assert not taking.to_numpy(w.box_tag).any()
+
+
 # --------------------------------------------------------------------------------------------------------
 # Graph replay.
 
@@ -845,7 +890,8 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
 @pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0}, {"density_blocks": 0},
                                     {"fused_collide": True, "fused_forces": False},
                                     {"fused_move": True, "fused_forces": False}, {"fused_forces": False},
-                                    {"prefetch_rows": True}, {"ftz_approx": True}, {"direct_loop": True}],
+                                    {"prefetch_rows": True}, {"ftz_approx": True}, {"box_in_move": True},
+                                    {"direct_loop": True}],
                          ids=lambda o: next(iter(o)))
 def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
     """On the fluid grid the block size, the launch bounds of forces and density, terrain and walls (and the

@@ -51,7 +51,8 @@ steps, +0.7 % for 8 bytes per particle), ``fused_collide`` (off: terrain and wal
 fused_forces, and ``prefetch_rows`` (off, slower: the pruned loop loads the next row's run before walking the
 current one); not yet measured: ``ftz_approx`` (off: the approximate reciprocal square roots of fast_sqrt and
 fast_rows and fast_math's division in their flush-to-zero forms, without the compiler's handling of denormal
-operands around them).
+operands around them), ``box_in_move`` (off: forces_move also takes the moved particles' box per block, and
+the next step's bounding_box reduces those boxes instead of the positions).
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
@@ -101,6 +102,10 @@ class Workspace:
     bounds:      (6,) int32, the particles' box as float keys (neighbours.cu bounding_box), fluid_grid only
     table_used:  (1,) int32, the entries of cell_start this step's grid uses (nx ny nz + 1): written by fit_grid
                  every step with fluid_grid, else once by the host; clear_table and the scan stop there
+    box_partials: (6 x blocks,) the box of the particles that forces_move moved, per block of its launch
+                 (lower x y z, upper x y z), with ``box_in_move``; (6,) placeholder otherwise
+    box_tag:     (2,) int32, the address of the position array box_partials describe, 0 for none (cells.cuh
+                 box_tag_is): forces_move sets it, the host clears it when positions change otherwise
     capacity:    cells the table holds (cell_start has capacity + 1 entries): the domain grid's cell count,
                  or with fluid_grid max(table_cells x N, 4096)
     fit_cell:    smallest cell of the fluid's grid, R / subdivision (m)
@@ -130,6 +135,9 @@ class Workspace:
     grid_box: Any = None
     bounds: Any = None
     table_used: Any = None
+    box_partials: Any = None
+    box_tag: Any = None
+    box_blocks: int = 0
     capacity: int = 0
     fit_cell: float = 0.0
     domain_box: tuple = ()
@@ -236,7 +244,7 @@ class CupyBackend:
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = True, forces_blocks: int = 5,
                  pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 6,
                  fused_collide: bool = False, fused_move: bool = False, fused_forces: bool = True,
-                 prefetch_rows: bool = False, ftz_approx: bool = False, device=None):
+                 prefetch_rows: bool = False, ftz_approx: bool = False, box_in_move: bool = False, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -289,6 +297,10 @@ class CupyBackend:
         self.ftz_approx = bool(ftz_approx) and self.fast_math  # a fast-math option, as fast_sqrt
         # forces_move writes the moved particles to the reorder's second buffers: none without reorder.
         self.fused_forces = bool(fused_forces) and self.reorder
+        # The moved particles' box comes from forces_move: the fluid grid's box, with the fused last stage.
+        self.box_in_move = bool(box_in_move) and self.fluid_grid and self.fused_forces
+        # Workspaces whose box_tag may be set, by id (a Workspace compares by value, so it cannot be hashed).
+        self._box_workspaces: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
         if not 0 <= int(pair_list) <= 256:
             raise ValueError(f"pair_list must be 0 (no list) or a capacity of 1 to 256 neighbours, got {pair_list}")
         self.pair_list = int(pair_list)
@@ -345,6 +357,8 @@ class CupyBackend:
                     packed[:, :3] = arrays[vector]
                     packed[:, 3] = arrays[scalar]
                     arrays[vector], arrays[scalar] = packed[:, :3], packed[:, 3]
+            if self.box_in_move:  # new arrays may take the memory of those a box was tagged with
+                self.positions_changed()
             return host.replace(**arrays)
 
     def _packed_base(self, view, column: int):
@@ -412,6 +426,9 @@ class CupyBackend:
                 grid_box=xp.array(np.array([*grid.origin, grid.cell_size, *grid.dims], dtype=self.dtype)),
                 bounds=xp.zeros(6, dtype=np.int32),
                 table_used=xp.array(np.array([capacity + 1], dtype=np.int32)),
+                box_partials=xp.zeros(6 * max(1, self._box_blocks(count)), dtype=self.dtype),
+                box_tag=xp.zeros(2, dtype=np.int32),
+                box_blocks=self._box_blocks(count),
                 capacity=capacity,
                 fit_cell=params.support_radius / self.subdivision,
                 domain_box=(tuple(params.domain_min), tuple(params.domain_max)),
@@ -420,6 +437,8 @@ class CupyBackend:
             )
             if self.fluid_grid:
                 self._kernels()("clear_bounds", 1, workspace.bounds)
+            if self.box_in_move:
+                self._box_workspaces[id(workspace)] = workspace
             if self.reorder:
                 columns = 4 if self.packed else 3
                 workspace.spare_position = xp.zeros((count, columns), dtype=self.dtype)
@@ -437,6 +456,19 @@ class CupyBackend:
             workspace.boundary_psi = xp.array(psi, copy=True)
             workspace.boundary_start = xp.array(start, copy=True)
         return workspace
+
+    def _box_blocks(self, count: int) -> int:
+        """Blocks of forces_move for ``count`` particles when it takes the box (box_in_move), else 0."""
+        return -(-count // self.block) if self.box_in_move else 0
+
+    def positions_changed(self, state: ParticleState | None = None) -> None:
+        """Forget the box that forces_move took (box_in_move): the next build_grid reads the positions again.
+        The stages that move particles in place call it; so must code that writes into a state's position
+        array between steps (sph bench's restore does). Without it the next grid would be laid over the old
+        box: still the right neighbours (the grid's edge cells reach to infinity), but other rounding."""
+        with self.device.context():
+            for workspace in list(self._box_workspaces.values()):
+                workspace.box_tag.fill(0)
 
     def _fluid_capacity(self, count: int) -> int:
         """Cells of the fluid grid's table for ``count`` particles: table_cells per particle, at least 4096."""
@@ -582,7 +614,7 @@ class CupyBackend:
             if self.fluid_grid:
                 # The particles' box, then the grid over it: both on the device, so a captured graph refits
                 # the grid at every replayed step. A grid-stride loop of at most 2^18 threads.
-                k("bounding_box", min(n, 1 << 18), x, n, w.bounds)
+                k("bounding_box", min(n, 1 << 18), x, n, w.bounds, w.box_partials, w.box_blocks, w.box_tag)
                 lower, upper = w.domain_box
                 k("fit_grid", 1, w.bounds, *lower, *upper, w.fit_cell, w.capacity, g, w.table_used)
             # Launched over the table's capacity (a captured graph keeps its launch sizes); the kernels read
@@ -651,7 +683,8 @@ class CupyBackend:
         with self.device.context():
             k("forces_move", state.count, *self._force_inputs(state, params, w), state.acceleration, params.dt,
               int(terrain is not None), *self._terrain_args_or_placeholders(terrain, state),
-              *params.domain_min, *params.domain_max, -params.wall_restitution, w.spare_position, w.spare_velocity)
+              *params.domain_min, *params.domain_max, -params.wall_restitution, w.spare_position, w.spare_velocity,
+              int(self.box_in_move), w.box_partials, w.box_tag)
         self._pairs_owner = None  # the particles moved
         self._swap_moved(state, w, x, v)
 
@@ -673,8 +706,10 @@ class CupyBackend:
 
     def _moving(self, state: ParticleState):
         """What a stage that moves the particles needs: the kernels, N, and the position and velocity arrays.
-        The pair list of the last density pass no longer applies."""
+        The pair list of the last density pass, and a box that forces_move took, no longer apply."""
         self._pairs_owner = None
+        if self.box_in_move:
+            self.positions_changed(state)
         self._note(state)
         x, v, _, _ = self._arrays(state)
         return self._kernels(), state.count, x, v

@@ -603,3 +603,60 @@ SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* 
 #else
 #define SPH_FOR_EACH_FLUID_NEIGHBOUR SPH_FOR_EACH_NEIGHBOUR
 #endif
+
+// ---- The particles' box, which the fluid grid is laid over: neighbours.cu bounding_box takes it from the
+// positions, or (box_in_move) sph.cu forces_move from the particles it has just moved, block by block.
+#define SPH_FLOAT_MAX 3.402823466e38f
+
+// Widens [lower, upper] along axis a to take x (a coordinate rounded to float). NaN fails both tests.
+SPH_INLINE void widen_box(float lower[3], float upper[3], int a, float x) {
+    if (x < lower[a]) lower[a] = x;
+    if (x > upper[a]) upper[a] = x;
+}
+
+#ifdef __CUDACC__
+// The minimum of lower[3] and the maximum of upper[3] over the threads of the block (butterfly shuffles in
+// each warp, then the warps' results through shared memory); true for the thread that then holds them,
+// thread 0. Every thread of the block must call it.
+SPH_INLINE bool reduce_box_over_block(float lower[3], float upper[3]) {
+    __shared__ float warp_bounds[6][32];
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, warps = (blockDim.x + 31) >> 5;
+#pragma unroll
+    for (int a = 0; a < 3; ++a) {
+        for (int offset = 16; offset > 0; offset >>= 1) {
+            lower[a] = fminf(lower[a], __shfl_xor_sync(0xffffffffu, lower[a], offset));
+            upper[a] = fmaxf(upper[a], __shfl_xor_sync(0xffffffffu, upper[a], offset));
+        }
+        if (lane == 0) {
+            warp_bounds[a][warp] = lower[a];
+            warp_bounds[3 + a][warp] = upper[a];
+        }
+    }
+    __syncthreads();
+    if (warp != 0) return false;
+#pragma unroll
+    for (int a = 0; a < 3; ++a) {
+        lower[a] = lane < warps ? warp_bounds[a][lane] : SPH_FLOAT_MAX;
+        upper[a] = lane < warps ? warp_bounds[3 + a][lane] : -SPH_FLOAT_MAX;
+        for (int offset = 16; offset > 0; offset >>= 1) {
+            lower[a] = fminf(lower[a], __shfl_xor_sync(0xffffffffu, lower[a], offset));
+            upper[a] = fmaxf(upper[a], __shfl_xor_sync(0xffffffffu, upper[a], offset));
+        }
+    }
+    return lane == 0;
+}
+#endif
+
+// The tag of the moved particles' box (box_in_move): the two halves of the address of the position array
+// whose box forces_move left in its per-block boxes, or 0 for none. The host clears it whenever positions
+// change some other way (CupyBackend.positions_changed).
+SPH_INLINE bool box_tag_is(const int* SPH_RESTRICT tag, const void* array) {
+    const unsigned long long address = reinterpret_cast<unsigned long long>(array);
+    return address != 0ull && tag[0] == static_cast<int>(address & 0xffffffffull) &&
+           tag[1] == static_cast<int>(address >> 32);
+}
+SPH_INLINE void set_box_tag(int* SPH_RESTRICT tag, const void* array) {
+    const unsigned long long address = reinterpret_cast<unsigned long long>(array);
+    tag[0] = static_cast<int>(address & 0xffffffffull);
+    tag[1] = static_cast<int>(address >> 32);
+}

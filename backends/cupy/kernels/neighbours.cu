@@ -32,54 +32,38 @@ SPH_INLINE int float_key(float value) {
 }
 SPH_INLINE float key_float(int key) { return sph_int_as_float(key >= 0 ? key : key ^ 0x7fffffff); }
 
-#define SPH_FLOAT_MAX 3.402823466e38f
-
 // bounds[0..2] = min over particles of x, y, z, bounds[3..5] = max, as float keys (rounded to float: the box
 // need not be exact, cell_coordinate clamps whatever lies outside the grid into its edge cells). NaN
-// coordinates are skipped. Grid-stride loop over any number of threads, in blocks of at most 1024; fit_grid
-// resets `bounds` after use.
+// coordinates are skipped. Grid-stride loop over any number of threads, in blocks of at most 1024; the
+// block's box first (cells.cuh reduce_box_over_block), then one atomic per block and bound: the atomics on
+// six addresses were the kernel's cost when each warp made its own (docs/performance.md, round 5). fit_grid
+// resets `bounds` after use. With box_in_move, when box_tag names `pos`, forces_move has left the box of
+// these very positions in `partial_count` per-block boxes (box_partials, 6 values each: lower x y z, upper
+// x y z): those are reduced instead of the N positions (the same minima and maxima, so the same box).
 template <typename T>
-__global__ void bounding_box(const T* SPH_RESTRICT pos, int n, int* SPH_RESTRICT bounds) {
+__global__ void bounding_box(const T* SPH_RESTRICT pos, int n, int* SPH_RESTRICT bounds,
+                             const T* SPH_RESTRICT box_partials, int partial_count, const int* SPH_RESTRICT box_tag) {
     float lower[3] = {SPH_FLOAT_MAX, SPH_FLOAT_MAX, SPH_FLOAT_MAX};
     float upper[3] = {-SPH_FLOAT_MAX, -SPH_FLOAT_MAX, -SPH_FLOAT_MAX};
     const long long stride = static_cast<long long>(gridDim.x) * blockDim.x;
-    for (long long i = SPH_THREAD_INDEX; i < n; i += stride) {
+    if (box_tag_is(box_tag, pos)) {
+        for (long long b = SPH_THREAD_INDEX; b < partial_count; b += stride) {
 #pragma unroll
-        for (int a = 0; a < 3; ++a) {
-            const float x = static_cast<float>(pos[SPH_STRIDE * i + a]);
-            if (x < lower[a]) lower[a] = x;  // NaN fails both tests
-            if (x > upper[a]) upper[a] = x;
+            for (int a = 0; a < 3; ++a) {
+                const float low = static_cast<float>(box_partials[6 * b + a]);
+                const float high = static_cast<float>(box_partials[6 * b + 3 + a]);
+                if (low < lower[a]) lower[a] = low;    // an empty block's box is (+max, -max): no change
+                if (high > upper[a]) upper[a] = high;
+            }
+        }
+    } else {
+        for (long long i = SPH_THREAD_INDEX; i < n; i += stride) {
+#pragma unroll
+            for (int a = 0; a < 3; ++a) widen_box(lower, upper, a, static_cast<float>(pos[SPH_STRIDE * i + a]));
         }
     }
 #ifdef __CUDACC__
-    // The block's minimum and maximum (butterfly shuffles in each warp, then the warps' results through
-    // shared memory), then one atomic per block and bound: the atomics on six addresses were the kernel's
-    // cost when each warp made its own (docs/performance.md, round 5).
-    __shared__ float warp_bounds[6][32];
-    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, warps = (blockDim.x + 31) >> 5;
-#pragma unroll
-    for (int a = 0; a < 3; ++a) {
-        for (int offset = 16; offset > 0; offset >>= 1) {
-            lower[a] = fminf(lower[a], __shfl_xor_sync(0xffffffffu, lower[a], offset));
-            upper[a] = fmaxf(upper[a], __shfl_xor_sync(0xffffffffu, upper[a], offset));
-        }
-        if (lane == 0) {
-            warp_bounds[a][warp] = lower[a];
-            warp_bounds[3 + a][warp] = upper[a];
-        }
-    }
-    __syncthreads();
-    if (warp != 0) return;
-#pragma unroll
-    for (int a = 0; a < 3; ++a) {
-        lower[a] = lane < warps ? warp_bounds[a][lane] : SPH_FLOAT_MAX;
-        upper[a] = lane < warps ? warp_bounds[3 + a][lane] : -SPH_FLOAT_MAX;
-        for (int offset = 16; offset > 0; offset >>= 1) {
-            lower[a] = fminf(lower[a], __shfl_xor_sync(0xffffffffu, lower[a], offset));
-            upper[a] = fmaxf(upper[a], __shfl_xor_sync(0xffffffffu, upper[a], offset));
-        }
-    }
-    if (lane != 0) return;
+    if (!reduce_box_over_block(lower, upper)) return;
 #endif
     for (int a = 0; a < 3; ++a) {
         atomicMin(bounds + a, float_key(lower[a]));

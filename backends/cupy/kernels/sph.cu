@@ -342,27 +342,64 @@ __global__ void integrate_collide(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, cons
 // do. The neighbours' positions and velocities are still being read by other threads, so the moved particle
 // goes to the second set of buffers (pos_out, vel_out; with SPH_PACKED the rows keep density and pressure),
 // which the host then makes the state's. One launch and one pass over the particles instead of four.
+// take_box (the box_in_move option): each block also writes the box of the positions it has just written to
+// box_partials[6 b .. 6 b + 5] (lower x y z, upper x y z; (+max, -max) for none), and box_tag names pos_out,
+// so that the next step's bounding_box reduces these gridDim.x boxes instead of reading every position again;
+// without it box_tag is cleared.
 template <typename T, int K>
 __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT acceleration, T dt, int terrain,
                                               TERRAIN_PARAMS(T), WALL_PARAMS(T), T* SPH_RESTRICT pos_out,
-                                              T* SPH_RESTRICT vel_out) {
+                                              T* SPH_RESTRICT vel_out, int take_box, T* SPH_RESTRICT box_partials,
+                                              int* SPH_RESTRICT box_tag) {
     const long long i = SPH_THREAD_INDEX;
-    if (i >= n) return;
-    T a[3];
-    particle_acceleration<T, K>(FORCE_ARGS, i, a);
+    float lower[3] = {SPH_FLOAT_MAX, SPH_FLOAT_MAX, SPH_FLOAT_MAX};
+    float upper[3] = {-SPH_FLOAT_MAX, -SPH_FLOAT_MAX, -SPH_FLOAT_MAX};
+    if (i < n) {
+        T a[3];
+        particle_acceleration<T, K>(FORCE_ARGS, i, a);
 #pragma unroll
-    for (int c = 0; c < 3; ++c) {
-        acceleration[3 * i + c] = a[c];
-        const T v = vel[SPH_STRIDE * i + c] + dt * a[c];
-        vel_out[SPH_STRIDE * i + c] = v;
-        pos_out[SPH_STRIDE * i + c] = pos[SPH_STRIDE * i + c] + dt * v;
-    }
+        for (int c = 0; c < 3; ++c) {
+            acceleration[3 * i + c] = a[c];
+            const T v = vel[SPH_STRIDE * i + c] + dt * a[c];
+            vel_out[SPH_STRIDE * i + c] = v;
+            pos_out[SPH_STRIDE * i + c] = pos[SPH_STRIDE * i + c] + dt * v;
+        }
 #if SPH_PACKED
-    pos_out[4 * i + 3] = pos[4 * i + 3];
-    vel_out[4 * i + 3] = vel[4 * i + 3];
+        pos_out[4 * i + 3] = pos[4 * i + 3];
+        vel_out[4 * i + 3] = vel[4 * i + 3];
 #endif
-    if (terrain) {
-        terrain_contact(pos_out, vel_out, i, TERRAIN_ARGS);
+        if (terrain) {
+            terrain_contact(pos_out, vel_out, i, TERRAIN_ARGS);
+        }
+        box_walls(pos_out, vel_out, i, WALL_ARGS);
+        if (take_box) {
+#pragma unroll
+            for (int c = 0; c < 3; ++c) widen_box(lower, upper, c, static_cast<float>(pos_out[SPH_STRIDE * i + c]));
+        }
     }
-    box_walls(pos_out, vel_out, i, WALL_ARGS);
+    if (i == 0) {
+        if (take_box) set_box_tag(box_tag, pos_out);
+        else box_tag[0] = box_tag[1] = 0;
+    }
+    if (!take_box) return;  // the same for every thread of the launch
+    T* const box = box_partials + 6 * static_cast<long long>(blockIdx.x);
+#ifdef __CUDACC__
+    if (!reduce_box_over_block(lower, upper)) return;
+    for (int c = 0; c < 3; ++c) {
+        box[c] = T(lower[c]);
+        box[3 + c] = T(upper[c]);
+    }
+#else
+    // The emulation runs a block's threads one after another: thread 0 opens the block's box, each widens it.
+    if (threadIdx.x == 0) {
+        for (int c = 0; c < 3; ++c) {
+            box[c] = T(SPH_FLOAT_MAX);
+            box[3 + c] = T(-SPH_FLOAT_MAX);
+        }
+    }
+    for (int c = 0; c < 3; ++c) {
+        if (T(lower[c]) < box[c]) box[c] = T(lower[c]);
+        if (T(upper[c]) > box[3 + c]) box[3 + c] = T(upper[c]);
+    }
+#endif
 }
