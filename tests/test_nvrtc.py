@@ -76,6 +76,7 @@ CONFIGURATIONS = {
     "pair-vector": {"pair_vector": True},
     "prefetch-rows": {"prefetch_rows": True},
     "ftz-approx": {"ftz_approx": True},
+    "box-in-move": {"box_in_move": True},
     "no-launch-bounds": {"density_blocks": 0, "forces_blocks": 0},
     "packed": {"packed": True},
     "run-list": {"run_list": True, "fast_rows": False},

@@ -556,6 +556,7 @@ class CupyBackend:
                 "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
                 "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
                 "SPH_PREFETCH_ROWS": self.prefetch_rows, "SPH_FTZ_APPROX": self.ftz_approx,
+                "SPH_BOX_IN_MOVE": self.box_in_move,
                 "SPH_FORCES_MIN_BLOCKS": self.forces_blocks, "SPH_DENSITY_MIN_BLOCKS": self.density_blocks,
                 "SPH_PAIR_CAPACITY": self.pair_list,
                 "SPH_PAIR_SHORT": self.pair_short, "SPH_PAIR_GROUP": 4 if self.pair_vector else 1,

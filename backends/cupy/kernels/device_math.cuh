@@ -82,6 +82,11 @@
 #ifndef SPH_FTZ_APPROX
 #define SPH_FTZ_APPROX 0
 #endif
+// SPH_BOX_IN_MOVE 1: forces_move also writes the moved particles' box, block by block, for the next step's
+//                bounding_box (sph.cu); 0: that code is not compiled.
+#ifndef SPH_BOX_IN_MOVE
+#define SPH_BOX_IN_MOVE 0
+#endif
 // SPH_PREFETCH_ROWS 1: the fluid grid's pruned loop loads the next row's first and last slot from the start
 //                table before it walks the current row's candidates, so that those two loads wait behind the
 //                walk instead of in front of it (the same rows and candidates, in the same order); 0: each

@@ -46,7 +46,7 @@ __global__ void bounding_box(const T* SPH_RESTRICT pos, int n, int* SPH_RESTRICT
     float lower[3] = {SPH_FLOAT_MAX, SPH_FLOAT_MAX, SPH_FLOAT_MAX};
     float upper[3] = {-SPH_FLOAT_MAX, -SPH_FLOAT_MAX, -SPH_FLOAT_MAX};
     const long long stride = static_cast<long long>(gridDim.x) * blockDim.x;
-    if (box_tag_is(box_tag, pos)) {
+    if (SPH_BOX_IN_MOVE && box_tag_is(box_tag, pos)) {
         for (long long b = SPH_THREAD_INDEX; b < partial_count; b += stride) {
 #pragma unroll
             for (int a = 0; a < 3; ++a) {

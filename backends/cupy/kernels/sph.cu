@@ -342,7 +342,7 @@ __global__ void integrate_collide(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, cons
 // do. The neighbours' positions and velocities are still being read by other threads, so the moved particle
 // goes to the second set of buffers (pos_out, vel_out; with SPH_PACKED the rows keep density and pressure),
 // which the host then makes the state's. One launch and one pass over the particles instead of four.
-// take_box (the box_in_move option): each block also writes the box of the positions it has just written to
+// take_box (the box_in_move option, compiled in by SPH_BOX_IN_MOVE): each block also writes the box of the positions it has just written to
 // box_partials[6 b .. 6 b + 5] (lower x y z, upper x y z; (+max, -max) for none), and box_tag names pos_out,
 // so that the next step's bounding_box reduces these gridDim.x boxes instead of reading every position again;
 // without it box_tag is cleared.
@@ -352,9 +352,16 @@ __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT a
                                               T* SPH_RESTRICT vel_out, int take_box, T* SPH_RESTRICT box_partials,
                                               int* SPH_RESTRICT box_tag) {
     const long long i = SPH_THREAD_INDEX;
+#if SPH_BOX_IN_MOVE
+    // Every thread of a block takes part in the block's box, so none returns early.
     float lower[3] = {SPH_FLOAT_MAX, SPH_FLOAT_MAX, SPH_FLOAT_MAX};
     float upper[3] = {-SPH_FLOAT_MAX, -SPH_FLOAT_MAX, -SPH_FLOAT_MAX};
     if (i < n) {
+#else
+    // (Compiled out without box_in_move: its code cost forces_move two registers spilled at forces_blocks 5.)
+    if (i >= n) return;
+    {
+#endif
         T a[3];
         particle_acceleration<T, K>(FORCE_ARGS, i, a);
 #pragma unroll
@@ -372,11 +379,14 @@ __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT a
             terrain_contact(pos_out, vel_out, i, TERRAIN_ARGS);
         }
         box_walls(pos_out, vel_out, i, WALL_ARGS);
+#if SPH_BOX_IN_MOVE
         if (take_box) {
 #pragma unroll
             for (int c = 0; c < 3; ++c) widen_box(lower, upper, c, static_cast<float>(pos_out[SPH_STRIDE * i + c]));
         }
+#endif
     }
+#if SPH_BOX_IN_MOVE
     if (i == 0) {
         if (take_box) set_box_tag(box_tag, pos_out);
         else box_tag[0] = box_tag[1] = 0;
@@ -402,4 +412,9 @@ __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT a
         if (T(upper[c]) > box[3 + c]) box[3 + c] = T(upper[c]);
     }
 #endif
+#else
+    (void)take_box;  // the host passes 0 and never sets box_tag
+    (void)box_partials;
+    (void)box_tag;
+#endif  // SPH_BOX_IN_MOVE
 }
