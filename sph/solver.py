@@ -10,6 +10,9 @@ One step (Shapovalova & Forsyuk 2012, sections 2-3; docs/method.md gives every e
 4. ``integrate``: semi-implicit Euler, v += dt a, then x += dt v (7)-(8).
 5. ``collide``: terrain (if any), then the walls of the domain box.
 
+The solver calls 1, 2 and then ``forces_and_move`` for 3-5 (one pass over the particles on the GPU backend;
+``forces``, ``integrate`` and ``collide`` one after another on the reference).
+
 With ``domain.boundary = "particles"`` the walls and the terrain are also lined with fixed boundary
 particles (sph/boundary.py, Akinci et al. 2012): stages 2 and 3 add their terms
 rho_i += sum_b Psi_b W_ib and a_i += -sum_b Psi_b (P_i/rho_i^2) grad W_ib.

@@ -940,9 +940,10 @@ def test_pair_list_gives_the_walks_results(make_backend, cases_dir, capacity, en
 @pytest.mark.parametrize("short", [False, True], ids=["int32", "steps16"])
 def test_forces_uses_the_pair_list_only_right_after_the_density_pass(make_backend, cases_dir, short):
     """The list is the last density pass's: forces reads it (a corrupted list changes the forces) while the
-    rows and positions are that pass's, and walks the cells once build_grid has moved the rows or integrate
-    has moved the positions (the same corruption then changes nothing: the walk's forces, from a backend
-    without a list running the same stages)."""
+    rows and positions are that pass's, and walks the cells once build_grid has moved the rows, or integrate
+    or the step's last stage (forces_and_move, fused or not; with dt = 0, so that the positions stay and only
+    the bookkeeping can tell) has moved the positions: the same corruption then changes nothing (the walk's
+    forces, from a backend without a list running the same stages)."""
     case = small_case(cases_dir, "sphere_in_box.toml")
     host = stirred(case, seed=14)
 
@@ -958,6 +959,9 @@ def test_forces_uses_the_pair_list_only_right_after_the_density_pass(make_backen
             backend.build_grid(state, solver.grid, w)  # same positions, same rows, yet a list no longer trusted
         elif moves == "integrate":
             backend.integrate(state, p)
+        elif moves in ("fused", "separate"):  # the step's last stage, in one kernel or as its stages
+            backend.fused_forces = moves == "fused"
+            backend.forces_and_move(state, dataclasses.replace(p, dt=0.0), w, solver.terrain)
         if listing:
             assert backend.pair_list_current(state, w) == (moves == "none")
         if corrupt:
@@ -969,7 +973,7 @@ def test_forces_uses_the_pair_list_only_right_after_the_density_pass(make_backen
     listed = {"pair_list": 48, "pair_short": short}
     walked, _ = forces_after({"pair_list": 0}, "none", False)
     assert not np.allclose(forces_after(listed, "none", True)[0], walked)
-    for moves in ("build", "integrate"):
+    for moves in ("build", "integrate", "fused", "separate"):
         corrupted, backend = forces_after(listed, moves, True)
         expected, _ = forces_after({"pair_list": 0}, moves, False)
         if "emulated" in backend.device_name():

@@ -138,7 +138,7 @@ def sass_lengths(cubin: bytes) -> dict[str, int]:
         raise SystemExit("--sass needs cuobjdump and nvdisasm: pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm")
     for tool in (cuobjdump, nvdisasm):
         if not os.access(tool, os.X_OK):
-            os.chmod(tool, 0o755)  # wheels may unpack them without the executable bit
+            raise SystemExit(f"{tool} is not executable (chmod +x it)")
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "program.cubin"
         path.write_bytes(cubin)
@@ -147,8 +147,8 @@ def sass_lengths(cubin: bytes) -> dict[str, int]:
                               env=environment).stdout
     lengths = {}
     for block in re.split(r"\n\s+Function : ", text)[1:]:
-        name = re.match(r"_Z\d+(\w+?)I|_Z\d+(\w+)", block)
-        kernel = name.group(1) or name.group(2)
+        length = re.match(r"_Z(\d+)", block)  # Itanium mangling: the name's length, then the name
+        kernel = block[length.end():length.end() + int(length.group(1))]
         lengths[kernel] = len(re.findall(r"/\*[0-9a-f]{4,}\*/\s+[^;]+;", block))
     return lengths
 

@@ -20,9 +20,10 @@ What one step does on the device (kernels in ``kernels/*.cu``; no host transfer,
    exactly the arithmetic of ``sph.terrain.sample`` (a texture's 9-bit filtering weights would not match).
 
 ``repeat`` captures the step as a CUDA graph and replays it: about 10 kernels per step cost one graph launch
-instead of about 10 Python launches. Because the reorder swaps buffers, the pointers a step uses alternate
-between two sets; the graph then holds two steps (captured until the state's arrays are back where they
-started), and an odd remainder is run directly.
+instead of about 10 Python launches. The reorder swaps the state's buffers with the spare ones (and with
+fused_forces the last stage swaps position and velocity back, but not id), so the pointers a step uses
+alternate between two sets; the graph then holds two steps (captured until the state's arrays are back where
+they started), and an odd remainder is run directly.
 
 Options (keyword arguments, for measuring one optimisation at a time, docs/performance.md):
 ``reorder`` (gather particle data by cell each step), ``graphs`` (CUDA graph replay in ``repeat``),
@@ -557,7 +558,10 @@ class CupyBackend:
                 "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
                 "SPH_PREFETCH_ROWS": self.prefetch_rows, "SPH_FTZ_APPROX": self.ftz_approx,
                 "SPH_BOX_IN_MOVE": self.box_in_move,
-                "SPH_FORCES_MIN_BLOCKS": self.forces_blocks, "SPH_DENSITY_MIN_BLOCKS": self.density_blocks,
+                # Launch bounds were measured in float32; in float64 they spill hundreds of bytes per thread
+                # (density 196, forces 464 at the defaults, NVRTC 12.9), so there the compiler chooses.
+                "SPH_FORCES_MIN_BLOCKS": self.forces_blocks if self.dtype == np.float32 else 0,
+                "SPH_DENSITY_MIN_BLOCKS": self.density_blocks if self.dtype == np.float32 else 0,
                 "SPH_PAIR_CAPACITY": self.pair_list,
                 "SPH_PAIR_SHORT": self.pair_short, "SPH_PAIR_GROUP": 4 if self.pair_vector else 1,
                 # 2 ints per run and thread, within 48 KiB of static shared memory per block: 16 runs

@@ -234,7 +234,8 @@ SPH_INLINE float sph_distance(float r2) { return sph_sqrt(r2); }
 SPH_INLINE double sph_div(double a, double b) { return a / b; }
 #if SPH_FAST_MATH && SPH_FTZ_APPROX && defined(__CUDACC__)
 // __fdividef is div.approx.f32; its flush-to-zero form drops the scaling of denormal operands (three SASS
-// instructions per call: the divisors here are densities and q >= 1, the dividends far from 1e-38).
+// instructions per call). The divisors here are densities, max(q, 1) and distances r > 0 (at least 1e-19 m,
+// since r^2 >= FLT_MIN), none denormal.
 SPH_INLINE float sph_div(float a, float b) {
     float y;
     asm("div.approx.ftz.f32 %0, %1, %2;" : "=f"(y) : "f"(a), "f"(b));
