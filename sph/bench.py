@@ -224,7 +224,7 @@ def _restore(solver: Solver, snapshot: dict, step: int, sim_time: float) -> None
         getattr(solver.state, name)[...] = saved
     forget = getattr(solver.backend, "positions_changed", None)
     if callable(forget):  # the GPU backend may hold the box of the positions just overwritten
-        forget(solver.state)
+        forget()
     solver.state.step, solver.state.time = step, sim_time
 
 

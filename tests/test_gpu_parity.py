@@ -628,8 +628,6 @@ def test_fused_forces_is_forces_then_move_bit_for_bit(make_backend, packed, with
     particles to the second buffers: the same acceleration, positions and velocities (and the density and
     pressure the state keeps) as forces and then move_particles, for a dense cloud whose step carries many
     particles under the terrain and beyond the walls; and within rounding of the reference's step."""
-    import dataclasses
-
     from sph.solver import Grid
 
     terrain, params, host = bumpy_terrain_in_a_tight_box(seed=21, dt=1e-3)
@@ -694,7 +692,7 @@ def test_box_in_move_hands_the_moved_box_to_the_next_grid(make_backend, cases_di
             params = dataclasses.replace(solver.params, dt=0.0)  # moves nothing, but runs in place
             taking.move_particles(solver.state, params, solver.terrain)
         elif change == "caller":
-            taking.positions_changed(solver.state)
+            taking.positions_changed()
         else:
             taking.upload(host)
         assert not taking.to_numpy(w.box_tag).any()

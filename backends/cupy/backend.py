@@ -462,7 +462,7 @@ class CupyBackend:
         """Blocks of forces_move for ``count`` particles when it takes the box (box_in_move), else 0."""
         return -(-count // self.block) if self.box_in_move else 0
 
-    def positions_changed(self, state: ParticleState | None = None) -> None:
+    def positions_changed(self) -> None:
         """Forget the box that forces_move took (box_in_move): the next build_grid reads the positions again.
         The stages that move particles in place call it; so must code that writes into a state's position
         array between steps (sph bench's restore does). Without it the next grid would be laid over the old
@@ -714,7 +714,7 @@ class CupyBackend:
         The pair list of the last density pass, and a box that forces_move took, no longer apply."""
         self._pairs_owner = None
         if self.box_in_move:
-            self.positions_changed(state)
+            self.positions_changed()
         self._note(state)
         x, v, _, _ = self._arrays(state)
         return self._kernels(), state.count, x, v
