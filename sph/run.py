@@ -536,13 +536,16 @@ def _check_health(diagnostics: dict, solver: Solver, kept: str = "the last good 
                   since_step: int | None = None) -> None:
     """Stop with a diagnosis when the state is no longer a simulation of a fluid.
 
-    Three signs, any one enough: a non-finite position, velocity or density; a particle outside the domain
+    Four signs, any one enough: a non-finite position, velocity or density; a particle outside the domain
     box; a particle that moves farther than the support radius R in one step (|v| dt > R), which the method
     cannot represent (it would skip its own neighbourhood) and which, with the walls clamping positions, is
-    how an explosion shows while the numbers are still finite. ``kept`` says what stays on disk;
-    ``since_step`` is the step of the last state known to be good.
+    how an explosion shows while the numbers are still finite; on a backend that keeps its cell table for
+    some steps (the GPU's rebuild_every), particles that moved more than R since the table was built.
+    ``kept`` says what stays on disk; ``since_step`` is the step of the last state known to be good.
     """
     params = solver.params
+    overrun = getattr(solver.backend, "search_overrun", None)
+    drifted = bool(overrun(solver.workspace)) if callable(overrun) else False
     limit = params.support_radius / params.dt  # m/s
     bad, out, vmax = diagnostics["non_finite"], diagnostics["out_of_domain"], diagnostics["max_speed"]
     too_fast = 0
@@ -550,7 +553,7 @@ def _check_health(diagnostics: dict, solver: Solver, kept: str = "the last good 
         xp, v = solver.backend.xp, solver.state.velocity
         speed2 = xp.sum(v * v, axis=1)
         too_fast = int(solver.backend.to_numpy(xp.sum(~(speed2 <= limit * limit) & xp.all(xp.isfinite(v), axis=1))))
-    if not (bad or out or too_fast):
+    if not (bad or out or too_fast or drifted):
         return
     count = solver.state.count
     what = []
@@ -561,6 +564,9 @@ def _check_health(diagnostics: dict, solver: Solver, kept: str = "the last good 
     if too_fast:
         what.append(f"{too_fast} of {count} particles faster than support_radius / dt = {limit:.3g} m/s "
                     f"(max speed {vmax:.3g} m/s)")
+    if drifted:
+        what.append(f"particles that moved more than the support radius {params.support_radius:g} m in the "
+                    "steps since the cell table was built (rebuild_every)")
     when = (f"between step {since_step} and step {solver.state.step}" if since_step is not None
             else f"by step {solver.state.step}")
     raise SimulationDiverged(

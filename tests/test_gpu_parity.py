@@ -698,6 +698,122 @@ def test_box_in_move_hands_the_moved_box_to_the_next_grid(make_backend, cases_di
         assert not taking.to_numpy(w.box_tag).any()
 
 
+def fast_cloud(speed: float, seed: int = 41):
+    """2000 particles in a 0.3 m box, R = 0.03 m, moving at ``speed`` m/s in random directions with dt =
+    1 ms, gravity off: each step carries them speed / 30 of R. (grid, params, host state)."""
+    from sph.solver import Grid, Parameters
+
+    rng = np.random.default_rng(seed)
+    lower, upper = np.zeros(3), np.full(3, 0.3)
+    position = rng.uniform(0.02, 0.28, (2000, 3))
+    velocity = rng.normal(size=(2000, 3))
+    velocity *= speed / np.linalg.norm(velocity, axis=1, keepdims=True)
+    params = Parameters(0.0005, 1000.0, 1.0, 0.01, 0.03, "cubic_spline", (0.0, 0.0, 0.0), 1e-3, tuple(lower),
+                        tuple(upper), 0.5)
+    grid = Grid.for_domain(lower, upper, params.support_radius)
+    return grid, params, ParticleState.at_rest(position, velocity, 1000.0)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_kept_table_finds_every_neighbour_after_the_particles_moved(make_backend, dtype):
+    """rebuild_every = 3: the table built at the first step serves two more, its walks reaching as far as
+    forces_move measured the particles to have moved. After each kept step every particle's neighbours
+    (within R, itself included) are exactly a KD-tree's at the current positions; the particles moved by a
+    fifth of R per step, so the same walk without the margin misses some (shown), and the third step builds
+    the table again."""
+    grid, params, host = fast_cloud(speed=6.0)
+    backend = make_backend(dtype, rebuild_every=3)
+    state = backend.upload(host)
+    workspace = backend.allocate(state.count, grid, params)
+    R = params.support_radius
+
+    def neighbour_sets():
+        counts, rows = backend.neighbour_lists(state, grid, workspace, radius=R * (1 - 1e-9), capacity=256)
+        return [set(rows[i, :counts[i]].tolist()) for i in range(state.count)]
+
+    for age in range(3):
+        assert backend.table_kept(state, workspace) == (age > 0)
+        backend.build_grid(state, grid, workspace)
+        if age > 0:
+            x = backend.to_numpy(state.position).astype(np.float64)
+            expected = [set(found) for found in cKDTree(x).query_ball_point(x, R * (1 - 1e-9))]
+            assert neighbour_sets() == expected, f"step {age} after the build"
+            workspace.table_age = 0  # the same walk with no margin
+            assert neighbour_sets() != expected
+            workspace.table_age = age
+        backend.density_pressure(state, params, workspace)
+        backend.forces_and_move(state, params, workspace, None)
+    assert not backend.table_kept(state, workspace)  # three steps on one table: the next builds it
+    assert not backend.search_overrun(workspace)
+
+
+@pytest.mark.parametrize("rebuild_every", [2, 3, 4])
+def test_kept_table_steps_within_rounding_of_a_table_built_every_step(make_backend, cases_dir, rebuild_every):
+    """The terrain case, stirred, in float64 for 9 steps: keeping the table for rebuild_every steps finds the
+    same neighbours, so the states agree to rounding (the sums run in another order) with a table built
+    every step; graph replay (graphs of up to 2 rebuild_every steps) equals direct steps bit for bit."""
+    case = small_case(cases_dir, "sphere_on_terrain.toml")
+    host = stirred(case, seed=43)
+    finals = []
+    for options in ({}, {"rebuild_every": rebuild_every}, {"rebuild_every": rebuild_every, "graphs": False}):
+        backend = make_backend("float64", **options)
+        solver = Solver(case, backend, state=host)
+        solver.advance(5)
+        solver.advance(4)
+        finals.append(by_id(backend, solver.state))
+    every_step, kept, direct = finals
+    assert_bit_for_bit(kept, direct)
+    for name in ("position", "velocity"):
+        np.testing.assert_allclose(getattr(kept, name), getattr(every_step, name), rtol=0, atol=1e-11, err_msg=name)
+    for name in ("density", "pressure", "acceleration"):
+        scale = np.max(np.abs(getattr(every_step, name)))
+        np.testing.assert_allclose(getattr(kept, name), getattr(every_step, name), rtol=0, atol=1e-10 * scale,
+                                   err_msg=name)
+    assert not np.array_equal(kept.density, every_step.density)  # another order of the sums, not the same run
+
+
+def test_kept_table_is_built_again_when_positions_change_otherwise(make_backend, cases_dir):
+    """Only forces_move measures how far the particles move: a stage that moves them in place, the caller's
+    positions_changed (sph bench's restore) and a new upload each make the next build_grid build the table."""
+    case = small_case(cases_dir, "sphere_on_terrain.toml")
+    backend = make_backend("float32", rebuild_every=4)
+    solver = Solver(case, backend, state=stirred(case, seed=44))
+    for change in ("move_particles", "caller", "upload"):
+        solver.advance(1)
+        assert backend.table_kept(solver.state, solver.workspace)
+        if change == "move_particles":
+            backend.move_particles(solver.state, dataclasses.replace(solver.params, dt=0.0), solver.terrain)
+        elif change == "caller":
+            backend.positions_changed()
+        else:
+            backend.upload(solver.host_state())
+        assert not backend.table_kept(solver.state, solver.workspace), change
+
+
+def test_kept_table_beyond_the_support_radius_is_reported(make_backend):
+    """Particles that move more than R between builds (here 1.7 R in one step) cap the walk's reach at 2 R
+    and raise search_overrun once, which the run's health check reports as a blow-up."""
+    grid, params, host = fast_cloud(speed=50.0)
+    backend = make_backend("float32", rebuild_every=2)
+    state = backend.upload(host)
+    workspace = backend.allocate(state.count, grid, params)
+    for _ in range(2):
+        backend.build_grid(state, grid, workspace)
+        backend.density_pressure(state, params, workspace)
+        backend.forces_and_move(state, params, workspace, None)
+    assert backend.search_overrun(workspace)
+    assert not backend.search_overrun(workspace)  # reported once
+
+
+@pytest.mark.parametrize("options", [{"rebuild_every": 5}, {"rebuild_every": 0},
+                                     {"rebuild_every": 2, "fluid_grid": False},
+                                     {"rebuild_every": 2, "reorder": False},
+                                     {"rebuild_every": 2, "fused_forces": False}])
+def test_rebuild_every_out_of_reach_is_refused(make_backend, options):
+    with pytest.raises(ValueError, match="rebuild_every"):
+        make_backend("float32", **options)
+
+
 # --------------------------------------------------------------------------------------------------------
 # Graph replay.
 

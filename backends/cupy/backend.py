@@ -115,6 +115,11 @@ class Workspace:
                  PairWriter), word q of particle row i at q N + i; words = pair_list, or with ``pair_short``
                  pair_list / 2 rounded up (two 16-bit steps per word). (1,) placeholder otherwise
     pair_count:  (N,) int32, each row's number of neighbours, or 2^31 - 1 when they did not fit the list
+    drift:       (SPH_DRIFT_INTS,) int32, the largest displacement of each step since the fluid's table was
+                 built, as float bits, and the overrun flag (cells.cuh table_drift; ``rebuild_every``)
+    table_age:   steps taken since the table was built (forces_move calls), or None when the host does not
+                 know (positions written by other stages or code): the next build_grid then builds it
+    table_state: id of the state whose rows the table lists
     (Whether the list belongs to the state's current rows and positions, so that forces may use it, the
     backend keeps: ``CupyBackend.pair_list_current``.)
     """
@@ -144,6 +149,9 @@ class Workspace:
     domain_box: tuple = ()
     pairs: Any = None
     pair_count: Any = None
+    drift: Any = None
+    table_age: int | None = None
+    table_state: int | None = None
 
     @property
     def boundary_args(self) -> tuple:
@@ -163,6 +171,7 @@ class _GraphEntry:
     steps: int
     owner: Any                      # weakref to the object whose method is the step, or None
     states: list = field(default_factory=list)  # [(weakref to ParticleState, pointer signature)]
+    phase: tuple = ()               # CupyBackend._table_phase at the first captured step
 
     def valid(self, signature) -> bool:
         for reference, pointers in self.states:
@@ -187,6 +196,10 @@ class _CaptureRecord:
         """True when every touched state holds again the buffers it held when first touched."""
         return all(ref() is not None and self.signature(ref()) == pointers for ref, pointers in self.states.values())
 
+
+# cells.cuh SPH_DRIFT_GROUPS and SPH_DRIFT_INTS: steps a table may serve after its own, and the drift array.
+DRIFT_GROUPS = 4
+DRIFT_INTS = DRIFT_GROUPS * 32 * 32 + 1
 
 # int32 indexing: 3 N components of a (N, 3) array and C + 1 table entries must stay below 2^31.
 MAX_PARTICLES = (2**31 - 1) // 3
@@ -245,7 +258,8 @@ class CupyBackend:
                  run_list: bool = False, fast_sqrt: bool = True, fast_rows: bool = True, forces_blocks: int = 5,
                  pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 6,
                  fused_collide: bool = False, fused_move: bool = False, fused_forces: bool = True,
-                 prefetch_rows: bool = False, ftz_approx: bool = False, box_in_move: bool = False, device=None):
+                 prefetch_rows: bool = False, ftz_approx: bool = False, box_in_move: bool = False,
+                 rebuild_every: int = 1, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -300,8 +314,17 @@ class CupyBackend:
         self.fused_forces = bool(fused_forces) and self.reorder
         # The moved particles' box comes from forces_move: the fluid grid's box, with the fused last stage.
         self.box_in_move = bool(box_in_move) and self.fluid_grid and self.fused_forces
-        # Workspaces whose box_tag may be set, by id (a Workspace compares by value, so it cannot be hashed).
-        self._box_workspaces: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+        # Workspaces whose box_tag or table_age positions_changed must reset, by id (a Workspace compares by
+        # value, so it cannot be hashed).
+        self._workspaces: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+        # The fluid's cell table built every rebuild_every steps; the steps between walk it with the margin of
+        # how far the particles have moved since (cells.cuh table_drift), which forces_move measures.
+        if not 1 <= int(rebuild_every) <= DRIFT_GROUPS:
+            raise ValueError(f"rebuild_every must be 1 (every step) to {DRIFT_GROUPS} steps, got {rebuild_every}")
+        if int(rebuild_every) > 1 and not (self.fluid_grid and self.fused_forces):
+            raise ValueError("rebuild_every > 1 needs fluid_grid, reorder and fused_forces (forces_move measures "
+                             "how far the particles moved; the fluid grid's walk reaches that much farther)")
+        self.rebuild_every = int(rebuild_every)
         if not 0 <= int(pair_list) <= 256:
             raise ValueError(f"pair_list must be 0 (no list) or a capacity of 1 to 256 neighbours, got {pair_list}")
         self.pair_list = int(pair_list)
@@ -358,8 +381,9 @@ class CupyBackend:
                     packed[:, :3] = arrays[vector]
                     packed[:, 3] = arrays[scalar]
                     arrays[vector], arrays[scalar] = packed[:, :3], packed[:, 3]
-            if self.box_in_move:  # new arrays may take the memory of those a box was tagged with
-                self.positions_changed()
+            # New arrays may take the memory of those a box was tagged with, and the new state the id of one
+            # whose table a workspace keeps.
+            self.positions_changed()
             return host.replace(**arrays)
 
     def _packed_base(self, view, column: int):
@@ -435,11 +459,11 @@ class CupyBackend:
                 domain_box=(tuple(params.domain_min), tuple(params.domain_max)),
                 pairs=xp.zeros(max(1, self._pair_words(count)), dtype=np.int32),
                 pair_count=xp.zeros(count if self.pair_list else 1, dtype=np.int32),
+                drift=xp.zeros(DRIFT_INTS, dtype=np.int32),
             )
+            self._workspaces[id(workspace)] = workspace
             if self.fluid_grid:
                 self._kernels()("clear_bounds", 1, workspace.bounds)
-            if self.box_in_move:
-                self._box_workspaces[id(workspace)] = workspace
             if self.reorder:
                 columns = 4 if self.packed else 3
                 workspace.spare_position = xp.zeros((count, columns), dtype=self.dtype)
@@ -463,13 +487,17 @@ class CupyBackend:
         return -(-count // self.block) if self.box_in_move else 0
 
     def positions_changed(self) -> None:
-        """Forget the box that forces_move took (box_in_move): the next build_grid reads the positions again.
-        The stages that move particles in place call it; so must code that writes into a state's position
-        array between steps (sph bench's restore does). Without it the next grid would be laid over the old
-        box: still the right neighbours (the grid's edge cells reach to infinity), but other rounding."""
+        """Forget what the host knows of the positions since the last build_grid: the next one builds the cell
+        table anew (rebuild_every: the drift of the positions is measured only by forces_move) and reads the
+        positions for the box (box_in_move: forget the box that forces_move took). The stages that move
+        particles in place call it; so must code that writes into a state's position array between steps
+        (sph bench's restore does). Without it a table kept for rebuild_every would miss neighbours, and the
+        grid of box_in_move would be laid over the old box (the right neighbours, other rounding)."""
         with self.device.context():
-            for workspace in list(self._box_workspaces.values()):
-                workspace.box_tag.fill(0)
+            for workspace in list(self._workspaces.values()):
+                workspace.table_age = None
+                if self.box_in_move:
+                    workspace.box_tag.fill(0)
 
     def _fluid_capacity(self, count: int) -> int:
         """Cells of the fluid grid's table for ``count`` particles: table_cells per particle, at least 4096."""
@@ -557,7 +585,7 @@ class CupyBackend:
                 "SPH_FLUID_GRID": self.fluid_grid, "SPH_RUN_LIST": self.run_list,
                 "SPH_FAST_SQRT": self.fast_sqrt, "SPH_FAST_ROWS": self.fast_rows,
                 "SPH_PREFETCH_ROWS": self.prefetch_rows, "SPH_FTZ_APPROX": self.ftz_approx,
-                "SPH_BOX_IN_MOVE": self.box_in_move,
+                "SPH_BOX_IN_MOVE": self.box_in_move, "SPH_KEEP_TABLE": self.rebuild_every > 1,
                 # Launch bounds were measured in float32; in float64 they spill hundreds of bytes per thread
                 # (density 196, forces 464 at the defaults, NVRTC 12.9), so there the compiler chooses.
                 "SPH_FORCES_MIN_BLOCKS": self.forces_blocks if self.dtype == np.float32 else 0,
@@ -605,12 +633,28 @@ class CupyBackend:
     def _grid_args(grid: Grid):
         return (*grid.origin, grid.cell_size, *grid.dims)
 
+    def table_kept(self, state: ParticleState, workspace: Workspace) -> bool:
+        """True when build_grid may keep the fluid's cell table (rebuild_every): it lists this state's rows,
+        fewer than rebuild_every steps ago, and only forces_move, which measures how far, has moved them."""
+        return self.rebuild_every > 1 and workspace.table_state == id(state) and self._keeps_table(workspace)
+
+    def _keeps_table(self, workspace: Workspace) -> bool:
+        """True when the next build_grid on the state of this workspace's table keeps the table."""
+        return workspace.table_age is not None and workspace.table_age < self.rebuild_every
+
+    def _drift_groups(self, workspace: Workspace) -> int:
+        """How many steps ago the table was built, as the walks' table_drift reads it (0: this step)."""
+        return workspace.table_age or 0
+
     def build_grid(self, state: ParticleState, grid: Grid, workspace: Workspace) -> None:
         self._note(state, workspace)
         k = self._kernels()
         n, w = state.count, workspace
         if not self.fluid_grid and grid != w.grid:
             raise ValueError("build_grid() was given another grid than allocate()")
+        if self.table_kept(state, w):
+            return  # the rows stay where they are; the walks widen by the drift since the build
+        w.table_age, w.table_state = 0, id(state)
         g = w.grid_box
         table = w.cell_start
         self._pairs_owner = None  # the rows move: a pair list of the last density pass no longer applies
@@ -624,7 +668,7 @@ class CupyBackend:
                 k("fit_grid", 1, w.bounds, *lower, *upper, w.fit_cell, w.capacity, g, w.table_used)
             # Launched over the table's capacity (a captured graph keeps its launch sizes); the kernels read
             # from table_used how much of it this step's grid covers.
-            k("clear_table", -(-table.shape[0] // 4), table, table.shape[0], w.table_used)
+            k("clear_table", -(-table.shape[0] // 4), table, table.shape[0], w.table_used, w.drift)
             k("hash_count", n, x, n, g, table)
             self._exclusive_scan(k, table, table, w.tile_sums, w.table_used)
             k("scatter_to_cells", n, x, n, g, table, w.slots)
@@ -656,7 +700,7 @@ class CupyBackend:
             k("density_pressure", n, x, w.order, w.indirect, w.cell_start, n, w.grid_box,
               *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass, params.stiffness,
               params.rest_density, int(params.clamp_negative_pressure), *w.boundary_args, rho, p,
-              w.pairs, w.pair_count)
+              w.pairs, w.pair_count, w.drift, self._drift_groups(w))
         self._pairs_owner = (id(w), self.device.pointer(x)) if self.pair_list else None
 
     def _force_inputs(self, state: ParticleState, params: Parameters, w: Workspace) -> tuple:
@@ -666,7 +710,7 @@ class CupyBackend:
         return (x, v, rho, p, w.order, w.indirect, w.cell_start, state.count, w.grid_box, *self._grid_args(w.grid),
                 R, w.grid.cell_size ** 2, params.particle_mass, params.viscosity * params.particle_mass,
                 g[0], g[1], g[2], _pressure_form(params), *w.boundary_args, w.pairs, w.pair_count,
-                int(self.pair_list_current(state, w)))
+                int(self.pair_list_current(state, w)), w.drift, self._drift_groups(w))
 
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         self._note(state, workspace)
@@ -685,12 +729,17 @@ class CupyBackend:
         k = self._kernels(params)
         w = workspace
         x, v, _, _ = self._arrays(state)
+        # The step after this one may walk the same table (rebuild_every): this step's drift goes to its group.
+        age = w.table_age if self.rebuild_every > 1 and w.table_state == id(state) else None
+        note_group = age if age is not None and age + 1 < self.rebuild_every else -1
         with self.device.context():
             k("forces_move", state.count, *self._force_inputs(state, params, w), state.acceleration, params.dt,
               int(terrain is not None), *self._terrain_args_or_placeholders(terrain, state),
               *params.domain_min, *params.domain_max, -params.wall_restitution, w.spare_position, w.spare_velocity,
-              int(self.box_in_move), w.box_partials, w.box_tag)
+              int(self.box_in_move), w.box_partials, w.box_tag, note_group)
         self._pairs_owner = None  # the particles moved
+        if age is not None:
+            w.table_age = age + 1
         self._swap_moved(state, w, x, v)
 
     def _swap_moved(self, state: ParticleState, w: Workspace, x, v) -> None:
@@ -713,8 +762,7 @@ class CupyBackend:
         """What a stage that moves the particles needs: the kernels, N, and the position and velocity arrays.
         The pair list of the last density pass, and a box that forces_move took, no longer apply."""
         self._pairs_owner = None
-        if self.box_in_move:
-            self.positions_changed()
+        self.positions_changed()
         self._note(state)
         x, v, _, _ = self._arrays(state)
         return self._kernels(), state.count, x, v
@@ -765,8 +813,22 @@ class CupyBackend:
 
     # --- protocol: many steps -----------------------------------------------------------------------------
 
+    @property
+    def step_period(self) -> int:
+        """Steps after which the buffers a step uses and the table schedule come back: a captured graph holds
+        that many (or fewer) steps, so runs of a multiple of it replay graphs only."""
+        return 2 * self.rebuild_every
+
+    def _table_phase(self) -> tuple:
+        """Where each workspace is in its table schedule (rebuild_every): a graph bakes in which steps build
+        the table and which keep it, so it may replay only from the phase it was captured in."""
+        if self.rebuild_every == 1:
+            return ()
+        return tuple(sorted((key, w.table_age, w.table_state) if self._keeps_table(w) else (key, -1, 0)
+                            for key, w in self._workspaces.items()))
+
     def repeat(self, stages, steps: int) -> None:
-        """Run ``stages`` ``steps`` times: by replaying a captured CUDA graph of one or two steps."""
+        """Run ``stages`` ``steps`` times: by replaying a captured CUDA graph of one or more steps."""
         if steps <= 0:
             return
         if not self.graphs:
@@ -800,33 +862,38 @@ class CupyBackend:
         if owner is not None:
             alive = [e for e in alive if e.owner is not None and e.owner() is owner]
         self._graph_cache[key] = alive
+        phase = self._table_phase()
         for entry in alive:
-            if entry.valid(self._signature):
+            if entry.phase == phase and entry.valid(self._signature):
                 return entry
         return None
 
     def _capture(self, stages) -> _GraphEntry:
-        """Capture one step, or two when one step leaves the state in the other set of buffers."""
+        """Capture steps until the state is back in the buffers it started in and the table schedule back in
+        its phase: one step, two when one step leaves the state in the other set of buffers, up to
+        step_period with rebuild_every (a step that keeps the table swaps the buffers once, one that builds
+        it twice)."""
         record = _CaptureRecord(self._signature)
+        phase = self._table_phase()
         self._recording = record
         steps = 0
+        back = False
         with self.device.context():
             self.device.begin_capture()
             try:
-                stages()
-                steps = 1
-                if not record.periodic():
+                while steps < self.step_period and not back:
                     stages()
-                    steps = 2
+                    steps += 1
+                    back = record.periodic() and self._table_phase() == phase
             finally:
                 self._recording = None
                 graph = self.device.end_capture()
-        if not record.periodic():
-            raise RuntimeError("the step does not bring the state's buffers back after two steps; "
+        if not back:
+            raise RuntimeError(f"the step does not bring the state's buffers back after {steps} steps; "
                                "run with graphs=False")
         key, owner = self._graph_key(stages)
         entry = _GraphEntry(graph=graph, steps=steps, owner=weakref.ref(owner) if owner is not None else None,
-                            states=[(ref, pointers) for ref, pointers in record.states.values()])
+                            states=[(ref, pointers) for ref, pointers in record.states.values()], phase=phase)
         entries = self._graph_cache.setdefault(key, [])
         entries.append(entry)
         del entries[:-4]  # both parities, with room to spare
@@ -850,8 +917,21 @@ class CupyBackend:
             counts = xp.zeros(n, dtype=np.int32)
             rows = xp.full((n, max(capacity, 1)), -1, dtype=np.int32)
             k("neighbour_list", n, self._arrays(state)[0], workspace.order, workspace.indirect, workspace.cell_start, n,
-              workspace.grid_box, radius * radius, capacity, counts, rows)
+              workspace.grid_box, radius * radius, capacity, counts, rows, workspace.drift,
+              self._drift_groups(workspace), grid.cell_size)
             return self.to_numpy(counts), self.to_numpy(rows)
+
+    def search_overrun(self, workspace: Workspace) -> bool:
+        """True when, since the last call, a walk over a kept table (rebuild_every) met a drift beyond the
+        support radius and walked only that far, so that neighbours may have been missed: particles moved
+        more than R since the table was built, which the run's health check reports as a blow-up."""
+        if self.rebuild_every == 1:
+            return False
+        with self.device.context():
+            flag = int(self.to_numpy(workspace.drift[-1:])[0])
+            if flag:
+                workspace.drift[-1:] = 0
+        return bool(flag)
 
     def pair_list_overflow(self, workspace: Workspace) -> float | None:
         """Fraction of the particles whose neighbours did not fit the pair list in the last density pass (the

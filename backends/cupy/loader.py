@@ -31,9 +31,10 @@ BOUNDARY = ("T*", "T*", "i*", "i")
 
 # sph.cu FORCE_PARAMS: the inputs of the force sum (positions, velocities, densities, pressures, order, the
 # indirect flag, the cell table, N, the fluid's grid, the domain's grid, R, R^2, m, mu m, gravity, the
-# pressure form, the boundary, the pair list, its count per particle and the flag that it is current).
+# pressure form, the boundary, the pair list, its count per particle and the flag that it is current, the
+# table's drift and how many steps ago it was built: cells.cuh table_drift).
 FORCE_INPUTS = ("T*", "T*", "T*", "T*", "i*", "i", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "T", "T", "i",
-                *BOUNDARY, "i*", "i*", "i")
+                *BOUNDARY, "i*", "i*", "i", "i*", "i")
 
 # sph.cu TERRAIN_PARAMS (height and normal maps, their size, origin and spacing along the two horizontal axes,
 # the three axes, -e and 1 - f) and WALL_PARAMS (the domain box and -e of its walls).
@@ -42,12 +43,13 @@ WALLS = ("T", "T", "T", "T", "T", "T", "T")
 
 # Kernel name -> (source file, template parameters, parameter tokens).
 SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
-    "clear_table": ("neighbours.cu", (), ("i*", "i", "i*")),
+    "clear_table": ("neighbours.cu", (), ("i*", "i", "i*", "i*")),
     "hash_count": ("neighbours.cu", ("T",), ("T*", "i", "T*", "i*")),
     "scatter_to_cells": ("neighbours.cu", ("T",), ("T*", "i", "T*", "i*", "i*")),
     "reorder_by_cell": ("neighbours.cu", ("T",),
                         ("i*", "i*", "i", "T*", "i", "T*", "T*", "i*", "T*", "T*", "i*", "i*")),
-    "neighbour_list": ("neighbours.cu", ("T",), ("T*", "i*", "i", "i*", "i", "T*", "T", "i", "i*", "i*")),
+    "neighbour_list": ("neighbours.cu", ("T",),
+                       ("T*", "i*", "i", "i*", "i", "T*", "T", "i", "i*", "i*", "i*", "i", "T")),
     "bounding_box": ("neighbours.cu", ("T",), ("T*", "i", "i*", "T*", "i", "i*")),
     "clear_bounds": ("neighbours.cu", (), ("i*",)),
     "fit_grid": ("neighbours.cu", ("T",), ("i*", "T", "T", "T", "T", "T", "T", "T", "i", "T*", "i*")),
@@ -56,10 +58,10 @@ SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "scan_tiles": ("scan.cu", (), ("i*", "i", "i*", "i*", "i*")),
     "density_pressure": ("sph.cu", ("T", "K"),
                          ("T*", "i*", "i", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "i", *BOUNDARY, "T*", "T*",
-                          "i*", "i*")),
+                          "i*", "i*", "i*", "i")),
     "forces": ("sph.cu", ("T", "K"), (*FORCE_INPUTS, "T*")),
     "forces_move": ("sph.cu", ("T", "K"), (*FORCE_INPUTS, "T*", "T", "i", *TERRAIN, *WALLS, "T*", "T*",
-                                           "i", "T*", "i*")),
+                                           "i", "T*", "i*", "i")),
     "integrate": ("sph.cu", ("T",), ("T*", "T*", "T*", "i", "T")),
     "collide_box": ("sph.cu", ("T",), ("T*", "T*", "i", *WALLS)),
     "collide_terrain": ("sph.cu", ("T",), ("T*", "T*", "i", *TERRAIN)),

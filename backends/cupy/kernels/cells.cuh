@@ -487,12 +487,15 @@ SPH_INLINE void walk_runs(const int* SPH_RESTRICT runs, int count, const T* SPH_
 template <int MODE, typename T, typename Body>
 SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
                                           const int* SPH_RESTRICT start, const GridSpec<T>& g, T xi, T yi, T zi,
-                                          T radius2, Body body) {
+                                          T radius2, T margin, Body body) {
     const T fx = (xi - g.origin_x) / g.cell_size;
     const T fy = (yi - g.origin_y) / g.cell_size;
     const T fz = (zi - g.origin_z) / g.cell_size;
     const int longest = g.nx > g.ny ? (g.nx > g.nz ? g.nx : g.nz) : (g.ny > g.nz ? g.ny : g.nz);
-    const T reach = sph_sqrt(radius2) / g.cell_size * T(1.00001) + T(0.001) + T(8) * sph_epsilon<T>() * T(longest);
+    // The cells within R, or within R + margin of a table built `margin` ago (table_drift below): the test
+    // r^2 < radius2 stays the same, only the cells visited widen.
+    const T reach = (sph_sqrt(radius2) + margin) / g.cell_size * T(1.00001) + T(0.001) +
+                    T(8) * sph_epsilon<T>() * T(longest);
     const T reach2 = reach * reach;
     const int z_lo = clamped_cell(fz - reach, g.nz), z_hi = clamped_cell(fz + reach, g.nz);
     const int y_lo = clamped_cell(fy - reach, g.ny), y_hi = clamped_cell(fy + reach, g.ny);
@@ -589,20 +592,99 @@ SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* 
 #endif
 
 // The loop over the fluid's own table: the pruned loop on the fluid's grid (SPH_FLUID_GRID), or the nine row
-// runs of the 27 cells of R above.
+// runs of the 27 cells of R above. `margin` (m) widens the cells visited on the fluid grid: the distance the
+// particles may have moved since the table was built (rebuild_every, table_drift below); the domain grid's
+// loop has no such reach and takes 0.
 #if SPH_FLUID_GRID && SPH_DIRECT_LOOP
 // Specialised for reordered data (slot = row: no per-candidate select) and for rows reached through order.
-#define SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, body)                 \
-    do {                                                                                                      \
-        if (indirect) for_each_neighbour_pruned<2>(pos, order, indirect, start, grid, x, y, z, radius2, body); \
-        else for_each_neighbour_pruned<1>(pos, order, indirect, start, grid, x, y, z, radius2, body);          \
+#define SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, margin, body)             \
+    do {                                                                                                          \
+        if (indirect) for_each_neighbour_pruned<2>(pos, order, indirect, start, grid, x, y, z, radius2, margin, body); \
+        else for_each_neighbour_pruned<1>(pos, order, indirect, start, grid, x, y, z, radius2, margin, body);          \
     } while (0)
 #elif SPH_FLUID_GRID
-#define SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, body) \
-    for_each_neighbour_pruned<0>(pos, order, indirect, start, grid, x, y, z, radius2, body)
+#define SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, margin, body) \
+    for_each_neighbour_pruned<0>(pos, order, indirect, start, grid, x, y, z, radius2, margin, body)
 #else
-#define SPH_FOR_EACH_FLUID_NEIGHBOUR SPH_FOR_EACH_NEIGHBOUR
+#define SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, margin, body) \
+    SPH_FOR_EACH_NEIGHBOUR(pos, order, indirect, start, grid, x, y, z, radius2, body)
 #endif
+
+// ---- How far the particles have moved since the fluid's cell table was built (the rebuild_every option).
+// The table may serve up to SPH_DRIFT_GROUPS steps after the one that built it: a particle j listed at x0_j
+// and now at x_j is within R of particle i only if |x_i - x0_j| < R + |x_j - x0_j|, so a walk over the cells
+// within R + D, D >= every particle's displacement since the build, finds every neighbour. forces_move notes
+// the largest displacement of each step after a build (group g for the g-th step), as float bits (>= 0, so
+// ordered as ints) with an atomicMax per warp, spread over SPH_DRIFT_SLOTS ints a cache line apart so that
+// the warps' atomics do not queue on one address; the walks of step g sum the maxima of groups 0 .. g - 1
+// (a sum of per-step maxima bounds the displacement over those steps). clear_table zeroes them with the table.
+// The last int is a flag: set when the sum exceeded the support radius, where the walk stops widening (a
+// particle that moves more than R in a step has left the method anyway; the run's health check says so).
+#define SPH_DRIFT_GROUPS 4
+#define SPH_DRIFT_SLOTS 32
+#define SPH_DRIFT_STRIDE 32  // ints: 128 bytes, one cache line per slot
+#define SPH_DRIFT_INTS (SPH_DRIFT_GROUPS * SPH_DRIFT_SLOTS * SPH_DRIFT_STRIDE + 1)
+#define SPH_DRIFT_OVERRUN (SPH_DRIFT_INTS - 1)
+
+// Compiled in only when the host keeps tables (SPH_KEEP_TABLE, rebuild_every > 1): otherwise the walks'
+// margin is 0 and nothing is noted, and the kernels are the ones of a table built every step.
+#ifndef SPH_KEEP_TABLE
+#define SPH_KEEP_TABLE 0
+#endif
+
+// Notes `moved` (m, >= 0; a NaN counts as 0: such a particle is nobody's neighbour) in group `group` of
+// `drift`: the warp's largest with one atomic. Every thread of the warp must call it (no early return before).
+SPH_INLINE void note_drift(int* SPH_RESTRICT drift, int group, float moved) {
+#if !SPH_KEEP_TABLE
+    (void)drift;
+    (void)group;
+    (void)moved;
+    return;
+#endif
+    int bits = sph_float_as_int(moved > 0.0f ? moved : 0.0f);
+#ifdef __CUDACC__
+    for (int offset = 16; offset > 0; offset >>= 1) bits = max(bits, __shfl_xor_sync(0xffffffffu, bits, offset));
+    const unsigned int warp = (blockIdx.x * blockDim.x + threadIdx.x) >> 5;
+    if ((threadIdx.x & 31) == 0) {
+        int* const slot = drift + (group * SPH_DRIFT_SLOTS + (warp & (SPH_DRIFT_SLOTS - 1))) * SPH_DRIFT_STRIDE;
+        if (bits > *slot) atomicMax(slot, bits);  // the slot only grows during a launch: a stale read is safe
+    }
+#else
+    const unsigned int thread = blockIdx.x * blockDim.x + threadIdx.x;
+    int* const slot = drift + (group * SPH_DRIFT_SLOTS + ((thread >> 5) & (SPH_DRIFT_SLOTS - 1))) * SPH_DRIFT_STRIDE;
+    atomicMax(slot, bits);
+#endif
+}
+
+// D = the sum over groups 0 .. groups - 1 of each group's largest displacement (m), widened by a millionth
+// for the rounding of its float terms, at most `cap` (flagging the overrun, see above); 0 when groups is 0.
+// WARP 1: the lanes of the warp read one slot each and combine them (every thread of the warp must call it,
+// no early return before); 0: the thread reads every slot itself (for a walk that few threads take).
+template <int WARP, typename T>
+SPH_INLINE T table_drift(int* SPH_RESTRICT drift, int groups, T cap) {
+    if (!SPH_KEEP_TABLE || groups <= 0) return T(0);
+    float total = 0.0f;
+    for (int g = 0; g < groups; ++g) {
+        int bits = 0;
+#ifdef __CUDACC__
+        if (WARP) {
+            bits = drift[(g * SPH_DRIFT_SLOTS + (threadIdx.x & 31)) * SPH_DRIFT_STRIDE];
+            for (int offset = 16; offset > 0; offset >>= 1) bits = max(bits, __shfl_xor_sync(0xffffffffu, bits, offset));
+        } else
+#endif
+        {
+            for (int s = 0; s < SPH_DRIFT_SLOTS; ++s) {
+                const int slot = drift[(g * SPH_DRIFT_SLOTS + s) * SPH_DRIFT_STRIDE];
+                bits = slot > bits ? slot : bits;
+            }
+        }
+        total += sph_int_as_float(bits);
+    }
+    const T margin = T(total) * T(1.000001);
+    if (margin <= cap) return margin;
+    drift[SPH_DRIFT_OVERRUN] = 1;  // every thread that sees it writes the same 1
+    return cap;
+}
 
 // ---- The particles' box, which the fluid grid is laid over: neighbours.cu bounding_box takes it from the
 // positions, or (box_in_move) sph.cu forces_move from the particles it has just moved, block by block.

@@ -132,8 +132,12 @@ __global__ void fit_grid(int* SPH_RESTRICT bounds, T lower_x, T lower_y, T lower
 // hash_count adds to. The entries past them keep whatever they held; nothing reads them. Each thread clears
 // four entries with one 16-byte store (threads: n / 4 rounded up; the table is 256-byte aligned): one
 // store per thread, waiting on the load of table_used, made the kernel latency-bound (docs/performance.md).
-__global__ void clear_table(int* SPH_RESTRICT table, int n, const int* SPH_RESTRICT table_used) {
-    const long long first = 4 * static_cast<long long>(SPH_THREAD_INDEX);
+// It also zeroes the drift's groups (cells.cuh table_drift): a new table, built where the particles are now.
+__global__ void clear_table(int* SPH_RESTRICT table, int n, const int* SPH_RESTRICT table_used,
+                            int* SPH_RESTRICT drift) {
+    const long long thread = SPH_THREAD_INDEX;
+    if (thread < SPH_DRIFT_GROUPS * SPH_DRIFT_SLOTS) drift[thread * SPH_DRIFT_STRIDE] = 0;
+    const long long first = 4 * thread;
     const int used = table_used[0] < n ? table_used[0] : n;
     if (first >= used) return;
 #ifdef __CUDACC__
@@ -216,12 +220,15 @@ __global__ void reorder_by_cell(const int* SPH_RESTRICT slots, const int* SPH_RE
     }
 }
 // Neighbours of each particle (itself included) within `radius2`: their count, and up to `capacity` of
-// their row indices in visiting order (for the tests against brute force and for `sph bench`).
+// their row indices in visiting order (for the tests against brute force and for `sph bench`), from a table
+// built drift_groups steps ago (cells.cuh table_drift; cap: the largest margin, the support radius).
 template <typename T>
 __global__ void neighbour_list(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
                                const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box, T radius2,
-                               int capacity, int* SPH_RESTRICT counts, int* SPH_RESTRICT rows) {
+                               int capacity, int* SPH_RESTRICT counts, int* SPH_RESTRICT rows,
+                               int* SPH_RESTRICT drift, int drift_groups, T cap) {
     const long long i = SPH_THREAD_INDEX;
+    const T margin = table_drift<1, T>(drift, drift_groups, cap);
     if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);
     int found = 0;
@@ -230,6 +237,6 @@ __global__ void neighbour_list(const T* SPH_RESTRICT pos, const int* SPH_RESTRIC
         ++found;
     };
     SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1],
-                                 pos[SPH_STRIDE * i + 2], radius2, add);
+                                 pos[SPH_STRIDE * i + 2], radius2, margin, add);
     counts[i] = found;
 }

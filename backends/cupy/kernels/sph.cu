@@ -36,8 +36,10 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
         const T* SPH_RESTRICT grid_box, GRID_PARAMS(T), T support_radius, T radius2, T mass, T stiffness,
         T rest_density, int clamp, const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi,
         const int* SPH_RESTRICT bstart, int boundary, T* SPH_RESTRICT density, T* SPH_RESTRICT pressure,
-        int* SPH_RESTRICT pairs, int* SPH_RESTRICT pair_count) {
+        int* SPH_RESTRICT pairs, int* SPH_RESTRICT pair_count, int* SPH_RESTRICT drift, int drift_groups) {
     const long long i = SPH_THREAD_INDEX;
+    // The table was built drift_groups steps ago (0: this step): the walk reaches that much farther.
+    const T margin = table_drift<1, T>(drift, drift_groups, support_radius);
     if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
     const GridSpec<T> domain_grid = GRID_SPEC;     // the boundary's static table
@@ -53,7 +55,7 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
 #else
     auto add = [&](int, T, T, T, T r2, T) { sum += kernel_w<K>(sph_distance(r2), support_radius); };
 #endif
-    SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
+    SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, margin, add);
 #if SPH_PAIR_CAPACITY > 0
     pair_count[i] = finish_pairs(noted);
 #endif
@@ -84,16 +86,18 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
 // The inputs of the force sum, as forces and forces_move take them: the fluid's positions, velocities,
 // densities and pressures (rows in cell order, or reached through `order`), its cell table and grid, the
 // boundary particles', and this step's pair list (use_pairs: the host knows that density_pressure ran on
-// these rows and positions and no stage has moved them since).
+// these rows and positions and no stage has moved them since), and the drift of the table's positions since it
+// was built (drift_groups steps ago; cells.cuh table_drift), which walks without the list need.
 #define FORCE_PARAMS(T) const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, const T* SPH_RESTRICT density, \
     const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT order, int indirect, const int* SPH_RESTRICT start, \
     int n, const T* SPH_RESTRICT grid_box, GRID_PARAMS(T), T support_radius, T radius2, T mass, T viscosity_mass, \
     T gravity_x, T gravity_y, T gravity_z, int monaghan, const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi, \
     const int* SPH_RESTRICT bstart, int boundary, const int* SPH_RESTRICT pairs, const int* SPH_RESTRICT pair_count, \
-    int use_pairs
+    int use_pairs, int* SPH_RESTRICT drift, int drift_groups
 #define FORCE_ARGS pos, vel, density, pressure, order, indirect, start, n, grid_box, grid_origin_x, grid_origin_y, \
     grid_origin_z, grid_cell_size, grid_nx, grid_ny, grid_nz, support_radius, radius2, mass, viscosity_mass, \
-    gravity_x, gravity_y, gravity_z, monaghan, bpos, bpsi, bstart, boundary, pairs, pair_count, use_pairs
+    gravity_x, gravity_y, gravity_z, monaghan, bpos, bpsi, bstart, boundary, pairs, pair_count, use_pairs, drift, \
+    drift_groups
 
 // a = the acceleration (6) of particle row i, gravity included.
 template <typename T, int K>
@@ -156,10 +160,16 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), long long i, T a[3]) {
     // The list of this step's density pass (use_pairs), unless it overflowed: then the walk, as without a
     // list.
     const int listed = use_pairs ? pair_count[i] : SPH_PAIR_OVERFLOW;
-    if (listed != SPH_PAIR_OVERFLOW) for_each_listed_neighbour(pos, pairs, listed, n, i, xi, yi, zi, add);
-    else SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
+    if (listed != SPH_PAIR_OVERFLOW) {
+        for_each_listed_neighbour(pos, pairs, listed, n, i, xi, yi, zi, add);
+    } else {
+        // The walk, over a table built drift_groups steps ago: the margin of how far its particles moved.
+        const T margin = table_drift<0, T>(drift, drift_groups, support_radius);
+        SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, margin, add);
+    }
 #else
-    SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, add);
+    const T margin = table_drift<0, T>(drift, drift_groups, support_radius);
+    SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, margin, add);
 #endif
     if (boundary) {
         // Akinci's boundary pressure force at the fluid particle's own P_i / rho_i^2; no viscosity.
@@ -346,22 +356,22 @@ __global__ void integrate_collide(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, cons
 // box_partials[6 b .. 6 b + 5] (lower x y z, upper x y z; (+max, -max) for none), and box_tag names pos_out,
 // so that the next step's bounding_box reduces these gridDim.x boxes instead of reading every position again;
 // without it box_tag is cleared.
+// note_group >= 0 (rebuild_every): the step is the note_group-th since the fluid's cell table was built, and the
+// next step may walk that table again: the largest distance a particle moved goes to that group of `drift`
+// (cells.cuh note_drift). -1: the next step builds the table anew, nothing is noted.
 template <typename T, int K>
 __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT acceleration, T dt, int terrain,
                                               TERRAIN_PARAMS(T), WALL_PARAMS(T), T* SPH_RESTRICT pos_out,
                                               T* SPH_RESTRICT vel_out, int take_box, T* SPH_RESTRICT box_partials,
-                                              int* SPH_RESTRICT box_tag) {
+                                              int* SPH_RESTRICT box_tag, int note_group) {
     const long long i = SPH_THREAD_INDEX;
+    float moved = 0.0f;  // m, |x_new - x_old| of this thread's particle when note_group >= 0
 #if SPH_BOX_IN_MOVE
-    // Every thread of a block takes part in the block's box, so none returns early.
     float lower[3] = {SPH_FLOAT_MAX, SPH_FLOAT_MAX, SPH_FLOAT_MAX};
     float upper[3] = {-SPH_FLOAT_MAX, -SPH_FLOAT_MAX, -SPH_FLOAT_MAX};
-    if (i < n) {
-#else
-    // (Compiled out without box_in_move: its code cost forces_move two registers spilled at forces_blocks 5.)
-    if (i >= n) return;
-    {
 #endif
+    // Every thread of a warp takes part in the drift's (and a block in the box's) reduction: none returns early.
+    if (i < n) {
         T a[3];
         particle_acceleration<T, K>(FORCE_ARGS, i, a);
 #pragma unroll
@@ -379,6 +389,12 @@ __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT a
             terrain_contact(pos_out, vel_out, i, TERRAIN_ARGS);
         }
         box_walls(pos_out, vel_out, i, WALL_ARGS);
+        if (SPH_KEEP_TABLE && note_group >= 0) {
+            const T dx = pos_out[SPH_STRIDE * i] - pos[SPH_STRIDE * i];
+            const T dy = pos_out[SPH_STRIDE * i + 1] - pos[SPH_STRIDE * i + 1];
+            const T dz = pos_out[SPH_STRIDE * i + 2] - pos[SPH_STRIDE * i + 2];
+            moved = static_cast<float>(sph_sqrt(dx * dx + dy * dy + dz * dz));
+        }
 #if SPH_BOX_IN_MOVE
         if (take_box) {
 #pragma unroll
@@ -386,6 +402,7 @@ __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT a
         }
 #endif
     }
+    if (note_group >= 0) note_drift(drift, note_group, moved);  // the same for every thread of the launch
 #if SPH_BOX_IN_MOVE
     if (i == 0) {
         if (take_box) set_box_tag(box_tag, pos_out);
