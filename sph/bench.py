@@ -245,7 +245,9 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
     solver.advance(2)
     trial = clock.seconds(start, clock.mark()) / 2
     window = int(min(window, max(4, seconds / 3 / max(trial, 1e-9))))
-    window += window % 2  # whole graphs of two steps
+    # Whole graphs: a step's buffers (and a kept table's schedule) come back after step_period steps.
+    period = max(1, int(getattr(backend, "step_period", 2)))
+    window += -window % period
     times: list[float] = []
     for repetition in range(10_000):
         _restore(solver, snapshot, step0, time0)

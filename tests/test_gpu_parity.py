@@ -747,17 +747,22 @@ def test_kept_table_finds_every_neighbour_after_the_particles_moved(make_backend
     assert not backend.search_overrun(workspace)
 
 
-@pytest.mark.parametrize("rebuild_every", [2, 3, 4])
-def test_kept_table_steps_within_rounding_of_a_table_built_every_step(make_backend, cases_dir, rebuild_every):
+@pytest.mark.parametrize("rebuild_every, walk", [(2, {}), (3, {}), (4, {}), (2, {"pair_list": 0})],
+                         ids=["2", "3", "4", "2-forces-walk"])
+def test_kept_table_steps_within_rounding_of_a_table_built_every_step(make_backend, cases_dir, rebuild_every, walk):
     """The terrain case, stirred, in float64 for 9 steps: keeping the table for rebuild_every steps finds the
     same neighbours, so the states agree to rounding (the sums run in another order) with a table built
-    every step; graph replay (graphs of up to 2 rebuild_every steps) equals direct steps bit for bit."""
+    every step; graph replay (graphs of up to 2 rebuild_every steps) equals direct steps bit for bit. Without
+    the pair list the forces pass walks the kept table too. The run starts as `sph run` does, with the fields
+    refreshed (a table built, not yet stepped on)."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=43)
     finals = []
-    for options in ({}, {"rebuild_every": rebuild_every}, {"rebuild_every": rebuild_every, "graphs": False}):
+    for options in (walk, {"rebuild_every": rebuild_every, **walk},
+                    {"rebuild_every": rebuild_every, "graphs": False, **walk}):
         backend = make_backend("float64", **options)
         solver = Solver(case, backend, state=host)
+        solver.refresh_fields()
         solver.advance(5)
         solver.advance(4)
         finals.append(by_id(backend, solver.state))

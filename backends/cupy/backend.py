@@ -837,6 +837,12 @@ class CupyBackend:
                     stages()
             return
         done = 0
+        if self.rebuild_every > 1 and any(w.table_age == 0 for w in self._workspaces.values()):
+            # A table built but not yet stepped on (Solver.refresh_fields, sph bench's neighbour count) is a
+            # phase the schedule never comes back to: one step directly, and the graphs start from the next.
+            with self.device.context():
+                stages()
+            done = 1
         while done < steps:
             entry = self._find_graph(stages) or self._capture(stages)
             left = steps - done
