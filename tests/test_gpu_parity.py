@@ -663,8 +663,8 @@ def test_box_in_move_hands_the_moved_box_to_the_next_grid(make_backend, cases_di
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=31)
     runs = []
-    for box_in_move in (False, True):
-        backend = make_backend(dtype, packed=packed, box_in_move=box_in_move)
+    for box_in_move in (False, True):  # (the table built every step: each build_grid below builds)
+        backend = make_backend(dtype, packed=packed, box_in_move=box_in_move, rebuild_every=1)
         solver = Solver(case, backend, state=host)
         solver.advance(5)
         runs.append((backend, solver))
@@ -758,7 +758,7 @@ def test_kept_table_steps_within_rounding_of_a_table_built_every_step(make_backe
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=43)
     finals = []
-    for options in (walk, {"rebuild_every": rebuild_every, **walk},
+    for options in ({"rebuild_every": 1, **walk}, {"rebuild_every": rebuild_every, **walk},
                     {"rebuild_every": rebuild_every, "graphs": False, **walk}):
         backend = make_backend("float64", **options)
         solver = Solver(case, backend, state=host)
@@ -810,13 +810,22 @@ def test_kept_table_beyond_the_support_radius_is_reported(make_backend):
     assert not backend.search_overrun(workspace)  # reported once
 
 
-@pytest.mark.parametrize("options", [{"rebuild_every": 5}, {"rebuild_every": 0},
-                                     {"rebuild_every": 2, "fluid_grid": False},
-                                     {"rebuild_every": 2, "reorder": False},
-                                     {"rebuild_every": 2, "fused_forces": False}])
-def test_rebuild_every_out_of_reach_is_refused(make_backend, options):
+@pytest.mark.parametrize("rebuild_every", [5, 0])
+def test_rebuild_every_out_of_range_is_refused(make_backend, rebuild_every):
     with pytest.raises(ValueError, match="rebuild_every"):
-        make_backend("float32", **options)
+        make_backend("float32", rebuild_every=rebuild_every)
+
+
+@pytest.mark.parametrize("option", [{"fluid_grid": False}, {"reorder": False}, {"fused_forces": False}])
+def test_rebuild_every_without_forces_move_or_the_fluid_grid_builds_every_step(make_backend, cases_dir, option):
+    """Without forces_move (which measures the drift) or the fluid grid's walk (which reaches farther) the
+    table is built every step, and options() says so."""
+    backend = make_backend("float32", rebuild_every=3, **option)
+    assert backend.options()["rebuild_every"] == 1
+    case = small_case(cases_dir)
+    solver = Solver(case, backend, state=stirred(case, seed=45))
+    solver.advance(1)
+    assert not backend.table_kept(solver.state, solver.workspace)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -1022,7 +1031,9 @@ def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=12)
     steps = 6
-    finals, backend = finals_after(make_backend, case, host, steps, ({}, option))
+    # Without forces_move the table is built every step (rebuild_every falls back to 1): so in the baseline.
+    baseline = {"rebuild_every": 1} if option.get("fused_forces") is False else {}
+    finals, backend = finals_after(make_backend, case, host, steps, (baseline, option))
     if "direct_loop" in option and "emulated" not in backend.device_name():
         assert_within_step_bounds(case, host, steps, finals[1], finals[0])
         return
@@ -1067,7 +1078,7 @@ def test_forces_uses_the_pair_list_only_right_after_the_density_pass(make_backen
     host = stirred(case, seed=14)
 
     def forces_after(options, moves, corrupt):
-        backend = make_backend("float64", **options)
+        backend = make_backend("float64", rebuild_every=1, **options)  # each build_grid builds
         solver = Solver(case, backend, state=host)
         state, w, p = solver.state, solver.workspace, solver.params
         backend.build_grid(state, solver.grid, w)

@@ -133,5 +133,5 @@ def test_launch_bounds_hold_the_register_counts():
     assert defaults["density_pressure"][0] <= 65536 // (6 * 256)
     unbounded = tool.report(NVRTC, {"density_blocks": 0, "forces_blocks": 0})
     assert tool.report(NVRTC, {"pair_list": 0, "density_blocks": 0})["density_pressure"][0] < unbounded["density_pressure"][0]
-    assert unbounded["forces"][0] > defaults["forces"][0]
+    assert unbounded["forces_move"][0] > defaults["forces_move"][0]  # the step's force kernel
     assert unbounded["density_pressure"][0] > defaults["density_pressure"][0]

@@ -259,7 +259,7 @@ class CupyBackend:
                  pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 6,
                  fused_collide: bool = False, fused_move: bool = False, fused_forces: bool = True,
                  prefetch_rows: bool = False, ftz_approx: bool = False, box_in_move: bool = False,
-                 rebuild_every: int = 1, device=None):
+                 rebuild_every: int = 2, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -321,10 +321,9 @@ class CupyBackend:
         # how far the particles have moved since (cells.cuh table_drift), which forces_move measures.
         if not 1 <= int(rebuild_every) <= DRIFT_GROUPS:
             raise ValueError(f"rebuild_every must be 1 (every step) to {DRIFT_GROUPS} steps, got {rebuild_every}")
-        if int(rebuild_every) > 1 and not (self.fluid_grid and self.fused_forces):
-            raise ValueError("rebuild_every > 1 needs fluid_grid, reorder and fused_forces (forces_move measures "
-                             "how far the particles moved; the fluid grid's walk reaches that much farther)")
-        self.rebuild_every = int(rebuild_every)
+        # It needs forces_move, which measures how far the particles move (so fused_forces, so reorder), and
+        # the fluid grid's walk, which can reach farther: without them the table is built every step.
+        self.rebuild_every = int(rebuild_every) if self.fluid_grid and self.fused_forces else 1
         if not 0 <= int(pair_list) <= 256:
             raise ValueError(f"pair_list must be 0 (no list) or a capacity of 1 to 256 neighbours, got {pair_list}")
         self.pair_list = int(pair_list)
