@@ -22,8 +22,9 @@ What one step does on the device (kernels in ``kernels/*.cu``; no host transfer,
 ``repeat`` captures the step as a CUDA graph and replays it: about 10 kernels per step cost one graph launch
 instead of about 10 Python launches. The reorder swaps the state's buffers with the spare ones (and with
 fused_forces the last stage swaps position and velocity back, but not id), so the pointers a step uses
-alternate between two sets; the graph then holds two steps (captured until the state's arrays are back where
-they started), and an odd remainder is run directly.
+alternate between two sets; the graph then holds the steps until the state's arrays are back where they
+started (one or two; with ``rebuild_every`` the schedule's whole period, since a step that keeps the cell
+table swaps once), and a remainder is run directly.
 
 Options (keyword arguments, for measuring one optimisation at a time, docs/performance.md):
 ``reorder`` (gather particle data by cell each step), ``graphs`` (CUDA graph replay in ``repeat``),
@@ -50,10 +51,13 @@ density_pressure; 0: none), ``pair_vector`` (off: the 16-bit list written and re
 steps, +0.7 % for 8 bytes per particle), ``fused_collide`` (off: terrain and walls in one kernel) and
 ``fused_move`` (off: integrate, terrain and walls in one kernel, the move_particles stage), both outdone by
 fused_forces, and ``prefetch_rows`` (off, slower: the pruned loop loads the next row's run before walking the
-current one); not yet measured: ``ftz_approx`` (off: the approximate reciprocal square roots of fast_sqrt and
-fast_rows and fast_math's division in their flush-to-zero forms, without the compiler's handling of denormal
-operands around them), ``box_in_move`` (off: forces_move also takes the moved particles' box per block, and
-the next step's bounding_box reduces those boxes instead of the positions).
+current one), ``ftz_approx`` (off: the approximate reciprocal square roots of fast_sqrt and fast_rows and
+fast_math's division in their flush-to-zero forms, without the compiler's handling of denormal operands
+around them; no gain measured), ``box_in_move`` (off: forces_move also takes the moved particles' box per
+block, and the next step's bounding_box reduces those boxes instead of the positions; -0.4 %). Round 6:
+``rebuild_every`` (2: the fluid's cell table built every second step; the step between walks the kept table
+over the cells within R + D, D the largest displacement since the build, which forces_move measures: the
+same neighbours. 1: every step. Needs fused_forces and the fluid grid, else 1).
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
