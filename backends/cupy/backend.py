@@ -905,7 +905,8 @@ class CupyBackend:
                             states=[(ref, pointers) for ref, pointers in record.states.values()], phase=phase)
         entries = self._graph_cache.setdefault(key, [])
         entries.append(entry)
-        del entries[:-4]  # both parities, with room to spare
+        # Every phase of the schedule and parity of the buffers a run may start a graph from, with room to spare.
+        del entries[:-max(4, 2 * self.step_period)]
         return entry
 
     # --- inspection (tests, sph bench) ----------------------------------------------------------------------
