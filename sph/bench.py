@@ -263,6 +263,7 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
     _restore(solver, snapshot, step0, time0)
     stage_totals = dict.fromkeys(STAGES, 0.0)
     stage_steps = int(min(window, max(2, stage_seconds / max(trial, 1e-9))))
+    stage_steps += -stage_steps % period  # whole periods: builds and kept tables in their proportion
     b, s, w, p = backend, solver.state, solver.workspace, solver.params
     calls = {
         "build_grid": lambda: b.build_grid(s, solver.grid, w),

@@ -744,13 +744,16 @@ def test_kept_table_finds_every_neighbour_after_the_particles_moved(make_backend
         backend.density_pressure(state, params, workspace)
         backend.forces_and_move(state, params, workspace, None)
     assert not backend.table_kept(state, workspace)  # three steps on one table: the next builds it
+    # A walk without that build (here the neighbour lists) still reaches as far as all three steps moved.
+    x = backend.to_numpy(state.position).astype(np.float64)
+    assert neighbour_sets() == [set(found) for found in cKDTree(x).query_ball_point(x, R * (1 - 1e-9))]
     assert not backend.search_overrun(workspace)
 
 
 @pytest.mark.parametrize("rebuild_every, walk", [(2, {}), (3, {}), (4, {}), (2, {"pair_list": 0})],
                          ids=["2", "3", "4", "2-forces-walk"])
 def test_kept_table_steps_within_rounding_of_a_table_built_every_step(make_backend, cases_dir, rebuild_every, walk):
-    """The terrain case, stirred, in float64 for 9 steps: keeping the table for rebuild_every steps finds the
+    """The terrain case, stirred, in float64 for 11 steps: keeping the table for rebuild_every steps finds the
     same neighbours, so the states agree to rounding (the sums run in another order) with a table built
     every step; graph replay (graphs of up to 2 rebuild_every steps) equals direct steps bit for bit. Without
     the pair list the forces pass walks the kept table too. The run starts as `sph run` does, with the fields
@@ -763,8 +766,10 @@ def test_kept_table_steps_within_rounding_of_a_table_built_every_step(make_backe
         backend = make_backend("float64", **options)
         solver = Solver(case, backend, state=host)
         solver.refresh_fields()
-        solver.advance(5)
-        solver.advance(4)
+        for piece in (3, 1, 5):  # runs that start graphs in every phase, and direct steps between
+            solver.advance(piece)
+        solver.backend.positions_changed()  # as sph bench's restore does: the next step builds
+        solver.advance(2)
         finals.append(by_id(backend, solver.state))
     every_step, kept, direct = finals
     assert_bit_for_bit(kept, direct)
@@ -806,8 +811,19 @@ def test_kept_table_beyond_the_support_radius_is_reported(make_backend):
         backend.build_grid(state, grid, workspace)
         backend.density_pressure(state, params, workspace)
         backend.forces_and_move(state, params, workspace, None)
-    assert backend.search_overrun(workspace)
+    # The run's health check reads the flag and stops the run with its diagnosis, though every number is
+    # finite, inside the box, and slower than R / dt.
+    from types import SimpleNamespace
+
+    from sph.errors import SimulationDiverged
+    from sph.run import _check_health
+
+    solver = SimpleNamespace(params=params, backend=backend, workspace=workspace, state=state)
+    healthy = {"non_finite": 0, "out_of_domain": 0, "max_speed": 1.0}
+    with pytest.raises(SimulationDiverged, match=r"blew up .*: particles that moved more than the support radius .*rebuild_every"):
+        _check_health(healthy, solver)
     assert not backend.search_overrun(workspace)  # reported once
+    _check_health(healthy, solver)
 
 
 @pytest.mark.parametrize("rebuild_every", [5, 0])
@@ -820,12 +836,19 @@ def test_rebuild_every_out_of_range_is_refused(make_backend, rebuild_every):
 def test_rebuild_every_without_forces_move_or_the_fluid_grid_builds_every_step(make_backend, cases_dir, option):
     """Without forces_move (which measures the drift) or the fluid grid's walk (which reaches farther) the
     table is built every step, and options() says so."""
-    backend = make_backend("float32", rebuild_every=3, **option)
-    assert backend.options()["rebuild_every"] == 1
     case = small_case(cases_dir)
-    solver = Solver(case, backend, state=stirred(case, seed=45))
-    solver.advance(1)
-    assert not backend.table_kept(solver.state, solver.workspace)
+    launched = {}
+    for options in ({}, option):
+        backend = make_backend("float32", rebuild_every=3, **options)
+        solver = Solver(case, backend, state=stirred(case, seed=45))
+        solver.advance(1)
+        names = []
+        backend.observe_launches(names.append)
+        backend.build_grid(solver.state, solver.grid, solver.workspace)
+        launched[bool(options)] = names
+    assert backend.options()["rebuild_every"] == 1
+    assert "hash_count" in launched[True]  # built again
+    assert launched[False] == []  # kept, where forces_move and the fluid grid are there
 
 
 # --------------------------------------------------------------------------------------------------------

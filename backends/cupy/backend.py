@@ -732,9 +732,11 @@ class CupyBackend:
         k = self._kernels(params)
         w = workspace
         x, v, _, _ = self._arrays(state)
-        # The step after this one may walk the same table (rebuild_every): this step's drift goes to its group.
+        # A walk after this step may use the same table (rebuild_every): this step's drift goes to its group.
+        # Noted even on the schedule's last step, whose next build_grid builds anew: a walk called without
+        # that build (neighbour_lists, a stage called directly) still needs it.
         age = w.table_age if self.rebuild_every > 1 and w.table_state == id(state) else None
-        note_group = age if age is not None and age + 1 < self.rebuild_every else -1
+        note_group = age if age is not None and age < DRIFT_GROUPS else -1
         with self.device.context():
             k("forces_move", state.count, *self._force_inputs(state, params, w), state.acceleration, params.dt,
               int(terrain is not None), *self._terrain_args_or_placeholders(terrain, state),

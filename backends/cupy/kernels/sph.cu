@@ -356,9 +356,9 @@ __global__ void integrate_collide(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, cons
 // box_partials[6 b .. 6 b + 5] (lower x y z, upper x y z; (+max, -max) for none), and box_tag names pos_out,
 // so that the next step's bounding_box reduces these gridDim.x boxes instead of reading every position again;
 // without it box_tag is cleared.
-// note_group >= 0 (rebuild_every): the step is the note_group-th since the fluid's cell table was built, and the
-// next step may walk that table again: the largest distance a particle moved goes to that group of `drift`
-// (cells.cuh note_drift). -1: the next step builds the table anew, nothing is noted.
+// note_group >= 0 (rebuild_every): the step is the note_group-th since the fluid's cell table was built, and a
+// later walk may use that table: the largest distance a particle moved goes to that group of `drift`
+// (cells.cuh note_drift). -1: no table kept, nothing is noted.
 template <typename T, int K>
 __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT acceleration, T dt, int terrain,
                                               TERRAIN_PARAMS(T), WALL_PARAMS(T), T* SPH_RESTRICT pos_out,
