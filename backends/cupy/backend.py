@@ -34,8 +34,8 @@ corner rows of cells beyond R), ``direct_loop`` (a neighbour loop specialised fo
 (threads per block of the per-particle kernels), ``packed`` (off by default: position and density one (N, 4)
 array, velocity and pressure another; the state's arrays are column views of them; +5 % at 1e6-4e6 for
 8 bytes per particle), ``x_window`` (off by default: particles sorted by x inside each cell and each row
-run cut to |dx| < R). The defaults are the configuration the whole GPU test suite ran with, within the
-120-byte-per-particle budget (docs/performance.md);
+run cut to |dx| < R). The defaults until round 6 are the configuration the whole GPU test suite ran with;
+round 6's rebuild_every=2 ran the bench and its own GPU tests (docs/performance.md says which);
 ``compact`` (two-phase neighbour loop through shared memory). Round 3: ``fluid_grid`` (on: the fluid's own
 grid over its bounding box, cells of R / ``subdivision`` (2), a table of ``table_cells`` (4) cells per particle,
 and the pruned loop; off: the domain's grid of cells R and the 27-cell loop, to which flat_runs, prune_rows,
