@@ -782,6 +782,39 @@ def test_kept_table_steps_within_rounding_of_a_table_built_every_step(make_backe
     assert not np.array_equal(kept.density, every_step.density)  # another order of the sums, not the same run
 
 
+def test_kept_tables_of_two_solvers_on_one_backend(make_backend, cases_dir):
+    """Two solvers sharing one backend, advanced in turn by uneven pieces: each graph depends on the schedule of
+    its own workspace only, so sharing captures no more graphs than two backends do, and each solver's states
+    equal those of a solver on a backend of its own, bit for bit."""
+    case = small_case(cases_dir, "sphere_on_terrain.toml")
+    hosts = [stirred(case, seed=46), stirred(case, seed=47)]
+
+    def run(backends):
+        captures = 0
+        for backend in set(backends):
+            capture = backend._capture
+
+            def counted(stages, capture=capture):
+                nonlocal captures
+                captures += 1
+                return capture(stages)
+
+            backend._capture = counted
+        solvers = [Solver(case, backend, state=host) for backend, host in zip(backends, hosts)]
+        for piece in (6, 5, 7, 6):
+            for solver in solvers:
+                solver.advance(piece)
+        return [by_id(s.backend, s.state) for s in solvers], captures
+
+    shared = make_backend("float32", rebuild_every=2)
+    (first, second), shared_captures = run([shared, shared])
+    (alone_first, alone_second), alone_captures = run([make_backend("float32", rebuild_every=2),
+                                                       make_backend("float32", rebuild_every=2)])
+    assert_bit_for_bit(first, alone_first)
+    assert_bit_for_bit(second, alone_second)
+    assert shared_captures == alone_captures
+
+
 def test_kept_table_is_built_again_when_positions_change_otherwise(make_backend, cases_dir):
     """Only forces_move measures how far the particles move: a stage that moves them in place, the caller's
     positions_changed (sph bench's restore) and a new upload each make the next build_grid build the table."""

@@ -175,7 +175,7 @@ class _GraphEntry:
     steps: int
     owner: Any                      # weakref to the object whose method is the step, or None
     states: list = field(default_factory=list)  # [(weakref to ParticleState, pointer signature)]
-    phase: tuple = ()               # CupyBackend._table_phase at the first captured step
+    phase: tuple = ()               # ((workspace key, CupyBackend._workspace_phase), ...) at the first step
 
     def valid(self, signature) -> bool:
         for reference, pointers in self.states:
@@ -186,11 +186,13 @@ class _GraphEntry:
 
 
 class _CaptureRecord:
-    """The states the stages touch during a capture, with their buffers when first touched."""
+    """The states the stages touch during a capture, with their buffers when first touched, and the
+    workspaces they touch (whose table schedule the graph bakes in)."""
 
     def __init__(self, signature):
         self.signature = signature
         self.states: dict[int, tuple[Any, tuple]] = {}
+        self.workspaces: dict[int, Any] = {}  # id -> weakref
 
     def note(self, state: ParticleState) -> None:
         if id(state) not in self.states:
@@ -629,6 +631,8 @@ class CupyBackend:
     def _note(self, state: ParticleState, workspace: Workspace | None = None) -> None:
         if self._recording is not None:
             self._recording.note(state)
+            if workspace is not None:
+                self._recording.workspaces.setdefault(id(workspace), weakref.ref(workspace))
         if workspace is not None and workspace.count != state.count:
             raise ValueError(f"workspace for {workspace.count} particles used with {state.count}")
 
@@ -824,13 +828,18 @@ class CupyBackend:
         that many (or fewer) steps, so runs of a multiple of it replay graphs only."""
         return 2 * self.rebuild_every
 
-    def _table_phase(self) -> tuple:
-        """Where each workspace is in its table schedule (rebuild_every): a graph bakes in which steps build
-        the table and which keep it, so it may replay only from the phase it was captured in."""
+    def _workspace_phase(self, workspace: Workspace | None) -> tuple:
+        """Where a workspace is in its table schedule (rebuild_every): a graph bakes in which steps build the
+        table and which keep it, so it may replay only from the phase it was captured in."""
+        if workspace is None:
+            return (None,)
         if self.rebuild_every == 1:
             return ()
-        return tuple(sorted((key, w.table_age, w.table_state) if self._keeps_table(w) else (key, -1, 0)
-                            for key, w in self._workspaces.items()))
+        return (workspace.table_age, workspace.table_state) if self._keeps_table(workspace) else (-1, 0)
+
+    def _phase_now(self, keys) -> tuple:
+        """((key, phase), ...) of the workspaces with these keys, as _GraphEntry.phase holds them."""
+        return tuple(sorted((key, self._workspace_phase(self._workspaces.get(key))) for key in keys))
 
     def repeat(self, stages, steps: int) -> None:
         """Run ``stages`` ``steps`` times: by replaying a captured CUDA graph of one or more steps."""
@@ -873,9 +882,8 @@ class CupyBackend:
         if owner is not None:
             alive = [e for e in alive if e.owner is not None and e.owner() is owner]
         self._graph_cache[key] = alive
-        phase = self._table_phase()
         for entry in alive:
-            if entry.phase == phase and entry.valid(self._signature):
+            if entry.phase == self._phase_now(key for key, _ in entry.phase) and entry.valid(self._signature):
                 return entry
         return None
 
@@ -885,7 +893,7 @@ class CupyBackend:
         step_period with rebuild_every (a step that keeps the table swaps the buffers once, one that builds
         it twice)."""
         record = _CaptureRecord(self._signature)
-        phase = self._table_phase()
+        start = {key: self._workspace_phase(w) for key, w in self._workspaces.items()}
         self._recording = record
         steps = 0
         back = False
@@ -895,7 +903,8 @@ class CupyBackend:
                 while steps < self.step_period and not back:
                     stages()
                     steps += 1
-                    back = record.periodic() and self._table_phase() == phase
+                    back = record.periodic() and all(self._workspace_phase(self._workspaces.get(key)) == start.get(key)
+                                                     for key in record.workspaces)
             finally:
                 self._recording = None
                 graph = self.device.end_capture()
@@ -904,7 +913,8 @@ class CupyBackend:
                                "run with graphs=False")
         key, owner = self._graph_key(stages)
         entry = _GraphEntry(graph=graph, steps=steps, owner=weakref.ref(owner) if owner is not None else None,
-                            states=[(ref, pointers) for ref, pointers in record.states.values()], phase=phase)
+                            states=[(ref, pointers) for ref, pointers in record.states.values()],
+                            phase=tuple(sorted((key, start.get(key, (None,))) for key in record.workspaces)))
         entries = self._graph_cache.setdefault(key, [])
         entries.append(entry)
         # Every phase of the schedule and parity of the buffers a run may start a graph from, with room to spare.
