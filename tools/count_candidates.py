@@ -6,7 +6,12 @@ domain's grid (``fluid_grid=False``), and the particles in the runs that the flu
 (cells R/2 over the particles' box; the rows within R and in each row the cells within R, with the kernel's
 margin: cells.cuh ``for_each_neighbour_pruned``), with the number of rows visited.
 
-    python tools/count_candidates.py [COUNT ...]      (default 1e5 1e6)
+With ``--margins`` it also counts the fluid grid's candidates when the walk reaches R + D instead of R, D given
+in units of R: the walk over a cell table kept from an earlier step (``rebuild_every``), D the particles' drift
+since it was built. The table is the lattice's (the bench case at rest) and the walk starts from the same
+points: a proxy for the kept step's extra work, not a timing.
+
+    python tools/count_candidates.py [COUNT ...] [--margins 0,0.02,0.1]   (default 1e5 1e6)
 """
 
 from __future__ import annotations
@@ -39,8 +44,9 @@ def clamped(f: np.ndarray, cells: int) -> np.ndarray:
     return np.clip(np.floor(f), 0, cells - 1).astype(int)
 
 
-def count(x: np.ndarray, radius: float, domain_lower, domain_upper) -> dict[str, np.ndarray]:
-    """Per particle: neighbours, candidates of the 27 cells of R, candidates and rows of the fluid grid."""
+def count(x: np.ndarray, radius: float, domain_lower, domain_upper, margin: float = 0.0) -> dict[str, np.ndarray]:
+    """Per particle: neighbours, candidates of the 27 cells of R, candidates and rows of the fluid grid, whose
+    walk reaches radius + margin (m)."""
     neighbours = cKDTree(x).query_ball_point(x, radius, return_length=True)
 
     dims = tuple(max(1, int(np.ceil((domain_upper[a] - domain_lower[a]) / radius))) for a in range(3))
@@ -58,14 +64,15 @@ def count(x: np.ndarray, radius: float, domain_lower, domain_upper) -> dict[str,
     _, table = cell_table(x, origin, cell, (nx, ny, nz))
     prefix = np.concatenate([np.zeros((nz, ny, 1), np.int64), np.cumsum(table, axis=2)], axis=2)
     f = (x - origin) / cell
-    reach = radius / cell * 1.00001 + 0.001
+    reach = (radius + margin) / cell * 1.00001 + 0.001
+    offsets = range(-int(np.ceil(reach)) - 1, int(np.ceil(reach)) + 2)
     z_lo, z_hi = clamped(f[:, 2] - reach, nz), clamped(f[:, 2] + reach, nz)
     y_lo, y_hi = clamped(f[:, 1] - reach, ny), clamped(f[:, 1] + reach, ny)
     candidates = np.zeros(len(x), dtype=np.int64)
     rows = np.zeros(len(x), dtype=np.int64)
-    for oz in range(-3, 4):
+    for oz in offsets:
         z = np.floor(f[:, 2]).astype(int) + oz
-        for oy in range(-3, 4):
+        for oy in offsets:
             y = np.floor(f[:, 1]).astype(int) + oy
             visited = (z >= z_lo) & (z <= z_hi) & (y >= y_lo) & (y <= y_hi)
             zc, yc = np.clip(z, 0, nz - 1), np.clip(y, 0, ny - 1)
@@ -82,13 +89,23 @@ def count(x: np.ndarray, radius: float, domain_lower, domain_upper) -> dict[str,
 
 
 def main(argv: list[str]) -> None:
+    margins: list[float] = []
+    if "--margins" in argv:
+        at = argv.index("--margins")
+        margins = [float(m) for m in argv[at + 1].split(",")]
+        argv = argv[:at] + argv[at + 2:]
     for target in [float(a) for a in argv] or (1e5, 1e6):
         case = scaled_case(load_case(default_case_path()), int(target))
         x = initial_state(case).position.astype(np.float64)
-        c = count(x, case.fluid.support_radius, case.domain.min, case.domain.max)
+        radius = case.fluid.support_radius
+        c = count(x, radius, case.domain.min, case.domain.max)
         print(f"{len(x)} particles: neighbours (itself included) {c['neighbours'].mean():.1f}; 27 cells of R: "
               f"{c['in_27_cells'].mean():.1f} candidates; fluid grid R/2: {c['fluid_grid'].mean():.1f} candidates "
               f"in {c['rows'].mean():.1f} rows; fluid grid cells per particle {float(c['fluid_cells_per_particle']):.2f}")
+        for margin in margins:
+            m = count(x, radius, case.domain.min, case.domain.max, margin=margin * radius)
+            print(f"  walk to R + {margin:g} R: {m['fluid_grid'].mean():.1f} candidates in {m['rows'].mean():.1f} rows "
+                  f"({m['fluid_grid'].mean() / c['fluid_grid'].mean():.2f}x the candidates of R)")
 
 
 if __name__ == "__main__":
