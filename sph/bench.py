@@ -13,7 +13,8 @@ and heights grow by the same factor about the domain's lower corner. Then:
    of stepping are timed (at least three windows; the first, untimed, warms the clocks); the median window
    gives steps/s. Every window is the start of the drop, before the sphere lands (it falls for 160 steps or
    more at every scale), so each count is measured at the lattice's rest density, with the paper's ~26
-   neighbours, and repeated windows measure the same work;
+   neighbours, and repeated windows measure the same work. ``start_step`` (``--start-step``) moves the
+   windows later into the run, to the splash for instance (faster particles, denser fluid);
 3. the time per stage is taken separately, stage by stage with an event (or clock) between stages: on the
    GPU these are direct launches, which carry the Python launch cost that graph replay avoids, so they say
    where the time goes at large N and overstate the stages at small N;
@@ -229,12 +230,14 @@ def _restore(solver: Solver, snapshot: dict, step: int, sim_time: float) -> None
 
 
 def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: int = 4,
-            stage_seconds: float = 0.3, window: int = 100) -> dict:
-    """One record of the benchmark for ``case`` scaled to about ``particles`` particles on ``backend``."""
+            stage_seconds: float = 0.3, window: int = 100, start_step: int = 0) -> dict:
+    """One record of the benchmark for ``case`` scaled to about ``particles`` particles on ``backend``, its
+    windows timed from step ``start_step`` of the drop (0: its start)."""
     scaled = scaled_case(case, particles)
     solver = Solver(scaled, backend, state=initial_state(scaled))
     n = solver.state.count
     clock = _Clock(backend)
+    solver.advance(int(start_step))  # untimed: the state the windows start from
 
     neighbours = mean_neighbours(solver)
     solver.advance(warmup)
@@ -308,6 +311,7 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
         "dtype": str(backend.dtype),
         "options": backend.options() if hasattr(backend, "options") else {},
         "requested_particles": int(particles),
+        "start_step": int(start_step),
         "case": scaled.case.name,
         "support_radius": scaled.fluid.support_radius,
         "spacing": scaled.spacing,
@@ -414,13 +418,14 @@ def plot(records: list[dict], path: Path, title: str = "") -> None:
     plt.close(figure)
 
 
-def run_bench(backend, counts, case_path: Path | None = None, seconds: float = 1.0, progress=None) -> dict:
+def run_bench(backend, counts, case_path: Path | None = None, seconds: float = 1.0, progress=None,
+              start_step: int = 0) -> dict:
     """Measure every count; the result holds the records, the real-time counts and what was measured."""
     case_path = Path(case_path) if case_path is not None else default_case_path()
     case = load_case(case_path)
     records = []
     for count in counts:
-        record = measure(case, backend, count, seconds=seconds)
+        record = measure(case, backend, count, seconds=seconds, start_step=start_step)
         records.append(record)
         if progress is not None:
             progress(record)

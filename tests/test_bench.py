@@ -86,6 +86,23 @@ def test_lattice_sphere_is_the_seeded_sphere(cases_dir, radius):
     assert len(key(fast)) == len(fast)  # no point twice
 
 
+def test_measure_from_a_later_step_times_that_state(cases_dir, monkeypatch, capsys):
+    """start_step: the windows start that many steps into the drop (stepped, untimed, before the warm-up), and
+    the record says so. A negative step is one clear error."""
+    import sph.bench as bench
+
+    case = load_case(cases_dir / "sphere_on_terrain.toml")
+    saved_at = []
+    snapshot = bench._snapshot
+    monkeypatch.setattr(bench, "_snapshot", lambda solver: (saved_at.append(solver.state.step), snapshot(solver))[1])
+    later = measure(case, NumpyBackend("float32"), 400, seconds=0.02, stage_seconds=0.01, start_step=6)
+    start = measure(case, NumpyBackend("float32"), 400, seconds=0.02, stage_seconds=0.01)
+    assert later["start_step"] == 6 and start["start_step"] == 0
+    assert saved_at == [6 + 4, 0 + 4]  # the windows' saved state: the start step, then the 4 warm-up steps
+    assert main(["bench", "--backend", "numpy", "--particles", "400", "--start-step", "-1"]) != 0
+    assert "--start-step must be 0 or more steps" in capsys.readouterr().err
+
+
 def test_real_time_interpolation():
     records = [{"particles": n, "steps_per_second": 3e6 / n} for n in (1e3, 1e4, 1e5, 1e6)]  # rate ~ 1/N
     result = real_time_counts(records)

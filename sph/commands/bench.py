@@ -34,6 +34,9 @@ def add_arguments(parser) -> None:
                              "radius of the fluid grid), table_cells=CELLS (per particle), forces_blocks=BLOCKS and "
                              "density_blocks=BLOCKS (per SM), "
                              "pair_list=CAPACITY (neighbours listed for the forces pass, 0 = none)")
+    parser.add_argument("--start-step", type=int, default=0, metavar="STEPS",
+                        help="time the windows from this step of the drop on (default 0, its start, before the "
+                             "sphere lands; later steps measure the splash)")
     parser.add_argument("--json", type=Path, default=None, help="write the records as JSON")
     parser.add_argument("--plot", type=Path, default=None, help="write iterations/s against particles (PNG)")
 
@@ -76,6 +79,8 @@ def _options(items) -> dict:
 def main(args) -> int:
     if not args.seconds > 0:
         raise SphError(f"--seconds must be positive, got {args.seconds}")
+    if args.start_step < 0:
+        raise SphError(f"--start-step must be 0 or more steps, got {args.start_step}")
     options = _options(args.option)
     backend = get_backend(args.backend, args.dtype)
     if options:
@@ -94,7 +99,8 @@ def main(args) -> int:
         print(f"  {record['particles']:,} particles: {record['steps_per_second']:.1f} steps/s, "
               f"{record['ns_per_particle_step']:.3f} ns per particle-step", file=sys.stderr, flush=True)
 
-    result = run_bench(backend, counts, args.case, seconds=args.seconds, progress=progress)
+    result = run_bench(backend, counts, args.case, seconds=args.seconds, progress=progress,
+                       start_step=args.start_step)
     print(f"sph bench: {Path(result['case_file']).name} scaled to each count")
     print(format_table(result["records"], result["real_time"]))
     if args.json is not None:
