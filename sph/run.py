@@ -352,6 +352,9 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
             steps_per_frame=plan.steps_per_frame, backend=backend.name, dtype=str(backend.dtype),
             case_sha256=digest, case_dir=case_dir))
         record.checkpoint_step = host_state.step
+        # A run resumed from here starts with a fresh cell table: so does this one (a backend that keeps its
+        # table between builds, the GPU's rebuild_every), and both sum the next steps in the same order.
+        _build_table_next(solver)
 
     def write_regular_frame() -> None:
         host_state = solver.host_state()
@@ -375,6 +378,12 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
             _check_health(solver.diagnostics(), solver, kept, since)
 
     stop = stop if stop is not None else StopRequest()
+
+    def stopping() -> bool:
+        """A stop is requested and may happen now: where the uninterrupted run builds its cell table at the
+        next step too (the step a resumed run starts with a fresh one); at most rebuild_every - 1 steps later."""
+        return stop.requested and not _table_kept(solver)
+
     bar = _progress_bar(plan.total_steps, start_step, progress)
     pacer = Pacer()
     stepping_seconds = 0.0
@@ -386,10 +395,10 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
             if resume is None:
                 solver.refresh_fields()
                 write_regular_frame()
-            while solver.state.step < plan.total_steps and not stop.requested:
+            while solver.state.step < plan.total_steps and not stopping():
                 target = plan.next_frame_step(solver.state.step)
-                while solver.state.step < target and not stop.requested:
-                    piece = pacer.piece(target - solver.state.step)
+                while solver.state.step < target and not stopping():
+                    piece = 1 if stop.requested else pacer.piece(target - solver.state.step)
                     started = time.perf_counter()
                     solver.advance(piece)
                     backend.synchronize()
@@ -510,6 +519,19 @@ def _keep_last_good(record: _Progress, checkpoint) -> None:
             checkpoint(record.last_good, record.last_good_frames)
         except SphError:
             pass  # the writer already failed; its error is reported at close
+
+
+def _table_kept(solver: Solver) -> bool:
+    """True when the backend keeps its cell table at the next step (CupyBackend.table_kept, rebuild_every)."""
+    kept = getattr(solver.backend, "table_kept", None)
+    return bool(kept(solver.state, solver.workspace)) if callable(kept) else False
+
+
+def _build_table_next(solver: Solver) -> None:
+    """Make the next step build the cell table anew (CupyBackend.positions_changed), as after a resume."""
+    forget = getattr(solver.backend, "positions_changed", None)
+    if callable(forget):
+        forget()
 
 
 def _stop_with_final_frame(solver, writer, record: _Progress, checkpoint, stop: StopRequest, out_dir) -> None:

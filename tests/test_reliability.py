@@ -257,6 +257,63 @@ def test_resume_after_a_stop_writes_the_same_frames_bit_for_bit(tmp_path, monkey
     assert_same_runs(straight, stopped)
 
 
+def test_resume_with_a_kept_cell_table_stops_where_the_table_is_built(tmp_path, monkeypatch):
+    """The GPU backend keeps its cell table between builds (rebuild_every 2): a resumed run starts with a fresh
+    table, so a stop waits for a step where the uninterrupted run builds one too (here one step: the stop asked
+    at step 28 comes at 29), and the resumed run equals the uninterrupted one bit for bit. Checkpoints make
+    the next step build in both runs (here after step 15: steps 15, 17, ... build), so a run cut short at
+    once resumes from its last checkpoint bit for bit too. The control: stopping at
+    the asked step, the resumed run differs (the kept step sums in the old table's order, the resumed run's
+    fresh table in another)."""
+    monkeypatch.setattr(Pacer, "SECONDS", 0.0)
+    from sph.config import load_case
+
+    backend_of = lambda: emulated_gpu_backend("float32")  # noqa: E731
+    # Two blocks that meet head-on along a diagonal: particles cross rows of cells, and after they meet no
+    # longer in order (a block moving rigidly visits its neighbours in the same order from either table).
+    meeting = [{"shape": "box", "min": [0.0, 0.0, 0.0], "max": [0.04, 0.04, 0.05], "velocity": [1.0, 1.0, 0.0]},
+               {"shape": "box", "min": [0.06, 0.06, 0.0], "max": [0.1, 0.1, 0.05], "velocity": [-1.0, -1.0, 0.0]}]
+    case = load_case(write_case(tmp_path / "tiny.toml", {"body": meeting}))
+    straight = tmp_path / "straight"
+    run_case(case, backend_of(), straight, progress=False)
+    assert backend_of().options()["rebuild_every"] == 2
+
+    def stop_and_resume(folder):
+        backend = StopAtStep(backend_of(), 28, None)
+        with pytest.raises(RunInterrupted) as caught:
+            run_case(case, backend, folder, progress=False, stop=backend.stop)
+        resumed_case, resumed_from = load_resume(folder)
+        run_case(resumed_case, backend_of(), folder, progress=False, resume=resumed_from)
+        return resumed_from.step, str(caught.value)
+
+    # A run cut short at once (a second Ctrl-C) after the checkpoint of step 15 resumes from that checkpoint:
+    # the uninterrupted run built its table at step 15 too, after writing the same checkpoint.
+    class CutAt(StopAtStep):
+        def repeat(self, stages, steps):
+            for _ in range(steps):
+                stages()
+                self.taken += 1
+                if self.taken == self.step:
+                    raise KeyboardInterrupt
+
+    with pytest.raises(RunInterrupted):
+        run_case(case, CutAt(backend_of(), 22, None), tmp_path / "cut", progress=False)
+    resumed_case, resumed_from = load_resume(tmp_path / "cut")
+    assert resumed_from.step == 15
+    run_case(resumed_case, backend_of(), tmp_path / "cut", progress=False, resume=resumed_from)
+    assert_same_runs(straight, tmp_path / "cut")
+
+    step, message = stop_and_resume(tmp_path / "stopped")
+    assert step == 29 and "at step 29" in message
+    assert_same_runs(straight, tmp_path / "stopped")
+
+    monkeypatch.setattr("sph.run._table_kept", lambda solver: False)  # stop at once, on a kept table
+    step, _ = stop_and_resume(tmp_path / "at_once")
+    assert step == 28
+    with pytest.raises(AssertionError):
+        assert_same_runs(straight, tmp_path / "at_once")
+
+
 def test_resume_from_rows_in_another_order_would_differ(tmp_path, monkeypatch):
     """The control of the test above: the same state with its rows in another order (what a checkpoint
     that did not keep the backend's order would restore) sums neighbours in another order and rounds
