@@ -352,9 +352,7 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
             steps_per_frame=plan.steps_per_frame, backend=backend.name, dtype=str(backend.dtype),
             case_sha256=digest, case_dir=case_dir))
         record.checkpoint_step = host_state.step
-        # A run resumed from here starts with a fresh cell table: so does this one (a backend that keeps its
-        # table between builds, the GPU's rebuild_every), and both sum the next steps in the same order.
-        _build_table_next(solver)
+        _build_table_next(solver)  # a run resumed from here starts with a fresh cell table: so does this one
 
     def write_regular_frame() -> None:
         host_state = solver.host_state()
@@ -362,6 +360,11 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
         writer.submit(host_state, number)
         record.frames_counted += 1
         record.last_good, record.last_good_frames = host_state, record.frames_counted
+        # Any frame may become a resumed run's start: a checkpoint of it now, at a stop, after a blow-up or a
+        # crash (the last good frame), or the end of a run that a resume extends. A resumed run starts with a
+        # fresh cell table, so on a backend that keeps its table between builds (the GPU's rebuild_every) the
+        # step after every frame builds it, in every run: both sum the next steps in the same order.
+        _build_table_next(solver)
         if (number > 0 and number % every == 0) or host_state.step >= plan.total_steps:
             checkpoint(host_state, record.frames_counted)
 
@@ -381,7 +384,7 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
 
     def stopping() -> bool:
         """A stop is requested and may happen now: where the uninterrupted run builds its cell table at the
-        next step too (the step a resumed run starts with a fresh one); at most rebuild_every - 1 steps later."""
+        next step too (as a resumed run does); at most rebuild_every - 1 steps after the request."""
         return stop.requested and not _table_kept(solver)
 
     bar = _progress_bar(plan.total_steps, start_step, progress)

@@ -260,9 +260,10 @@ def test_resume_after_a_stop_writes_the_same_frames_bit_for_bit(tmp_path, monkey
 def test_resume_with_a_kept_cell_table_stops_where_the_table_is_built(tmp_path, monkeypatch):
     """The GPU backend keeps its cell table between builds (rebuild_every 2): a resumed run starts with a fresh
     table, so a stop waits for a step where the uninterrupted run builds one too (here one step: the stop asked
-    at step 28 comes at 29), and the resumed run equals the uninterrupted one bit for bit. Checkpoints make
-    the next step build in both runs (here after step 15: steps 15, 17, ... build), so a run cut short at
-    once resumes from its last checkpoint bit for bit too. The control: stopping at
+    at step 28 comes at 29), and the resumed run equals the uninterrupted one bit for bit. Every frame makes
+    the next step build in every run (frames every 5 steps: steps 25, 27, 29 build, 26 and 28 keep), so a
+    run cut short at once resumes from its last checkpoint bit for bit, so does one that crashed (from its
+    last good frame), and so does a run extended beyond its end. The control: stopping at
     the asked step, the resumed run differs (the kept step sums in the old table's order, the resumed run's
     fresh table in another)."""
     monkeypatch.setattr(Pacer, "SECONDS", 0.0)
@@ -303,6 +304,28 @@ def test_resume_with_a_kept_cell_table_stops_where_the_table_is_built(tmp_path, 
     run_case(resumed_case, backend_of(), tmp_path / "cut", progress=False, resume=resumed_from)
     assert_same_runs(straight, tmp_path / "cut")
 
+    # A crash keeps a checkpoint of the last good frame (step 20, not a checkpoint frame).
+    class CrashAt(StopAtStep):
+        def repeat(self, stages, steps):
+            for _ in range(steps):
+                stages()
+                self.taken += 1
+                if self.taken == self.step:
+                    raise RuntimeError("a device fault")
+
+    with pytest.raises(RuntimeError):
+        run_case(case, CrashAt(backend_of(), 22, None), tmp_path / "crash", progress=False)
+    resumed_case, resumed_from = load_resume(tmp_path / "crash")
+    assert resumed_from.step == 20
+    run_case(resumed_case, backend_of(), tmp_path / "crash", progress=False, resume=resumed_from)
+    assert_same_runs(straight, tmp_path / "crash")
+
+    # A run of 20 steps, extended to the 40 of the case: the same run.
+    run_case(case, backend_of(), tmp_path / "extended", steps=20, progress=False)
+    resumed_case, resumed_from = load_resume(tmp_path / "extended")
+    run_case(resumed_case, backend_of(), tmp_path / "extended", steps=40, progress=False, resume=resumed_from)
+    assert_same_runs(straight, tmp_path / "extended")
+
     step, message = stop_and_resume(tmp_path / "stopped")
     assert step == 29 and "at step 29" in message
     assert_same_runs(straight, tmp_path / "stopped")
@@ -310,8 +333,12 @@ def test_resume_with_a_kept_cell_table_stops_where_the_table_is_built(tmp_path, 
     monkeypatch.setattr("sph.run._table_kept", lambda solver: False)  # stop at once, on a kept table
     step, _ = stop_and_resume(tmp_path / "at_once")
     assert step == 28
-    with pytest.raises(AssertionError):
-        assert_same_runs(straight, tmp_path / "at_once")
+    assert read_series(tmp_path / "at_once") == read_series(straight)  # the same frames, other numbers:
+    with np.load(straight / "checkpoint.npz") as a, np.load(tmp_path / "at_once" / "checkpoint.npz") as b:
+        by_id_a, by_id_b = np.argsort(a["id"]), np.argsort(b["id"])
+        assert a["step"] == b["step"]
+        np.testing.assert_allclose(b["velocity"][by_id_b], a["velocity"][by_id_a], rtol=0, atol=1e-4)  # rounding
+        assert not np.array_equal(a["velocity"][by_id_a], b["velocity"][by_id_b])
 
 
 def test_resume_from_rows_in_another_order_would_differ(tmp_path, monkeypatch):
