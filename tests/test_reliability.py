@@ -278,6 +278,11 @@ def test_resume_with_a_kept_cell_table_stops_where_the_table_is_built(tmp_path, 
     straight = tmp_path / "straight"
     run_case(case, backend_of(), straight, progress=False)
     assert backend_of().options()["rebuild_every"] == 2
+    # In whole-frame pieces (replayed graphs of 4 steps, then direct steps) the run is the same.
+    with monkeypatch.context() as pieces:
+        pieces.setattr(Pacer, "SECONDS", 60.0)
+        run_case(case, backend_of(), tmp_path / "pieces", progress=False)
+    assert_same_runs(straight, tmp_path / "pieces")
 
     def stop_and_resume(folder):
         backend = StopAtStep(backend_of(), 28, None)
