@@ -352,7 +352,6 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
             steps_per_frame=plan.steps_per_frame, backend=backend.name, dtype=str(backend.dtype),
             case_sha256=digest, case_dir=case_dir))
         record.checkpoint_step = host_state.step
-        _build_table_next(solver)  # a run resumed from here starts with a fresh cell table: so does this one
 
     def write_regular_frame() -> None:
         host_state = solver.host_state()

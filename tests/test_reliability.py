@@ -292,38 +292,31 @@ def test_resume_with_a_kept_cell_table_stops_where_the_table_is_built(tmp_path, 
         run_case(resumed_case, backend_of(), folder, progress=False, resume=resumed_from)
         return resumed_from.step, str(caught.value)
 
-    # A run cut short at once (a second Ctrl-C) after the checkpoint of step 15 resumes from that checkpoint:
-    # the uninterrupted run built its table at step 15 too, after writing the same checkpoint.
-    class CutAt(StopAtStep):
+    class RaiseAt(StopAtStep):
+        """Raises ``error`` once ``step`` steps have run."""
+
+        def __init__(self, backend, step, error):
+            super().__init__(backend, step, None)
+            self.error = error
+
         def repeat(self, stages, steps):
             for _ in range(steps):
                 stages()
                 self.taken += 1
                 if self.taken == self.step:
-                    raise KeyboardInterrupt
+                    raise self.error
 
-    with pytest.raises(RunInterrupted):
-        run_case(case, CutAt(backend_of(), 22, None), tmp_path / "cut", progress=False)
-    resumed_case, resumed_from = load_resume(tmp_path / "cut")
-    assert resumed_from.step == 15
-    run_case(resumed_case, backend_of(), tmp_path / "cut", progress=False, resume=resumed_from)
-    assert_same_runs(straight, tmp_path / "cut")
-
-    # A crash keeps a checkpoint of the last good frame (step 20, not a checkpoint frame).
-    class CrashAt(StopAtStep):
-        def repeat(self, stages, steps):
-            for _ in range(steps):
-                stages()
-                self.taken += 1
-                if self.taken == self.step:
-                    raise RuntimeError("a device fault")
-
-    with pytest.raises(RuntimeError):
-        run_case(case, CrashAt(backend_of(), 22, None), tmp_path / "crash", progress=False)
-    resumed_case, resumed_from = load_resume(tmp_path / "crash")
-    assert resumed_from.step == 20
-    run_case(resumed_case, backend_of(), tmp_path / "crash", progress=False, resume=resumed_from)
-    assert_same_runs(straight, tmp_path / "crash")
+    # A run cut short at once (a second Ctrl-C) resumes from its checkpoint of step 15; a crash keeps a
+    # checkpoint of the last good frame (step 20, not a checkpoint frame). Both uninterrupted runs built their
+    # table after those frames too.
+    for folder, error, expected, checkpoint_step in (("cut", KeyboardInterrupt(), RunInterrupted, 15),
+                                                     ("crash", RuntimeError("a device fault"), RuntimeError, 20)):
+        with pytest.raises(expected):
+            run_case(case, RaiseAt(backend_of(), 22, error), tmp_path / folder, progress=False)
+        resumed_case, resumed_from = load_resume(tmp_path / folder)
+        assert resumed_from.step == checkpoint_step
+        run_case(resumed_case, backend_of(), tmp_path / folder, progress=False, resume=resumed_from)
+        assert_same_runs(straight, tmp_path / folder)
 
     # A run of 20 steps, extended to the 40 of the case: the same run.
     run_case(case, backend_of(), tmp_path / "extended", steps=20, progress=False)

@@ -642,17 +642,14 @@ SPH_INLINE void note_drift(int* SPH_RESTRICT drift, int group, float moved) {
     return;
 #endif
     int bits = sph_float_as_int(moved > 0.0f ? moved : 0.0f);
+    const unsigned int warp = (blockIdx.x * blockDim.x + threadIdx.x) >> 5;
+    int* const slot = drift + (group * SPH_DRIFT_SLOTS + (warp & (SPH_DRIFT_SLOTS - 1))) * SPH_DRIFT_STRIDE;
 #ifdef __CUDACC__
     for (int offset = 16; offset > 0; offset >>= 1) bits = max(bits, __shfl_xor_sync(0xffffffffu, bits, offset));
-    const unsigned int warp = (blockIdx.x * blockDim.x + threadIdx.x) >> 5;
-    if ((threadIdx.x & 31) == 0) {
-        int* const slot = drift + (group * SPH_DRIFT_SLOTS + (warp & (SPH_DRIFT_SLOTS - 1))) * SPH_DRIFT_STRIDE;
-        if (bits > *slot) atomicMax(slot, bits);  // the slot only grows during a launch: a stale read is safe
-    }
+    // The slot only grows during a launch: a stale read is safe.
+    if ((threadIdx.x & 31) == 0 && bits > *slot) atomicMax(slot, bits);
 #else
-    const unsigned int thread = blockIdx.x * blockDim.x + threadIdx.x;
-    int* const slot = drift + (group * SPH_DRIFT_SLOTS + ((thread >> 5) & (SPH_DRIFT_SLOTS - 1))) * SPH_DRIFT_STRIDE;
-    atomicMax(slot, bits);
+    atomicMax(slot, bits);  // the emulation runs the threads one after another: each notes its own
 #endif
 }
 
