@@ -243,6 +243,10 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
     solver.advance(warmup)
     backend.synchronize()
     snapshot, step0, time0 = _snapshot(solver), solver.state.step, solver.state.time
+    # How far the fastest particle moves in one step, in support radii: the margin a kept cell table's walk
+    # needs (rebuild_every), and so what a splash costs it.
+    v = solver.state.velocity
+    max_step = float(((v * v).sum(axis=1)).max()) ** 0.5 * solver.params.dt / scaled.fluid.support_radius
 
     start = clock.mark()
     solver.advance(2)
@@ -312,6 +316,7 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
         "options": backend.options() if hasattr(backend, "options") else {},
         "requested_particles": int(particles),
         "start_step": int(start_step),
+        "max_step_over_radius": max_step,
         "case": scaled.case.name,
         "support_radius": scaled.fluid.support_radius,
         "spacing": scaled.spacing,
@@ -369,11 +374,12 @@ def format_table(records: list[dict], real_time: dict | None = None) -> str:
     first = records[0]
     lines = [f"{first['backend']} ({first['dtype']}) on {first['device']}; support radius "
              f"{first['support_radius']:.7g} m, spacing {first['spacing'] * 1e3:.3f} mm; options {first['options']}",
-             f"{'particles':>11} {'steps/s':>10} {'ns/p-step':>10} {'neighb.':>8} {'B/part.':>8}   "
+             f"{'particles':>11} {'steps/s':>10} {'ns/p-step':>10} {'neighb.':>8} {'B/part.':>8} {'|v|dt/R':>8}   "
              + " ".join(f"{STAGE_LABELS[name]:>9}" for name in STAGES) + "  (stage ms, direct launches)"]
     for r in records:
         lines.append(f"{r['particles']:>11,} {r['steps_per_second']:>10.1f} {r['ns_per_particle_step']:>10.3f} "
-                     f"{r['mean_neighbours']:>8.1f} {r['bytes_per_particle']:>8.1f}   "
+                     f"{r['mean_neighbours']:>8.1f} {r['bytes_per_particle']:>8.1f} "
+                     f"{r.get('max_step_over_radius', float('nan')):>8.4f}   "
                      + " ".join(f"{r['stage_ms'][name]:>9.3f}" for name in STAGES))
     for r in records:
         if r.get("kernel_ms"):

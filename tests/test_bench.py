@@ -99,6 +99,18 @@ def test_measure_from_a_later_step_times_that_state(cases_dir, monkeypatch, caps
     start = measure(case, NumpyBackend("float32"), 400, seconds=0.02, stage_seconds=0.01)
     assert later["start_step"] == 6 and start["start_step"] == 0
     assert saved_at == [6 + 4, 0 + 4]  # the windows' saved state: the start step, then the 4 warm-up steps
+    # The fastest particle's step in support radii at the windows' start, against the same drop stepped here.
+    from sph.bench import initial_state
+    from sph.solver import Solver
+
+    scaled = scaled_case(case, 400)
+    for record, steps in ((start, 4), (later, 10)):
+        solver = Solver(scaled, NumpyBackend("float32"), state=initial_state(scaled))
+        solver.advance(steps)
+        speed = np.sqrt((np.asarray(solver.state.velocity, dtype=np.float64) ** 2).sum(axis=1)).max()
+        assert record["max_step_over_radius"] == pytest.approx(
+            speed * scaled.time.dt / scaled.fluid.support_radius, rel=1e-5)
+    assert later["max_step_over_radius"] > start["max_step_over_radius"] > 0
     assert main(["bench", "--backend", "numpy", "--particles", "400", "--start-step", "-1"]) != 0
     assert "--start-step must be 0 or more steps" in capsys.readouterr().err
 
