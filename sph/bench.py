@@ -37,7 +37,7 @@ import numpy as np
 
 from .config import Case, load_case
 from .errors import SphError
-from .solver import Solver
+from .solver import Solver, max_step_over_radius
 
 CASES = Path(__file__).resolve().parent.parent / "cases"
 DEFAULT_COUNTS = (1e4, 1e5, 1e6, 4e6, 1.6e7)
@@ -244,9 +244,10 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
     backend.synchronize()
     snapshot, step0, time0 = _snapshot(solver), solver.state.step, solver.state.time
     # How far the fastest particle moves in one step, in support radii: the margin a kept cell table's walk
-    # needs (rebuild_every), and so what a splash costs it.
-    v = solver.state.velocity
-    max_step = float(((v * v).sum(axis=1)).max()) ** 0.5 * solver.params.dt / scaled.fluid.support_radius
+    # needs (rebuild_every), and so what a splash costs it. The backend fits its search to it, as sph run
+    # does at every frame; the first window, untimed, starts the schedule chosen.
+    max_step = max_step_over_radius(solver.state, solver.params)
+    solver.adapt_to_flow()
 
     start = clock.mark()
     solver.advance(2)
@@ -317,6 +318,7 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
         "requested_particles": int(particles),
         "start_step": int(start_step),
         "max_step_over_radius": max_step,
+        "table_schedule": int(getattr(backend, "table_schedule", 1)),
         "case": scaled.case.name,
         "support_radius": scaled.fluid.support_radius,
         "spacing": scaled.spacing,
@@ -374,12 +376,12 @@ def format_table(records: list[dict], real_time: dict | None = None) -> str:
     first = records[0]
     lines = [f"{first['backend']} ({first['dtype']}) on {first['device']}; support radius "
              f"{first['support_radius']:.7g} m, spacing {first['spacing'] * 1e3:.3f} mm; options {first['options']}",
-             f"{'particles':>11} {'steps/s':>10} {'ns/p-step':>10} {'neighb.':>8} {'B/part.':>8} {'|v|dt/R':>8}   "
+             f"{'particles':>11} {'steps/s':>10} {'ns/p-step':>10} {'neighb.':>8} {'B/part.':>8} {'|v|dt/R':>8} {'rebuild':>7}   "
              + " ".join(f"{STAGE_LABELS[name]:>9}" for name in STAGES) + "  (stage ms, direct launches)"]
     for r in records:
         lines.append(f"{r['particles']:>11,} {r['steps_per_second']:>10.1f} {r['ns_per_particle_step']:>10.3f} "
                      f"{r['mean_neighbours']:>8.1f} {r['bytes_per_particle']:>8.1f} "
-                     f"{r.get('max_step_over_radius', float('nan')):>8.4f}   "
+                     f"{r.get('max_step_over_radius', float('nan')):>8.4f} {r.get('table_schedule', 1):>7}   "
                      + " ".join(f"{r['stage_ms'][name]:>9.3f}" for name in STAGES))
     for r in records:
         if r.get("kernel_ms"):

@@ -245,6 +245,7 @@ class _Progress:
     last_good: ParticleState | None = None    # host copy of the last state known to be good
     last_good_frames: int = 0                 # frames_counted when last_good was taken
     checkpoint_step: int | None = None        # step of the last checkpoint submitted
+    steps_by_table_schedule: dict = field(default_factory=dict)  # GPU: steps per build -> steps
 
 
 def _fit_device_memory(backend, count: int, grid: Grid, boundary: bool) -> list[str]:
@@ -350,7 +351,7 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
         writer.checkpoint(Checkpoint(
             state=host_state, frames=tuple(writer.frames[:frames_counted]), total_steps=plan.total_steps,
             steps_per_frame=plan.steps_per_frame, backend=backend.name, dtype=str(backend.dtype),
-            case_sha256=digest, case_dir=case_dir))
+            case_sha256=digest, case_dir=case_dir, table_schedule=int(getattr(backend, "table_schedule", 0))))
         record.checkpoint_step = host_state.step
 
     def write_regular_frame() -> None:
@@ -394,16 +395,20 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
     try:
         with stop:
             writer.start()
+            resumed_from = resume
             if resume is None:
                 solver.refresh_fields()
                 write_regular_frame()
             while solver.state.step < plan.total_steps and not stopping():
                 target = plan.next_frame_step(solver.state.step)
+                _fit_search_to_flow(solver, resumed_from, plan)
+                resumed_from = None  # taken up: from here on the schedule is chosen at every frame
                 while solver.state.step < target and not stopping():
                     piece = 1 if stop.requested else pacer.piece(target - solver.state.step)
                     started = time.perf_counter()
                     solver.advance(piece)
                     backend.synchronize()
+                    _count_schedule(record, backend, piece)
                     seconds = time.perf_counter() - started
                     pacer.record(piece, seconds)
                     stepping_seconds += seconds
@@ -498,6 +503,10 @@ def _write_summary(out_dir, summary, solver, writer, record, start_step, steppin
                                          "support_radius": solver.params.support_radius}
         except Exception:
             summary["neighbour_grid"] = None
+    if record.steps_by_table_schedule:
+        # How often the GPU backend built its cell table, as the flow chose it (Solver.adapt_to_flow).
+        summary["steps_by_table_schedule"] = {f"built every {k} steps" if k > 1 else "built every step": n
+                                              for k, n in sorted(record.steps_by_table_schedule.items())}
     overflow = getattr(solver.backend, "pair_list_overflow", None)
     if callable(overflow):
         # The share of particles whose neighbours outgrew the GPU's pair list at the last step (they walk the
@@ -527,6 +536,27 @@ def _table_kept(solver: Solver) -> bool:
     """True when the backend keeps its cell table at the next step (CupyBackend.table_kept, rebuild_every)."""
     kept = getattr(solver.backend, "table_kept", None)
     return bool(kept(solver.state, solver.workspace)) if callable(kept) else False
+
+
+def _count_schedule(record: _Progress, backend, steps: int) -> None:
+    """Count ``steps`` under the GPU backend's cell-table schedule in effect (nothing on other backends)."""
+    schedule = getattr(backend, "table_schedule", None)
+    if schedule is not None:
+        record.steps_by_table_schedule[schedule] = record.steps_by_table_schedule.get(schedule, 0) + steps
+
+
+def _fit_search_to_flow(solver: Solver, resume: Checkpoint | None, plan: RunPlan) -> None:
+    """The neighbour search fitted to the flow for the frame interval that starts now (the GPU backend keeps
+    its cell table between builds only in slow flows: Solver.adapt_to_flow), chosen from the state at every
+    multiple of the frame interval. A run resumed between two of them (after a stop, or at the end of a run
+    it extends) takes up the schedule its checkpoint records, which the uninterrupted run chose at the last
+    multiple; so both take the same steps."""
+    set_schedule = getattr(solver.backend, "set_table_schedule", None)
+    if (resume is not None and resume.table_schedule and callable(set_schedule)
+            and solver.state.step % plan.steps_per_frame != 0):
+        set_schedule(resume.table_schedule)
+    else:
+        solver.adapt_to_flow()
 
 
 def _build_table_next(solver: Solver) -> None:

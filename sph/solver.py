@@ -158,6 +158,15 @@ class Solver:
         b.density_pressure(s, p, w)
         b.forces(s, p, w)
 
+    def adapt_to_flow(self) -> None:
+        """Let the backend fit its neighbour search to the flow now, from the fastest particle's step in support
+        radii (:func:`max_step_over_radius`; on the GPU backend, whether it keeps its cell table between
+        builds: CupyBackend.adapt_table_schedule). One reduction and a transfer of one number; the choice
+        follows from the state alone, so a resumed run makes the same one."""
+        adapt = getattr(self.backend, "adapt_table_schedule", None)
+        if callable(adapt):
+            adapt(max_step_over_radius(self.state, self.params))
+
     def host_state(self) -> ParticleState:
         """A host copy of the state (rows in the backend's current order)."""
         return self.backend.download(self.state)
@@ -165,6 +174,15 @@ class Solver:
     def diagnostics(self) -> dict:
         """Totals and extremes of the current state, computed on the device; one small transfer."""
         return diagnostics(self.state, self.params, self.backend)
+
+
+def max_step_over_radius(state: ParticleState, params: Parameters) -> float:
+    """|v|_max dt / R: how far the fastest particle moves in one step, in support radii (a host or a device
+    state; 0 without particles)."""
+    v = state.velocity
+    if v.shape[0] == 0:
+        return 0.0
+    return float(((v * v).sum(axis=1)).max()) ** 0.5 * params.dt / params.support_radius
 
 
 def _check_bodies_above_terrain(case: Case, host: ParticleState, terrain) -> None:

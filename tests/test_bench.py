@@ -72,6 +72,25 @@ def test_measure_times_the_gpu_backends_kernels_one_by_one(cases_dir, fused):
     assert "kernel ms at" in format_table([record])
 
 
+def test_measure_fits_the_gpu_backends_table_schedule_to_the_flow(cases_dir):
+    """The windows run with the cell-table schedule that the flow at their start chooses, as sph run's frames
+    do (CupyBackend.adapt_table_schedule), and the record says which: kept for rebuild_every steps below
+    keep_table_below R per step, built every step above."""
+    from backends.cupy.emulate import compiler, emulated_backend
+
+    if compiler() is None:
+        pytest.skip("no C++ compiler to emulate the kernels")
+    case = load_case(cases_dir / "sphere_on_terrain.toml")
+    schedules = {}
+    for below in (1e-6, 1.0):
+        backend = emulated_backend("float32", keep_table_below=below)
+        record = measure(case, backend, 2_000, seconds=0.02, stage_seconds=0.01)
+        assert 1e-6 < record["max_step_over_radius"] < 1.0
+        schedules[below] = record["table_schedule"]
+        assert record["window_steps"] % backend.step_period == 0
+    assert schedules == {1e-6: 1, 1.0: 2}
+
+
 @pytest.mark.parametrize("radius", [0.05, 0.0931, 0.2])
 def test_lattice_sphere_is_the_seeded_sphere(cases_dir, radius):
     """The bench's column-by-column sphere holds the points of sph.seeding's (to rounding at the boundary)."""

@@ -859,6 +859,49 @@ def test_kept_table_beyond_the_support_radius_is_reported(make_backend):
     _check_health(healthy, solver)
 
 
+def test_table_schedule_follows_the_flow(make_backend, cases_dir):
+    """adapt_table_schedule keeps the table for rebuild_every steps while the fastest particle moves less than
+    keep_table_below R per step, and builds it every step otherwise; a change of schedule makes the next step
+    build. A run whose schedule changes three times, between uneven pieces, agrees to rounding with a table
+    built every step, and graph replay (graphs of either schedule in one cache) equals direct steps bit for
+    bit."""
+    case = small_case(cases_dir, "sphere_on_terrain.toml")
+    backend = make_backend("float32", rebuild_every=3, keep_table_below=0.05)
+    solver = Solver(case, backend, state=stirred(case, seed=48))
+    assert backend.adapt_table_schedule(0.049) == 3 and backend.step_period == 6
+    solver.advance(1)
+    assert backend.table_kept(solver.state, solver.workspace)
+    assert backend.adapt_table_schedule(0.05) == 1 and backend.step_period == 2
+    assert not backend.table_kept(solver.state, solver.workspace)  # the change builds at the next step
+    solver.advance(1)
+    assert not backend.table_kept(solver.state, solver.workspace)  # and every step from then on
+    assert backend.adapt_table_schedule(0.0) == 3
+    assert (backend.set_table_schedule(7), backend.set_table_schedule(0)) == (3, 1)  # within 1..rebuild_every
+    assert backend.options()["keep_table_below"] == 0.05
+
+    host = stirred(case, seed=49)
+    finals = []
+    for options in ({"rebuild_every": 1}, {"rebuild_every": 2}, {"rebuild_every": 2, "graphs": False}):
+        backend = make_backend("float64", **options)
+        solver = Solver(case, backend, state=host)
+        for piece, step_over_radius in ((3, 0.01), (5, 0.5), (6, 0.01), (2, 0.5), (4, 0.5)):
+            backend.adapt_table_schedule(step_over_radius)
+            solver.advance(piece)
+        finals.append(by_id(backend, solver.state))
+    every_step, adapted, direct = finals
+    assert_bit_for_bit(adapted, direct)
+    for name in ("position", "velocity"):
+        np.testing.assert_allclose(getattr(adapted, name), getattr(every_step, name), rtol=0, atol=1e-11,
+                                   err_msg=name)
+    assert not np.array_equal(adapted.density, every_step.density)  # the table was kept for some steps
+
+
+@pytest.mark.parametrize("value", [-0.1, float("inf"), float("nan")])
+def test_keep_table_below_out_of_range_is_refused(make_backend, value):
+    with pytest.raises(ValueError, match="keep_table_below"):
+        make_backend("float32", keep_table_below=value)
+
+
 @pytest.mark.parametrize("rebuild_every", [5, 0])
 def test_rebuild_every_out_of_range_is_refused(make_backend, rebuild_every):
     with pytest.raises(ValueError, match="rebuild_every"):

@@ -160,10 +160,11 @@ def test_checkpoint_round_trip_is_exact(tmp_path, dtype):
         time=0.0125, step=25)
     written = Checkpoint(state=state, frames=(("particles_00000.vtu", 0.0), ("particles_00001.vtu", 0.0125)),
                          total_steps=100, steps_per_frame=25, backend="numpy", dtype=dtype,
-                         case_sha256="ab" * 32, case_dir="/somewhere")
+                         case_sha256="ab" * 32, case_dir="/somewhere", table_schedule=2)
     path = tmp_path / "checkpoint.npz"
     write_checkpoint(path, written)
     read = read_checkpoint(path)
+    assert read.table_schedule == 2
     for name in ParticleState.ARRAYS:
         assert getattr(read.state, name).dtype == getattr(state, name).dtype
         np.testing.assert_array_equal(getattr(read.state, name), getattr(state, name))  # row order kept
@@ -173,6 +174,11 @@ def test_checkpoint_round_trip_is_exact(tmp_path, dtype):
     with np.load(path, allow_pickle=False) as data:  # nothing in it needs a pickle
         assert all(data[name].dtype != object for name in data.files)
     assert list(tmp_path.iterdir()) == [path]  # the temporary sibling is gone
+    # A checkpoint written before the table schedule was recorded still reads: none recorded (0).
+    with np.load(path, allow_pickle=False) as data:
+        older = {name: data[name] for name in data.files if name != "table_schedule"}
+    np.savez(path, **older)
+    assert read_checkpoint(path).table_schedule == 0
 
 
 def test_damaged_checkpoints_are_refused_with_a_message(tmp_path):
@@ -337,6 +343,46 @@ def test_resume_with_a_kept_cell_table_stops_where_the_table_is_built(tmp_path, 
         assert a["step"] == b["step"]
         np.testing.assert_allclose(b["velocity"][by_id_b], a["velocity"][by_id_a], rtol=0, atol=1e-4)  # rounding
         assert not np.array_equal(a["velocity"][by_id_a], b["velocity"][by_id_b])
+
+
+def test_resume_takes_up_the_table_schedule_chosen_at_the_last_frame(tmp_path, monkeypatch):
+    """The run fits the GPU backend's neighbour search to the flow at every frame (Solver.adapt_to_flow): with
+    keep_table_below 0.036 R and a frame every 10 steps, the meeting blocks' fastest particle steps 0.0356 R at
+    the frame of step 30 (the table kept for two steps) and 0.0389 R at step 34, as they meet; from the frame
+    of step 40 on (0.0465 R) the table is built every step, and the summary counts both. A stop asked at step
+    34, where the table is built, comes at once; the resumed run takes up the schedule its checkpoint records
+    and equals the uninterrupted run bit for bit. The control: choosing from its own state at step 34 (every
+    step), it differs."""
+    monkeypatch.setattr(Pacer, "SECONDS", 0.0)
+    from backends.cupy.emulate import compiler, emulated_backend
+    from sph.config import load_case
+
+    if compiler() is None:
+        pytest.skip("no C++ compiler to emulate the kernels")
+    backend_of = lambda: emulated_backend("float32", keep_table_below=0.036)  # noqa: E731
+    meeting = [{"shape": "box", "min": [0.0, 0.0, 0.0], "max": [0.04, 0.04, 0.05], "velocity": [1.0, 1.0, 0.0]},
+               {"shape": "box", "min": [0.06, 0.06, 0.0], "max": [0.1, 0.1, 0.05], "velocity": [-1.0, -1.0, 0.0]}]
+    case = load_case(write_case(tmp_path / "tiny.toml", {"body": meeting, "time": {"end": 0.03},  # 60 steps
+                                                         "output": {"interval": 0.005}}))
+    straight = tmp_path / "straight"
+    summary = run_case(case, backend_of(), straight, progress=False)
+    assert summary["steps_by_table_schedule"] == {"built every 2 steps": 40, "built every step": 20}
+
+    def stop_and_resume(folder, forget_schedule=False):
+        backend = StopAtStep(backend_of(), 34, None)
+        with pytest.raises(RunInterrupted) as caught:
+            run_case(case, backend, folder, progress=False, stop=backend.stop)
+        resumed_case, resumed_from = load_resume(folder)
+        assert (resumed_from.step, resumed_from.table_schedule) == (34, 2) and "at step 34" in str(caught.value)
+        if forget_schedule:  # as a checkpoint without the schedule would resume
+            resumed_from = dataclasses.replace(resumed_from, table_schedule=0)
+        run_case(resumed_case, backend_of(), folder, progress=False, resume=resumed_from)
+
+    stop_and_resume(tmp_path / "stopped")
+    assert_same_runs(straight, tmp_path / "stopped")
+    stop_and_resume(tmp_path / "forgot", forget_schedule=True)
+    with pytest.raises(AssertionError):
+        assert_same_runs(straight, tmp_path / "forgot")
 
 
 def test_resume_from_rows_in_another_order_would_differ(tmp_path, monkeypatch):

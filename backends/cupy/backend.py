@@ -265,7 +265,7 @@ class CupyBackend:
                  pair_list: int = 36, pair_short: bool = True, pair_vector: bool = False, density_blocks: int = 6,
                  fused_collide: bool = False, fused_move: bool = False, fused_forces: bool = True,
                  prefetch_rows: bool = False, ftz_approx: bool = False, box_in_move: bool = False,
-                 rebuild_every: int = 2, device=None):
+                 rebuild_every: int = 2, keep_table_below: float = 0.07, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -330,6 +330,14 @@ class CupyBackend:
         # It needs forces_move, which measures how far the particles move (so fused_forces, so reorder), and
         # the fluid grid's walk, which can reach farther: without them the table is built every step.
         self.rebuild_every = int(rebuild_every) if self.fluid_grid and self.fused_forces else 1
+        # The kept table's walk reaches farther the faster the particles move, so keeping it pays only in slow
+        # flows: adapt_table_schedule builds every step while the fastest particle moves keep_table_below R
+        # or more per step. table_schedule is the steps per build in effect (rebuild_every or 1).
+        if not 0.0 <= float(keep_table_below) < math.inf:
+            raise ValueError(f"keep_table_below must be a fraction of the support radius, 0 or more, got "
+                             f"{keep_table_below}")
+        self.keep_table_below = float(keep_table_below)
+        self.table_schedule = self.rebuild_every
         if not 0 <= int(pair_list) <= 256:
             raise ValueError(f"pair_list must be 0 (no list) or a capacity of 1 to 256 neighbours, got {pair_list}")
         self.pair_list = int(pair_list)
@@ -504,6 +512,29 @@ class CupyBackend:
                 if self.box_in_move:
                     workspace.box_tag.fill(0)
 
+    def adapt_table_schedule(self, max_step_over_radius: float) -> int:
+        """Choose how often the cell table is built from how far the fastest particle moves in a step, in
+        support radii (|v|_max dt / R, ``sph.solver.max_step_over_radius``): every rebuild_every steps while
+        that is below keep_table_below, else every step. Returns the steps per build now in effect.
+
+        A kept table's walk reaches R + D, D the largest displacement since the build, so its candidates grow
+        with the speed (tools/count_candidates.py: +4 % at D = 0.015 R, +23 % at 0.09 R) while the build it
+        saves costs the same: measured, the kept table gains in a falling sphere and loses in its splash
+        (docs/performance.md). sph run calls this at every frame and sph bench at its windows' start; a
+        change of schedule builds the table at the next step, where a new schedule starts."""
+        keep = float(max_step_over_radius) < self.keep_table_below
+        return self.set_table_schedule(self.rebuild_every if keep else 1)
+
+    def set_table_schedule(self, steps: int) -> int:
+        """Build the cell table every ``steps`` steps from the next step on (1 to rebuild_every; more is taken
+        as rebuild_every), as adapt_table_schedule chooses; a resumed run takes up the schedule its checkpoint
+        records. Returns the steps per build now in effect."""
+        schedule = max(1, min(int(steps), self.rebuild_every))
+        if schedule != self.table_schedule:
+            self.table_schedule = schedule
+            self.positions_changed()
+        return schedule
+
     def _fluid_capacity(self, count: int) -> int:
         """Cells of the fluid grid's table for ``count`` particles: table_cells per particle, at least 4096."""
         return min(max(int(self.table_cells * count), 4096), MAX_CELLS)
@@ -643,11 +674,11 @@ class CupyBackend:
     def table_kept(self, state: ParticleState, workspace: Workspace) -> bool:
         """True when build_grid may keep the fluid's cell table (rebuild_every): it lists this state's rows,
         fewer than rebuild_every steps ago, and only forces_move, which measures how far, has moved them."""
-        return self.rebuild_every > 1 and workspace.table_state == id(state) and self._keeps_table(workspace)
+        return self.table_schedule > 1 and workspace.table_state == id(state) and self._keeps_table(workspace)
 
     def _keeps_table(self, workspace: Workspace) -> bool:
         """True when the next build_grid on the state of this workspace's table keeps the table."""
-        return workspace.table_age is not None and workspace.table_age < self.rebuild_every
+        return workspace.table_age is not None and workspace.table_age < self.table_schedule
 
     def _drift_groups(self, workspace: Workspace) -> int:
         """How many steps ago the table was built, as the walks' table_drift reads it (0: this step)."""
@@ -739,7 +770,7 @@ class CupyBackend:
         # A walk after this step may use the same table (rebuild_every): this step's drift goes to its group.
         # Noted even on the schedule's last step, whose next build_grid builds anew: a walk called without
         # that build (neighbour_lists, a stage called directly) still needs it.
-        age = w.table_age if self.rebuild_every > 1 and w.table_state == id(state) else None
+        age = w.table_age if self.table_schedule > 1 and w.table_state == id(state) else None
         note_group = age if age is not None and age < DRIFT_GROUPS else -1
         with self.device.context():
             k("forces_move", state.count, *self._force_inputs(state, params, w), state.acceleration, params.dt,
@@ -826,14 +857,14 @@ class CupyBackend:
     def step_period(self) -> int:
         """Steps after which the buffers a step uses and the table schedule come back: a captured graph holds
         that many (or fewer) steps, so runs of a multiple of it replay graphs only."""
-        return 2 * self.rebuild_every
+        return 2 * self.table_schedule
 
     def _workspace_phase(self, workspace: Workspace | None) -> tuple:
         """Where a workspace is in its table schedule (rebuild_every): a graph bakes in which steps build the
         table and which keep it, so it may replay only from the phase it was captured in."""
         if workspace is None:
             return (None,)
-        if self.rebuild_every == 1:
+        if self.table_schedule == 1:
             return ()
         return (workspace.table_age, workspace.table_state) if self._keeps_table(workspace) else (-1, 0)
 
@@ -851,7 +882,7 @@ class CupyBackend:
                     stages()
             return
         done = 0
-        if self.rebuild_every > 1 and any(w.table_age == 0 for w in self._workspaces.values()):
+        if self.table_schedule > 1 and any(w.table_age == 0 for w in self._workspaces.values()):
             # A table built but not yet stepped on (Solver.refresh_fields, sph bench's neighbour count) is a
             # phase the schedule never comes back to: one step directly, and the graphs start from the next.
             with self.device.context():
@@ -917,8 +948,9 @@ class CupyBackend:
                             phase=tuple(sorted((key, start.get(key, (None,))) for key in record.workspaces)))
         entries = self._graph_cache.setdefault(key, [])
         entries.append(entry)
-        # Every phase of the schedule and parity of the buffers a run may start a graph from, with room to spare.
-        del entries[:-max(4, 2 * self.step_period)]
+        # Every phase of either schedule (adapt_table_schedule) and parity of the buffers a run may start a
+        # graph from, with room to spare.
+        del entries[:-max(4, 4 * self.rebuild_every + 2)]
         return entry
 
     # --- inspection (tests, sph bench) ----------------------------------------------------------------------

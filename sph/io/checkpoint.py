@@ -46,6 +46,9 @@ class Checkpoint:
     backend, dtype:  where the state was computed ('numpy', 'cupy'; 'float32', 'float64')
     case_sha256:     hex digest of the case text the run was started with
     case_dir:        folder of the original case file (relative paths in the case resolve against it)
+    table_schedule:  steps per cell-table build in effect on the GPU backend (CupyBackend.table_schedule;
+                     0: none recorded, as in files written before it), which a run resumed between two
+                     frames takes up: the choice is made at frames (Solver.adapt_to_flow)
     """
 
     state: ParticleState
@@ -56,6 +59,7 @@ class Checkpoint:
     dtype: str
     case_sha256: str
     case_dir: str
+    table_schedule: int = 0
 
     @property
     def step(self) -> int:
@@ -92,6 +96,7 @@ def write_checkpoint(path: str | Path, checkpoint: Checkpoint) -> None:
         dtype=np.str_(checkpoint.dtype),
         case_sha256=np.str_(checkpoint.case_sha256),
         case_dir=np.str_(checkpoint.case_dir),
+        table_schedule=np.int64(checkpoint.table_schedule),
     )
     with atomic_path(path) as temporary:
         with open(temporary, "wb") as stream:
@@ -184,6 +189,7 @@ def _from_arrays(contents: dict) -> Checkpoint:
         dtype=dtype,
         case_sha256=_scalar(contents, "case_sha256", str),
         case_dir=_scalar(contents, "case_dir", str),
+        table_schedule=_scalar(contents, "table_schedule", int) if "table_schedule" in contents else 0,
     )
     if checkpoint.step < 0 or checkpoint.total_steps <= 0 or checkpoint.steps_per_frame <= 0:
         raise ValueError("negative or zero step counts")
