@@ -207,6 +207,30 @@ def test_candidate_count_tool_on_a_lattice():
     assert counts["fluid_grid"][inner].mean() < 0.5 * counts["in_27_cells"][inner].mean()
 
 
+def test_drop_profile_tool_prints_the_fastest_step(capsys):
+    """tools/drop_profile.py: the fastest particle's step in support radii along the bench's drop, each line
+    against the same drop stepped here."""
+    import importlib.util
+    from pathlib import Path
+
+    from sph.bench import default_case_path, initial_state
+    from sph.solver import Solver, max_step_over_radius
+
+    path = Path(__file__).resolve().parent.parent / "tools" / "drop_profile.py"
+    spec = importlib.util.spec_from_file_location("drop_profile", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    tool.main(["400", "--end", "10", "--every", "5"])
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[2:]]
+    assert [int(row[0]) for row in rows] == [0, 5, 10]
+    case = scaled_case(load_case(default_case_path()), 400)
+    solver = Solver(case, NumpyBackend("float32"), state=initial_state(case))
+    for row in rows:
+        solver.advance(int(row[0]) - solver.state.step)
+        assert float(row[2]) == pytest.approx(max_step_over_radius(solver.state, solver.params), abs=1e-4)
+    assert float(rows[-1][2]) > float(rows[0][2]) == 0.0  # from rest
+
+
 def test_every_gpu_backend_option_can_be_given_to_the_bench():
     """`sph bench --option NAME=VALUE` takes each of CupyBackend's keyword options (read from its signature,
     so a new option cannot be forgotten), with the value's type, and refuses anything else with one message
