@@ -34,8 +34,8 @@ corner rows of cells beyond R), ``direct_loop`` (a neighbour loop specialised fo
 (threads per block of the per-particle kernels), ``packed`` (off by default: position and density one (N, 4)
 array, velocity and pressure another; the state's arrays are column views of them; +5 % at 1e6-4e6 for
 8 bytes per particle), ``x_window`` (off by default: particles sorted by x inside each cell and each row
-run cut to |dx| < R). The defaults until round 6 are the configuration the whole GPU test suite ran with;
-round 6's rebuild_every=2 ran the bench and its own GPU tests (docs/performance.md says which);
+run cut to |dx| < R). The whole GPU test suite ran with the defaults up to round 6's rebuild_every=2;
+keep_table_below ran in the CPU emulation only (docs/performance.md says which);
 ``compact`` (two-phase neighbour loop through shared memory). Round 3: ``fluid_grid`` (on: the fluid's own
 grid over its bounding box, cells of R / ``subdivision`` (2), a table of ``table_cells`` (4) cells per particle,
 and the pruned loop; off: the domain's grid of cells R and the 27-cell loop, to which flat_runs, prune_rows,
@@ -57,7 +57,9 @@ around them; no gain measured), ``box_in_move`` (off: forces_move also takes the
 block, and the next step's bounding_box reduces those boxes instead of the positions; -0.4 %). Round 6:
 ``rebuild_every`` (2: the fluid's cell table built every second step; the step between walks the kept table
 over the cells within R + D, D the largest displacement since the build, which forces_move measures: the
-same neighbours. 1: every step. Needs fused_forces and the fluid grid, else 1).
+same neighbours. 1: every step. Needs fused_forces and the fluid grid, else 1) and ``keep_table_below``
+(0.07: the table kept only while the fastest particle moves less than 0.07 R per step, as sph run checks
+at every frame, adapt_table_schedule; in a splash the kept step's wider walk costs more than the build).
 device_math.cuh says what each compile-time one changes; docs/performance.md measures them.
 
 Boundary particles (``allocate(..., boundary=BoundaryParticles)``) are sorted by cell (and x) once on the
