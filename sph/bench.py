@@ -234,6 +234,9 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
     """One record of the benchmark for ``case`` scaled to about ``particles`` particles on ``backend``, its
     windows timed from step ``start_step`` of the drop (0: its start)."""
     scaled = scaled_case(case, particles)
+    reset = getattr(backend, "set_table_schedule", None)
+    if callable(reset):  # the drop up to the windows on the backend's own schedule, whatever ran before
+        reset(backend.rebuild_every)
     solver = Solver(scaled, backend, state=initial_state(scaled))
     n = solver.state.count
     clock = _Clock(backend)

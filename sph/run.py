@@ -550,7 +550,8 @@ def _fit_search_to_flow(solver: Solver, resume: Checkpoint | None, plan: RunPlan
     its cell table between builds only in slow flows: Solver.adapt_to_flow), chosen from the state at every
     multiple of the frame interval. A run resumed between two of them (after a stop, or at the end of a run
     it extends) takes up the schedule its checkpoint records, which the uninterrupted run chose at the last
-    multiple; so both take the same steps."""
+    multiple; so both choose the same schedule. (Whether they then build the table at the same steps is the
+    frames' and the stop's concern: docs/reliability.md.)"""
     set_schedule = getattr(solver.backend, "set_table_schedule", None)
     if (resume is not None and resume.table_schedule and callable(set_schedule)
             and solver.state.step % plan.steps_per_frame != 0):

@@ -89,6 +89,12 @@ def test_measure_fits_the_gpu_backends_table_schedule_to_the_flow(cases_dir):
         schedules[below] = record["table_schedule"]
         assert record["window_steps"] % backend.step_period == 0
     assert schedules == {1e-6: 1, 1.0: 2}
+    # The drop up to the windows runs on the backend's own schedule, whatever an earlier record chose: two
+    # records of one backend see the same state.
+    backend = emulated_backend("float32", keep_table_below=1e-6)
+    first, second = (measure(case, backend, 2_000, seconds=0.02, stage_seconds=0.01, start_step=30)
+                     for _ in range(2))
+    assert first["max_step_over_radius"] == second["max_step_over_radius"]
 
 
 @pytest.mark.parametrize("radius", [0.05, 0.0931, 0.2])

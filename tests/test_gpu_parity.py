@@ -748,6 +748,13 @@ def test_kept_table_finds_every_neighbour_after_the_particles_moved(make_backend
     x = backend.to_numpy(state.position).astype(np.float64)
     assert neighbour_sets() == [set(found) for found in cKDTree(x).query_ball_point(x, R * (1 - 1e-9))]
     assert not backend.search_overrun(workspace)
+    # So does one after a step on the schedule that builds every step (adapt_table_schedule in a fast flow).
+    assert backend.adapt_table_schedule(1.0) == 1
+    backend.build_grid(state, grid, workspace)
+    backend.density_pressure(state, params, workspace)
+    backend.forces_and_move(state, params, workspace, None)
+    x = backend.to_numpy(state.position).astype(np.float64)
+    assert neighbour_sets() == [set(found) for found in cKDTree(x).query_ball_point(x, R * (1 - 1e-9))]
 
 
 @pytest.mark.parametrize("rebuild_every, walk", [(2, {}), (3, {}), (4, {}), (2, {"pair_list": 0})],
@@ -894,6 +901,17 @@ def test_table_schedule_follows_the_flow(make_backend, cases_dir):
         np.testing.assert_allclose(getattr(adapted, name), getattr(every_step, name), rtol=0, atol=1e-11,
                                    err_msg=name)
     assert not np.array_equal(adapted.density, every_step.density)  # the table was kept for some steps
+
+    # Graphs of two schedules that both keep the table (3, then 2) are told apart: replay equals direct steps.
+    finals = []
+    for graphs in (True, False):
+        backend = make_backend("float64", rebuild_every=3, graphs=graphs)
+        solver = Solver(case, backend, state=host)
+        for schedule, piece in ((3, 6), (2, 8)):
+            backend.set_table_schedule(schedule)
+            solver.advance(piece)
+        finals.append(by_id(backend, solver.state))
+    assert_bit_for_bit(*finals)
 
 
 @pytest.mark.parametrize("value", [-0.1, float("inf"), float("nan")])

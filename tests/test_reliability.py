@@ -179,6 +179,9 @@ def test_checkpoint_round_trip_is_exact(tmp_path, dtype):
         older = {name: data[name] for name in data.files if name != "table_schedule"}
     np.savez(path, **older)
     assert read_checkpoint(path).table_schedule == 0
+    np.savez(path, **older, table_schedule=np.int64(-3))
+    with pytest.raises(CheckpointError, match="table_schedule"):
+        read_checkpoint(path)
 
 
 def test_damaged_checkpoints_are_refused_with_a_message(tmp_path):

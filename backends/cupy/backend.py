@@ -675,7 +675,7 @@ class CupyBackend:
 
     def table_kept(self, state: ParticleState, workspace: Workspace) -> bool:
         """True when build_grid may keep the fluid's cell table (rebuild_every): it lists this state's rows,
-        fewer than rebuild_every steps ago, and only forces_move, which measures how far, has moved them."""
+        fewer than table_schedule steps ago, and only forces_move, which measures how far, has moved them."""
         return self.table_schedule > 1 and workspace.table_state == id(state) and self._keeps_table(workspace)
 
     def _keeps_table(self, workspace: Workspace) -> bool:
@@ -772,7 +772,9 @@ class CupyBackend:
         # A walk after this step may use the same table (rebuild_every): this step's drift goes to its group.
         # Noted even on the schedule's last step, whose next build_grid builds anew: a walk called without
         # that build (neighbour_lists, a stage called directly) still needs it.
-        age = w.table_age if self.table_schedule > 1 and w.table_state == id(state) else None
+        # Noted on every schedule of a program that keeps tables (table_schedule 1 too), so that walks over the
+        # last table stay right whatever the schedule.
+        age = w.table_age if self.rebuild_every > 1 and w.table_state == id(state) else None
         note_group = age if age is not None and age < DRIFT_GROUPS else -1
         with self.device.context():
             k("forces_move", state.count, *self._force_inputs(state, params, w), state.acceleration, params.dt,
@@ -863,12 +865,14 @@ class CupyBackend:
 
     def _workspace_phase(self, workspace: Workspace | None) -> tuple:
         """Where a workspace is in its table schedule (rebuild_every): a graph bakes in which steps build the
-        table and which keep it, so it may replay only from the phase it was captured in."""
+        table and which keep it, so it may replay only from the phase it was captured in, on the schedule it
+        was captured on (table_schedule)."""
         if workspace is None:
             return (None,)
         if self.table_schedule == 1:
             return ()
-        return (workspace.table_age, workspace.table_state) if self._keeps_table(workspace) else (-1, 0)
+        phase = (workspace.table_age, workspace.table_state) if self._keeps_table(workspace) else (-1, 0)
+        return (self.table_schedule, *phase)
 
     def _phase_now(self, keys) -> tuple:
         """((key, phase), ...) of the workspaces with these keys, as _GraphEntry.phase holds them."""

@@ -193,4 +193,6 @@ def _from_arrays(contents: dict) -> Checkpoint:
     )
     if checkpoint.step < 0 or checkpoint.total_steps <= 0 or checkpoint.steps_per_frame <= 0:
         raise ValueError("negative or zero step counts")
+    if checkpoint.table_schedule < 0:
+        raise ValueError(f"'table_schedule' must be 0 (none recorded) or more steps, got {checkpoint.table_schedule}")
     return checkpoint
