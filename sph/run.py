@@ -686,6 +686,9 @@ def summary_text(summary: dict) -> str:
     if summary.get("resumed_from_step") is not None:
         lines.append(f"  resumed from step {summary['resumed_from_step']}")
     lines.extend(f"  note: {note}" for note in summary.get("notes") or ())
+    schedules = summary.get("steps_by_table_schedule")
+    if schedules and len(schedules) > 1:  # the GPU's cell table kept in slow flows, built every step in fast
+        lines.append("  cell table " + ", ".join(f"{how} for {steps} steps" for how, steps in schedules.items()))
     if d:
         lines.append(f"  density {d['min_density']:.1f}..{d['max_density']:.1f} kg/m^3, kinetic energy "
                      f"{d['kinetic_energy']:.4g} J, out of domain {d['out_of_domain']}")
