@@ -372,7 +372,7 @@ def test_resume_takes_up_the_table_schedule_chosen_at_the_last_frame(tmp_path, m
     assert summary["steps_by_table_schedule"] == {"built every 2 steps": 40, "built every step": 20}
     from sph.run import summary_text
 
-    assert "cell table built every 2 steps for 40 steps, built every step for 20 steps" in summary_text(summary)
+    assert "cell table built every step for 20 steps, built every 2 steps for 40 steps" in summary_text(summary)
 
     def stop_and_resume(folder, forget_schedule=False):
         backend = StopAtStep(backend_of(), 34, None)
