@@ -3,9 +3,9 @@
 #
 #   tools/gpu_tests.sh                  the whole test suite, where the GPU tests then run instead of skipping
 #   tools/gpu_tests.sh --measure DIR    also sph compare (every shipped case, float32 and float64) and
-#                                       sph bench (float32, the counts), writing compare.log,
-#                                       bench.log, bench.json and bench.png into DIR (SPH_GPU_TESTS_BENCH=0:
-#                                       without the bench)
+#                                       sph bench (float32, the counts, and the splash's table
+#                                       schedules), writing compare.log, bench.log, bench.json, bench.png
+#                                       and splash.log into DIR (SPH_GPU_TESTS_BENCH=0: without the bench)
 #
 # Python packages the machine lacks (meshio, for instance) travel as wheels in .whl/ beside this checkout
 # (fetch them with: pip download --no-deps --only-binary=:all: -d .whl meshio); they are installed into
@@ -39,5 +39,11 @@ if [[ -n "$measure" ]]; then
   [[ "${SPH_GPU_TESTS_BENCH:-1}" == 0 ]] && exit $status   # SPH_GPU_TESTS_BENCH=0: tests and compare only
   python3 -m sph bench --backend cupy --particles 1e4,3e4,1e5,3e5,1e6,4e6,1.6e7 --json "$measure/bench.json" \
     --plot "$measure/bench.png" 2>&1 | tee "$measure/bench.log" || status=1
+  # The cell table's schedule in the splash (600 steps into the drop): fitted to the flow (the default),
+  # built every step, and kept whatever the flow (docs/performance.md, "The splash").
+  for option in "" "--option rebuild_every=1" "--option keep_table_below=1"; do
+    python3 -m sph bench --backend cupy --particles 1e4,1e6,4e6 --seconds 0.4 --start-step 600 $option \
+      2>&1 | tee -a "$measure/splash.log" || status=1
+  done
 fi
 exit $status
