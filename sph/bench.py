@@ -37,7 +37,7 @@ import numpy as np
 
 from .config import Case, load_case
 from .errors import SphError
-from .solver import Solver, max_step_over_radius
+from .solver import Solver
 
 CASES = Path(__file__).resolve().parent.parent / "cases"
 DEFAULT_COUNTS = (1e4, 1e5, 1e6, 4e6, 1.6e7)
@@ -249,8 +249,7 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
     # How far the fastest particle moves in one step, in support radii: the margin a kept cell table's walk
     # needs (rebuild_every), and so what a splash costs it. The backend fits its search to it, as sph run
     # does at every frame; the first window, untimed, starts the schedule chosen.
-    max_step = max_step_over_radius(solver.state, solver.params)
-    solver.adapt_to_flow()
+    max_step = solver.adapt_to_flow()
 
     start = clock.mark()
     solver.advance(2)

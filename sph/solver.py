@@ -158,14 +158,16 @@ class Solver:
         b.density_pressure(s, p, w)
         b.forces(s, p, w)
 
-    def adapt_to_flow(self) -> None:
+    def adapt_to_flow(self) -> float:
         """Let the backend fit its neighbour search to the flow now, from the fastest particle's step in support
-        radii (:func:`max_step_over_radius`; on the GPU backend, whether it keeps its cell table between
-        builds: CupyBackend.adapt_table_schedule). One reduction and a transfer of one number; the choice
-        follows from the state alone, so a resumed run makes the same one."""
+        radii (:func:`max_step_over_radius`, which it returns; on the GPU backend, whether it keeps its cell
+        table between builds: CupyBackend.adapt_table_schedule). One reduction and a transfer of one number;
+        the choice follows from the state alone, so a resumed run makes the same one."""
+        max_step = max_step_over_radius(self.state, self.params)
         adapt = getattr(self.backend, "adapt_table_schedule", None)
         if callable(adapt):
-            adapt(max_step_over_radius(self.state, self.params))
+            adapt(max_step)
+        return max_step
 
     def host_state(self) -> ParticleState:
         """A host copy of the state (rows in the backend's current order)."""
