@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from sph.kernels import get_kernel
-from sph.solver import Grid, Parameters
-from sph.state import ParticleState
+from sph.model import Grid, Parameters
+from sph.model import ParticleState
 
 # Bound on candidate pairs examined at once, so memory stays modest at 10^6 particles.
 CANDIDATES_PER_CHUNK = 4_000_000

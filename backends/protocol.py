@@ -12,8 +12,8 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from sph.solver import Grid, Parameters
-from sph.state import ParticleState
+from sph.model import Grid, Parameters
+from sph.model import ParticleState
 
 
 class Backend(Protocol):

@@ -207,7 +207,7 @@ def lattice_sphere(center, radius: float, spacing: float) -> np.ndarray:
 
 def initial_state(case: Case):
     """The seeded state of a one-sphere case (the bench's scaled cases), without sph.seeding's full cube."""
-    from .state import ParticleState
+    from .model import ParticleState
 
     body = case.bodies[0]
     position = lattice_sphere(body.center, body.radius, case.spacing)

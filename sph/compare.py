@@ -43,9 +43,9 @@ import numpy as np
 
 from .config import Case
 from .kernels import get_kernel
+from .model import ParticleState
 from .seeding import seed_particles
 from .solver import Solver
-from .state import ParticleState
 
 QUANTITIES = ("density", "pressure", "acceleration", "position", "velocity")
 DENSITY_TERM_ROUNDINGS = 4.0   # C_W: roundings per W evaluation and product, in units of u

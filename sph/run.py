@@ -33,14 +33,27 @@ from pathlib import Path
 import numpy as np
 
 from .config import Case, load_case
-from .errors import CheckpointError, DeviceMemoryError, OutputError, RunInterrupted, SimulationDiverged, SphError
+from .errors import (
+    CheckpointError,
+    DeviceMemoryError,
+    OutputError,
+    RunInterrupted,
+    SimulationDiverged,
+    SphError,
+)
 from .io.atomic import write_json_atomic
-from .io.checkpoint import Checkpoint, case_digest, checkpoint_path, read_checkpoint, write_checkpoint
+from .io.checkpoint import (
+    Checkpoint,
+    case_digest,
+    checkpoint_path,
+    read_checkpoint,
+    write_checkpoint,
+)
 from .io.series import SeriesIndex
 from .io.vtk import write_frame
+from .model import Grid, ParticleState
 from .seeding import seed_particles
-from .solver import Grid, Solver
-from .state import ParticleState
+from .solver import Solver
 
 FRAME_STEM = "particles"
 CASE_COPY = "case.toml"

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .config import BoxBody, Case, SphereBody
-from .state import ParticleState
+from .model import ParticleState
 
 
 def _box_lattice(lower, upper, spacing):

@@ -22,69 +22,14 @@ The solver never looks at a backend's name; the backend is a value passed in (se
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-
 import numpy as np
 
 from .boundary import build_boundary
 from .config import Case
 from .errors import SphError
 from .kernels import get_kernel
+from .model import Grid, Parameters, ParticleState
 from .seeding import seed_particles
-from .state import ParticleState
-
-
-@dataclass(frozen=True)
-class Parameters:
-    """The scalars of one simulation, in SI units, as every stage reads them."""
-
-    particle_mass: float        # m, kg
-    rest_density: float         # rho0, kg/m^3
-    stiffness: float            # k, m^2/s^2
-    viscosity: float            # mu, Pa s
-    support_radius: float       # R, m
-    kernel: str                 # name in sph.kernels.KERNEL_TABLE
-    gravity: tuple[float, float, float]  # m/s^2
-    dt: float                   # s
-    domain_min: tuple[float, float, float]  # m
-    domain_max: tuple[float, float, float]  # m
-    wall_restitution: float     # fraction of normal speed kept at the walls
-    pressure_force: str = "monaghan"        # "monaghan" or "muller" (see backends/numpy_ref.py forces)
-    clamp_negative_pressure: bool = True    # P = max(0, k (rho - rho0)) when True
-
-    @classmethod
-    def from_case(cls, case: Case) -> "Parameters":
-        f = case.fluid
-        return cls(
-            particle_mass=case.particle_mass, rest_density=f.rest_density, stiffness=f.stiffness,
-            viscosity=f.viscosity, support_radius=f.support_radius, kernel=f.kernel, gravity=f.gravity,
-            dt=case.time.dt, domain_min=case.domain.min, domain_max=case.domain.max,
-            wall_restitution=case.domain.restitution, pressure_force=f.pressure_force,
-            clamp_negative_pressure=f.negative_pressure == "clamp",
-        )
-
-
-@dataclass(frozen=True)
-class Grid:
-    """The uniform grid of the neighbour search over the domain box.
-
-    Cell (ix, iy, iz) covers origin + cell_size * [ix, ix+1) x ...; its hash is the linear index
-    ix + nx (iy + ny iz), x varying fastest, so the three cells ix-1..ix+1 of one row are consecutive.
-    """
-
-    origin: tuple[float, float, float]  # m
-    cell_size: float                    # m, equal to the support radius
-    dims: tuple[int, int, int]          # cells along x, y, z
-
-    @classmethod
-    def for_domain(cls, lower, upper, cell_size: float) -> "Grid":
-        dims = tuple(max(1, math.ceil((upper[a] - lower[a]) / cell_size)) for a in range(3))
-        return cls(tuple(float(v) for v in lower), float(cell_size), dims)
-
-    @property
-    def cell_count(self) -> int:
-        return self.dims[0] * self.dims[1] * self.dims[2]
 
 
 def check_boundary_support(backend) -> None:

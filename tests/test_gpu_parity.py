@@ -25,9 +25,9 @@ from backends.numpy_ref import NumpyBackend
 from sph.compare import compare_case, one_step_bounds, relative_errors
 from sph.config import DomainConfig, load_case, with_changes
 from sph.kernels import _gaussian_norm
+from sph.model import ParticleState
 from sph.seeding import seed_particles
 from sph.solver import Solver
-from sph.state import ParticleState
 
 DTYPES = ("float32", "float64")
 
@@ -189,7 +189,7 @@ def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
     x[200:260, 0] = 0.06
     x[260:300] = upper
     x = np.clip(x, lower, upper)
-    from sph.solver import Grid, Parameters
+    from sph.model import Grid, Parameters
 
     grid = Grid.for_domain(lower, upper, radius)
     backend = make_backend("float64", reorder=reorder, **layout)
@@ -237,7 +237,7 @@ def test_bounding_box_is_the_particles_box_whatever_their_count(make_backend, n,
     skipped, for counts around multiples of four and of the block (a corner that only the last particle
     holds, one in the first rows, a NaN row; a vectorised reading of the positions, tried in round 5, had a
     tail of n % 4 particles), and the counting sort places every particle once, in its cell."""
-    from sph.solver import Grid, Parameters
+    from sph.model import Grid, Parameters
 
     rng = np.random.default_rng(n)
     lower, upper = np.zeros(3), np.ones(3)
@@ -288,7 +288,7 @@ def test_fluid_grid_coarser_than_the_support_radius_finds_every_neighbour(make_b
     for centre in range(4):  # clusters of 150 points within a few R
         x[centre * 150:(centre + 1) * 150] = x[centre * 150] + rng.normal(scale=0.01, size=(150, 3))
     x = np.clip(x, lower, upper)
-    from sph.solver import Grid, Parameters
+    from sph.model import Grid, Parameters
 
     grid = Grid.for_domain(lower, upper, radius)
     backend = make_backend("float64", table_cells=table_cells)
@@ -526,9 +526,8 @@ def test_terrain_case_within_bounds(make_backend, cases_dir):
 def test_terrain_collision_matches_the_reference(make_backend):
     """collide() with a terrain on identical inputs: particles below a bumpy surface are put back on it
     with the same velocities as sph.terrain.collide_with_terrain gives."""
+    from sph.model import Parameters
     from sph.terrain import terrain_from_heights
-
-    from sph.solver import Parameters
 
     nx, ny = 40, 30
     u_axis, v_axis = np.linspace(0, 1, nx), np.linspace(-0.3, 0.5, ny)
@@ -563,7 +562,7 @@ def bumpy_terrain_in_a_tight_box(seed: int, dt: float):
     """A bumpy terrain (heights 0.02-0.08 m over 1 x 0.8 m), a domain box that clips its corners (z from 0.06 m)
     and 4000 particles scattered around both with random velocities: many under the terrain, many beyond
     the walls, some both. (terrain, params, host state)."""
-    from sph.solver import Parameters
+    from sph.model import Parameters
     from sph.terrain import terrain_from_heights
 
     nx, ny = 40, 30
@@ -628,7 +627,7 @@ def test_fused_forces_is_forces_then_move_bit_for_bit(make_backend, packed, with
     particles to the second buffers: the same acceleration, positions and velocities (and the density and
     pressure the state keeps) as forces and then move_particles, for a dense cloud whose step carries many
     particles under the terrain and beyond the walls; and within rounding of the reference's step."""
-    from sph.solver import Grid
+    from sph.model import Grid
 
     terrain, params, host = bumpy_terrain_in_a_tight_box(seed=21, dt=1e-3)
     rng = np.random.default_rng(22)
@@ -701,7 +700,7 @@ def test_box_in_move_hands_the_moved_box_to_the_next_grid(make_backend, cases_di
 def fast_cloud(speed: float, seed: int = 41):
     """2000 particles in a 0.3 m box, R = 0.03 m, moving at ``speed`` m/s in random directions with dt =
     1 ms, gravity off: each step carries them speed / 30 of R. (grid, params, host state)."""
-    from sph.solver import Grid, Parameters
+    from sph.model import Grid, Parameters
 
     rng = np.random.default_rng(seed)
     lower, upper = np.zeros(3), np.full(3, 0.3)
@@ -1091,7 +1090,7 @@ def test_boundary_terms_equal_brute_force(make_backend, cases_dir):
 def test_too_many_particles_is_one_clear_error(make_backend):
     """Beyond the kernels' int32 indexing, allocate stops with a SphError naming the limit, before allocating."""
     from sph.errors import SphError
-    from sph.solver import Grid, Parameters
+    from sph.model import Grid, Parameters
 
     backend = make_backend("float32")
     grid = Grid.for_domain((0, 0, 0), (1, 1, 1), 0.1)
@@ -1108,7 +1107,7 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
     table is sized by the particle count, so the run allocates (the domain grid's is refused) and finds every
     neighbour, with a far-away particle stretching the particles' box over most of the domain."""
     from sph.errors import SphError
-    from sph.solver import Grid, Parameters
+    from sph.model import Grid, Parameters
 
     radius, lower, upper = 0.01, (0.0, 0.0, 0.0), (20.0, 20.0, 20.0)
     grid = Grid.for_domain(lower, upper, radius)
@@ -1254,7 +1253,7 @@ def test_short_pair_list_steps_over_gaps_of_more_than_2_15_slots(make_backend):
     neighbour in its own layer to its first in the other the slots jump by ~36 000, past one 16-bit entry,
     so the list takes the two-entry steps. The forces over it equal the walk's bit for bit (emulation) or
     within rounding (GPU), and the density pass is the same either way."""
-    from sph.solver import Grid, Parameters
+    from sph.model import Grid, Parameters
 
     radius, spacing, side = 0.01, 0.0055, 190
     a, b = np.meshgrid(np.arange(side) * spacing, np.arange(side) * spacing, indexing="ij")
@@ -1297,7 +1296,7 @@ def test_fluid_grid_keeps_pairs_at_r_near_R_on_a_long_float32_grid(make_backend,
     """A float32 grid of 34 000 cells along x, where the cell coordinate f = (x - origin) / cell is rounded
     by ~1e-3 cell: the pair at r = 0.9998 R (fl(dx)^2 < fl(R^2)) is still found. The pruning margin grows
     with the grid's length (cells.cuh); a fixed 1e-3 cell lost this pair."""
-    from sph.solver import Grid, Parameters
+    from sph.model import Grid, Parameters
 
     radius = 0.015184846606946778
     count = 10_000

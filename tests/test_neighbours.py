@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from backends.numpy_ref import build_cell_table, neighbour_pairs
-from sph.solver import Grid
+from sph.model import Grid
 
 
 def brute_force_pairs(position, radius):

@@ -1,6 +1,5 @@
 """Density of a rest lattice, conservation of momentum, and sanity of single stages."""
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -8,7 +7,6 @@ import pytest
 from backends import get_backend
 from sph.config import case_from_dict
 from sph.solver import Solver
-from sph.state import ParticleState
 
 TABLE2 = {"rest_density": 1000.0, "particle_mass": 0.0008, "stiffness": 16.0, "viscosity": 1.0,
           "support_radius": 0.0161527}

@@ -20,14 +20,22 @@ import meshio
 import numpy as np
 import pytest
 
-from backends.memory import bytes_per_particle, check_device_memory, estimate_device_bytes
+from backends.memory import (
+    bytes_per_particle,
+    check_device_memory,
+    estimate_device_bytes,
+)
 from backends.numpy_ref import NumpyBackend, build_cell_table
 from sph import cli
-from sph.errors import CheckpointError, DeviceMemoryError, RunInterrupted, SimulationDiverged
+from sph.errors import (
+    CheckpointError,
+    DeviceMemoryError,
+    RunInterrupted,
+    SimulationDiverged,
+)
 from sph.io.checkpoint import Checkpoint, read_checkpoint, write_checkpoint
+from sph.model import Grid, ParticleState
 from sph.run import Pacer, StopRequest, load_resume, run_case
-from sph.solver import Grid
-from sph.state import ParticleState
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -573,8 +581,8 @@ def test_run_drops_the_pair_list_when_only_that_fits(tmp_path):
     """The GPU backend's pair list trades memory for speed: a run that fits the device only without it runs
     without it (a note in summary.json says so) instead of being refused, with the same results as a run
     that kept the list; with less memory still, the plain refusal."""
-    from backends.cupy.emulate import EmulatedDevice, compiler
     from backends.cupy import CupyBackend
+    from backends.cupy.emulate import EmulatedDevice, compiler
     from backends.memory import estimate_device_bytes
     from sph.config import load_case
     from sph.seeding import seed_particles

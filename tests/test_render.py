@@ -17,7 +17,7 @@ from sph import render
 from sph.cli import main as sph_main
 from sph.io.series import SeriesIndex
 from sph.io.vtk import write_frame
-from sph.state import ParticleState
+from sph.model import ParticleState
 
 SIZE = (360, 240)
 BACKGROUND_TOP = np.array([0xB9, 0xCD, 0xE0])

@@ -20,11 +20,18 @@ from sph.cli import main as cli_main
 from sph.config import load_case
 from sph.io.series import SeriesIndex
 from sph.io.vtk import write_frame
+from sph.model import ParticleState
 from sph.run import run_case
-from sph.state import ParticleState
 from sph.validate import (
-    DamBreakGeometry, TankGeometry, case_text_with_settings, case_variant, free_surface, open_run, surge_front,
-    validate_dam_break, validate_hydrostatic,
+    DamBreakGeometry,
+    TankGeometry,
+    case_text_with_settings,
+    case_variant,
+    free_surface,
+    open_run,
+    surge_front,
+    validate_dam_break,
+    validate_hydrostatic,
 )
 
 REPO = Path(__file__).resolve().parent.parent

@@ -77,8 +77,8 @@ from typing import Any
 import numpy as np
 
 from sph.errors import BackendUnavailable
-from sph.solver import Grid, Parameters
-from sph.state import ParticleState
+from sph.model import Grid, Parameters
+from sph.model import ParticleState
 
 from . import loader
 from .launch import KernelSet

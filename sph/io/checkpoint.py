@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CheckpointError
-from ..state import ParticleState
+from ..model import ParticleState
 from .atomic import atomic_path
 
 CHECKPOINT_NAME = "checkpoint.npz"

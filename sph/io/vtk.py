@@ -11,7 +11,7 @@ from pathlib import Path
 import meshio
 import numpy as np
 
-from ..state import ParticleState
+from ..model import ParticleState
 from .atomic import atomic_path
 
 

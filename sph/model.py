@@ -1,0 +1,132 @@
+"""The simulation's data, shared by the solver and every backend: the particle state, the scalars of a step
+(:class:`Parameters`) and the uniform grid of the neighbour search (:class:`Grid`).
+
+A leaf module: it imports nothing of ``sph`` or ``backends`` beyond the errors, so that ``sph`` (the solver, the
+run) and ``backends`` (which implement the stages) both import it and neither imports the other to know it.
+
+Arrays of a state belong to one array namespace (NumPy on the host and in the reference backend, CuPy on the
+GPU); N is the particle count. Backends may reorder particles (e.g. by neighbour cell); ``id`` travels with
+them so that outputs and tests can undo any reordering (:meth:`ParticleState.sorted_by_id`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .config import Case
+
+
+@dataclass
+class ParticleState:
+    """SPH particles.
+
+    position:      (N, 3) m
+    velocity:      (N, 3) m/s
+    density:       (N,)   kg/m^3, rho_i of eq. (2) from the last density stage
+    pressure:      (N,)   Pa, P_i = k (rho_i - rho0), eq. (5)
+    acceleration:  (N, 3) m/s^2, from the last force stage (pressure + viscosity + gravity)
+    id:            (N,)   int32, the particle's index at seeding, persistent under reordering
+    time:          s, simulated time of this state
+    step:          number of steps taken to reach it
+    """
+
+    position: Any
+    velocity: Any
+    density: Any
+    pressure: Any
+    acceleration: Any
+    id: Any
+    time: float = 0.0
+    step: int = 0
+
+    ARRAYS = ("position", "velocity", "density", "pressure", "acceleration", "id")
+
+    @classmethod
+    def at_rest(cls, position: np.ndarray, velocity: np.ndarray, rest_density: float) -> "ParticleState":
+        """A host state with density rho0, zero pressure and acceleration, ids 0..N-1."""
+        n = len(position)
+        return cls(
+            position=np.asarray(position, dtype=np.float64),
+            velocity=np.asarray(velocity, dtype=np.float64),
+            density=np.full(n, rest_density, dtype=np.float64),
+            pressure=np.zeros(n, dtype=np.float64),
+            acceleration=np.zeros((n, 3), dtype=np.float64),
+            id=np.arange(n, dtype=np.int32),
+        )
+
+    @property
+    def count(self) -> int:
+        return int(self.position.shape[0])
+
+    def arrays(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in self.ARRAYS}
+
+    def replace(self, **changes) -> "ParticleState":
+        return dataclasses.replace(self, **changes)
+
+    def map_arrays(self, function) -> "ParticleState":
+        """A new state with ``function`` applied to every array (e.g. a transfer or a dtype cast)."""
+        return self.replace(**{name: function(value) for name, value in self.arrays().items()})
+
+    def sorted_by_id(self) -> "ParticleState":
+        """A host copy with rows in seeding order (undoes a backend's reordering)."""
+        order = np.argsort(np.asarray(self.id), kind="stable")
+        return self.map_arrays(lambda a: np.asarray(a)[order])
+
+
+@dataclass(frozen=True)
+class Parameters:
+    """The scalars of one simulation, in SI units, as every stage reads them."""
+
+    particle_mass: float        # m, kg
+    rest_density: float         # rho0, kg/m^3
+    stiffness: float            # k, m^2/s^2
+    viscosity: float            # mu, Pa s
+    support_radius: float       # R, m
+    kernel: str                 # name in sph.kernels.KERNEL_TABLE
+    gravity: tuple[float, float, float]  # m/s^2
+    dt: float                   # s
+    domain_min: tuple[float, float, float]  # m
+    domain_max: tuple[float, float, float]  # m
+    wall_restitution: float     # fraction of normal speed kept at the walls
+    pressure_force: str = "monaghan"        # "monaghan" or "muller" (see backends/numpy_ref.py forces)
+    clamp_negative_pressure: bool = True    # P = max(0, k (rho - rho0)) when True
+
+    @classmethod
+    def from_case(cls, case: Case) -> "Parameters":
+        f = case.fluid
+        return cls(
+            particle_mass=case.particle_mass, rest_density=f.rest_density, stiffness=f.stiffness,
+            viscosity=f.viscosity, support_radius=f.support_radius, kernel=f.kernel, gravity=f.gravity,
+            dt=case.time.dt, domain_min=case.domain.min, domain_max=case.domain.max,
+            wall_restitution=case.domain.restitution, pressure_force=f.pressure_force,
+            clamp_negative_pressure=f.negative_pressure == "clamp",
+        )
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The uniform grid of the neighbour search over the domain box.
+
+    Cell (ix, iy, iz) covers origin + cell_size * [ix, ix+1) x ...; its hash is the linear index
+    ix + nx (iy + ny iz), x varying fastest, so the three cells ix-1..ix+1 of one row are consecutive.
+    """
+
+    origin: tuple[float, float, float]  # m
+    cell_size: float                    # m, equal to the support radius
+    dims: tuple[int, int, int]          # cells along x, y, z
+
+    @classmethod
+    def for_domain(cls, lower, upper, cell_size: float) -> "Grid":
+        dims = tuple(max(1, math.ceil((upper[a] - lower[a]) / cell_size)) for a in range(3))
+        return cls(tuple(float(v) for v in lower), float(cell_size), dims)
+
+    @property
+    def cell_count(self) -> int:
+        return self.dims[0] * self.dims[1] * self.dims[2]
