@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +36,7 @@ import numpy as np
 
 from .config import Case, load_case
 from .errors import SphError
-from .solver import Solver
+from .solver import Solver, max_step_over_radius
 
 CASES = Path(__file__).resolve().parent.parent / "cases"
 DEFAULT_COUNTS = (1e4, 1e5, 1e6, 4e6, 1.6e7)
@@ -116,34 +115,6 @@ def scaled_case(case: Case, particles: int) -> Case:
     return dataclasses.replace(case, **changes)
 
 
-class _Clock:
-    """Marks on the backend's stream (CUDA events) or a host clock after synchronising."""
-
-    def __init__(self, backend):
-        self.backend = backend
-        stream = getattr(backend, "stream", None)
-        self.events = stream is not None and getattr(backend.xp, "__name__", "") == "cupy"
-        if self.events:
-            import cupy
-
-            self._cupy = cupy
-            self._stream = stream
-
-    def mark(self):
-        if self.events:
-            event = self._cupy.cuda.Event()
-            event.record(self._stream)
-            return event
-        self.backend.synchronize()
-        return time.perf_counter()
-
-    def seconds(self, start, end) -> float:
-        if self.events:
-            end.synchronize()
-            return self._cupy.cuda.get_elapsed_time(start, end) / 1e3
-        return end - start
-
-
 def _array_bytes(value, seen: set[int]) -> int:
     """Bytes of the arrays held by ``value`` (an array, a dataclass, or a container of them)."""
     if value is None or id(value) in seen:
@@ -171,14 +142,7 @@ def mean_neighbours(solver: Solver) -> float:
     """Neighbours per particle within the support radius (itself not counted), at the current positions."""
     backend = solver.backend
     backend.build_grid(solver.state, solver.grid, solver.workspace)
-    if hasattr(backend, "mean_neighbours"):
-        return float(backend.mean_neighbours(solver.state, solver.grid, solver.workspace))
-    pairs = getattr(solver.workspace, "pair_i", None)
-    if pairs is None:
-        return float("nan")
-    # The reference keeps each unordered pair once (no self pairs); a full list holds both orders and i == i.
-    own = int(np.sum(pairs == solver.workspace.pair_j))
-    return (2 * (len(pairs) - own) if own == 0 else len(pairs) - own) / max(solver.state.count, 1)
+    return float(backend.mean_neighbours(solver.state, solver.grid, solver.workspace))
 
 
 def lattice_sphere(center, radius: float, spacing: float) -> np.ndarray:
@@ -223,9 +187,7 @@ def _restore(solver: Solver, snapshot: dict, step: int, sim_time: float) -> None
     """Put the saved values back into the state's own buffers (a captured graph keeps pointing at them)."""
     for name, saved in snapshot.items():
         getattr(solver.state, name)[...] = saved
-    forget = getattr(solver.backend, "positions_changed", None)
-    if callable(forget):  # the GPU backend may hold the box of the positions just overwritten
-        forget()
+    solver.backend.state_written(solver.state)  # what the backend derived from the old values is stale
     solver.state.step, solver.state.time = step, sim_time
 
 
@@ -234,36 +196,35 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
     """One record of the benchmark for ``case`` scaled to about ``particles`` particles on ``backend``, its
     windows timed from step ``start_step`` of the drop (0: its start)."""
     scaled = scaled_case(case, particles)
-    reset = getattr(backend, "set_table_schedule", None)
-    if callable(reset):  # the drop up to the windows on the backend's own schedule, whatever ran before
-        reset(backend.rebuild_every)
     solver = Solver(scaled, backend, state=initial_state(scaled))
     n = solver.state.count
-    clock = _Clock(backend)
+    # The drop up to the windows as a run would start it (whatever an earlier count chose).
+    solver.start_interval()
     solver.advance(int(start_step))  # untimed: the state the windows start from
 
     neighbours = mean_neighbours(solver)
     solver.advance(warmup)
     backend.synchronize()
     snapshot, step0, time0 = _snapshot(solver), solver.state.step, solver.state.time
-    # How far the fastest particle moves in one step, in support radii: the margin a kept cell table's walk
-    # needs (rebuild_every), and so what a splash costs it. The backend fits its search to it, as sph run
-    # does at every frame; the first window, untimed, starts the schedule chosen.
-    max_step = solver.adapt_to_flow()
+    # How far the fastest particle moves in one step, in support radii: what a splash costs a search that keeps
+    # its cell table for some steps. The windows start at a resume point, as a run's frames do, where the
+    # backend fits its search to the flow; the first window, untimed, starts what it chose.
+    max_step = max_step_over_radius(solver.state, solver.params)
+    solver.start_interval()
 
-    start = clock.mark()
+    start = backend.timing_mark()
     solver.advance(2)
-    trial = clock.seconds(start, clock.mark()) / 2
+    trial = backend.seconds_between(start, backend.timing_mark()) / 2
     window = int(min(window, max(4, seconds / 3 / max(trial, 1e-9))))
     # Whole graphs: a step's buffers (and a kept table's schedule) come back after step_period steps.
-    period = max(1, int(getattr(backend, "step_period", 2)))
+    period = max(1, int(backend.step_period))
     window += -window % period
     times: list[float] = []
     for repetition in range(10_000):
         _restore(solver, snapshot, step0, time0)
-        start = clock.mark()
+        start = backend.timing_mark()
         solver.advance(window)
-        elapsed = clock.seconds(start, clock.mark())
+        elapsed = backend.seconds_between(start, backend.timing_mark())
         if repetition > 0:  # the first window warms the clocks
             times.append(elapsed)
         if len(times) >= 3 and sum(times) >= seconds:
@@ -280,32 +241,30 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
         "density_pressure": lambda: b.density_pressure(s, p, w),
         "forces_and_move": lambda: b.forces_and_move(s, p, w, solver.terrain),
     }
-    # Kernel by kernel too, where the backend says when it launches one (CupyBackend.observe_launches): a mark
+    # Kernel by kernel too, where the backend says when it launches one (Backend.observe_launches): a mark
     # after each kernel, so a kernel's time runs from the mark before it (the previous kernel's, or its
     # stage's start) to its own.
     kernel_totals: dict[str, float] = {}
     timeline: list[tuple[str | None, object]] = []
-    observe = getattr(backend, "observe_launches", None)
-    if callable(observe):
-        observe(lambda kernel: timeline.append((kernel, clock.mark())))
+    backend.observe_launches(lambda kernel: timeline.append((kernel, backend.timing_mark())))
     try:
         for _ in range(stage_steps):
-            marks = [clock.mark()]
+            marks = [backend.timing_mark()]
             timeline.clear()
             timeline.append((None, marks[0]))
             for name in STAGES:
                 calls[name]()
-                marks.append(clock.mark())
+                marks.append(backend.timing_mark())
                 timeline.append((None, marks[-1]))
             for k, name in enumerate(STAGES):
-                stage_totals[name] += clock.seconds(marks[k], marks[k + 1])
+                stage_totals[name] += backend.seconds_between(marks[k], marks[k + 1])
             for (_, before), (kernel, after) in zip(timeline, timeline[1:]):
                 if kernel is not None:
-                    kernel_totals[kernel] = kernel_totals.get(kernel, 0.0) + clock.seconds(before, after)
+                    kernel_totals[kernel] = kernel_totals.get(kernel, 0.0) + backend.seconds_between(before, after)
     finally:
-        if callable(observe):
-            observe(None)
+        backend.observe_launches(None)
     backend.synchronize()
+    report = backend.report(s, w) or {}
 
     record = {
         "particles": n,
@@ -316,17 +275,16 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
         "device": backend.device_name(),
         "backend": backend.name,
         "dtype": str(backend.dtype),
-        "options": backend.options() if hasattr(backend, "options") else {},
+        "options": backend.options(),
         "requested_particles": int(particles),
         "start_step": int(start_step),
         "max_step_over_radius": max_step,
-        "table_schedule": int(getattr(backend, "table_schedule", 1)),
+        "search_settings": backend.search_settings(w),
         "case": scaled.case.name,
         "support_radius": scaled.fluid.support_radius,
         "spacing": scaled.spacing,
         "cells": solver.grid.cell_count,
-        "table_cell_size": (backend.table_grid(w).cell_size if hasattr(backend, "table_grid")
-                            else solver.grid.cell_size),
+        "table_cell_size": report.get("neighbour_grid", {}).get("cell_size", solver.grid.cell_size),
         "window_steps": window,
         "windows_timed": len(times),
         "ms_per_step": median / window * 1e3,
@@ -334,12 +292,10 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
         "stage_ms": {name: total / stage_steps * 1e3 for name, total in stage_totals.items()},
         "kernel_ms": {name: total / stage_steps * 1e3 for name, total in kernel_totals.items()},
         "stage_steps": stage_steps,
-        "timing": "CUDA events around Solver.advance" if clock.events else "host clock after synchronize",
+        "timing": f"{backend.timing} around Solver.advance",
     }
     del solver, s, w, calls, snapshot
-    if hasattr(backend.xp, "get_default_memory_pool"):  # CuPy: give the count's memory back before the next
-        backend.synchronize()
-        backend.xp.get_default_memory_pool().free_all_blocks()
+    backend.release_memory()  # the count's memory back before the next
     return record
 
 
@@ -372,18 +328,23 @@ def real_time_counts(records: list[dict], rates=REAL_TIME_RATES) -> dict[str, di
     return result
 
 
+def _settings_text(settings: dict | None) -> str:
+    """The backend's search settings of a record in a table cell ("table_schedule=2"; "-" for none)."""
+    return ",".join(f"{key}={value}" for key, value in sorted((settings or {}).items())) or "-"
+
+
 def format_table(records: list[dict], real_time: dict | None = None) -> str:
     if not records:
         return "no measurement"
     first = records[0]
     lines = [f"{first['backend']} ({first['dtype']}) on {first['device']}; support radius "
              f"{first['support_radius']:.7g} m, spacing {first['spacing'] * 1e3:.3f} mm; options {first['options']}",
-             f"{'particles':>11} {'steps/s':>10} {'ns/p-step':>10} {'neighb.':>8} {'B/part.':>8} {'|v|dt/R':>8} {'rebuild':>7}   "
+             f"{'particles':>11} {'steps/s':>10} {'ns/p-step':>10} {'neighb.':>8} {'B/part.':>8} {'|v|dt/R':>8} {'search':>16}   "
              + " ".join(f"{STAGE_LABELS[name]:>9}" for name in STAGES) + "  (stage ms, direct launches)"]
     for r in records:
         lines.append(f"{r['particles']:>11,} {r['steps_per_second']:>10.1f} {r['ns_per_particle_step']:>10.3f} "
                      f"{r['mean_neighbours']:>8.1f} {r['bytes_per_particle']:>8.1f} "
-                     f"{r.get('max_step_over_radius', float('nan')):>8.4f} {r.get('table_schedule', 1):>7}   "
+                     f"{r.get('max_step_over_radius', float('nan')):>8.4f} {_settings_text(r.get('search_settings')):>16}   "
                      + " ".join(f"{r['stage_ms'][name]:>9.3f}" for name in STAGES))
     for r in records:
         if r.get("kernel_ms"):

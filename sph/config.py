@@ -9,15 +9,17 @@ out-of-range value is reported with its dotted key path (``fluid.viscosity``) an
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import math
+import re
 import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 from .errors import CaseError
 
@@ -204,7 +206,9 @@ class CaseInfo:
 
 @dataclass(frozen=True, kw_only=True)
 class Case:
-    """A whole case file, validated. ``source`` is the file it was read from (None if built in code)."""
+    """A whole case file, validated. ``source`` is the file it was read from (None if built in code);
+    ``text`` the TOML text of the case as it is run (the file's text, or with overrides or built in code the
+    document written out), which a run folder keeps as its case copy."""
 
     fluid: FluidConfig
     bodies: tuple[SphereBody | BoxBody, ...]
@@ -214,6 +218,7 @@ class Case:
     case: CaseInfo = CaseInfo()
     terrain: TerrainConfig | None = None
     source: Path | None = None
+    text: str | None = dataclasses.field(default=None, compare=False, repr=False)
 
     @property
     def particle_mass(self) -> float:
@@ -353,8 +358,10 @@ def _build_body(table: Any, where: str, base: Path):
     return _build(BODY_SHAPES[shape], table, where, base)
 
 
-def case_from_dict(document: dict, base: Path = Path("."), source: Path | None = None) -> Case:
-    """Validate a parsed TOML document into a :class:`Case`; paths resolve relative to ``base``."""
+def case_from_dict(document: dict, base: Path = Path("."), source: Path | None = None,
+                   text: str | None = None) -> Case:
+    """Validate a parsed TOML document into a :class:`Case`; paths resolve relative to ``base``. ``text`` is the
+    document's TOML text (default: the document written out with tomli_w)."""
     _unknown_keys(document, list(SECTIONS) + ["body"], "")
     for name in REQUIRED_SECTIONS:
         if name not in document:
@@ -368,29 +375,82 @@ def case_from_dict(document: dict, base: Path = Path("."), source: Path | None =
     if not isinstance(bodies, list) or not bodies:
         raise CaseError("'body' must be an array of tables: write each fluid body as '[[body]]'")
     values["bodies"] = tuple(_build_body(b, f"body[{i}]", base) for i, b in enumerate(bodies))
+    values["text"] = text if text is not None else _toml_text(document)
     case = Case(**values)
     _check_consistency(case)
     return case
 
 
-def load_case(path: str | Path, base: str | Path | None = None) -> Case:
+def _toml_text(document: dict) -> str:
+    import tomli_w
+
+    try:
+        return tomli_w.dumps(document)
+    except (TypeError, ValueError) as error:
+        raise CaseError(f"the case cannot be written as TOML: {error}") from None
+
+
+_KEY_PART = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d+)\])?$")
+
+
+def apply_overrides(document: dict, overrides: Mapping[str, Any]) -> dict:
+    """A copy of a parsed case document with ``overrides`` set: dotted key paths as docs/case-format.md
+    names them (``"time.dt"``, ``"fluid.viscosity"``, ``"body[0].radius"``) to values as TOML would give them
+    (numbers, text, booleans, lists). A section or body that the document lacks is created; whether the key
+    exists and the value fits is checked afterwards, with the rest of the case."""
+    document = copy.deepcopy(document)
+    for path, value in overrides.items():
+        parts = str(path).split(".")
+        table = document
+        for depth, part in enumerate(parts):
+            match = _KEY_PART.match(part)
+            if match is None:
+                raise CaseError(f"override '{path}': '{part}' is not a key (expected names like "
+                                "'time.dt' or 'body[0].radius')")
+            name, index = match.group(1), match.group(2)
+            last = depth == len(parts) - 1
+            if index is not None:
+                items = table.get(name)
+                if not isinstance(items, list) or not int(index) < len(items):
+                    count = len(items) if isinstance(items, list) else 0
+                    raise CaseError(f"override '{path}': the case has {count} '{name}' entries, so no "
+                                    f"'{name}[{index}]'")
+                if last:
+                    items[int(index)] = value
+                else:
+                    table = items[int(index)]
+            elif last:
+                table[name] = value
+            else:
+                table = table.setdefault(name, {})
+            if not last and not isinstance(table, dict):
+                raise CaseError(f"override '{path}': '{'.'.join(parts[:depth + 1])}' is a value, not a table")
+    return document
+
+
+def load_case(path: str | Path, base: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Case:
     """Read and validate a case file. Raises :class:`CaseError` with the key path on any problem.
 
     Relative paths in it resolve against ``base``, by default the case file's folder (a resumed run reads
-    the copy in its run folder against the folder of the original).
+    the copy in its run folder against the folder of the original). ``overrides`` sets keys of the file
+    (:func:`apply_overrides`) before it is checked.
     """
     path = Path(path)
     if not path.is_file():
         raise CaseError(f"case file not found: {path}")
     try:
-        document = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        document = tomllib.loads(text)
     except UnicodeDecodeError as error:
         raise CaseError(f"{path}: not a text file ({error.reason})") from None
     except tomllib.TOMLDecodeError as error:
         raise CaseError(f"{path}: malformed TOML: {error}") from None
     try:
+        if overrides:
+            document = apply_overrides(document, overrides)
+            text = _toml_text(document)
         return case_from_dict(document, base=Path(base).resolve() if base is not None else path.parent.resolve(),
-                              source=path.resolve())
+                              source=path.resolve(), text=text)
     except CaseError as error:
         raise CaseError(f"{path}: {error}") from None
 
@@ -472,7 +532,7 @@ def stability_limits(case: Case, kernel) -> dict[str, float]:
 
 def with_changes(case: Case, **sections) -> Case:
     """A copy of ``case`` with whole sections replaced, e.g. ``with_changes(case, time=TimeConfig(...))``."""
-    return dataclasses.replace(case, **sections)
+    return dataclasses.replace(case, text=None, **sections)
 
 
 def schema_fields(schema: type):

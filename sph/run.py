@@ -18,11 +18,9 @@ What a run guarantees (docs/reliability.md):
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import os
-import shutil
 import signal
 import threading
 import time
@@ -41,7 +39,7 @@ from .errors import (
     SimulationDiverged,
     SphError,
 )
-from .io.atomic import write_json_atomic
+from .io.atomic import atomic_path, write_json_atomic
 from .io.checkpoint import (
     Checkpoint,
     case_digest,
@@ -258,37 +256,6 @@ class _Progress:
     last_good: ParticleState | None = None    # host copy of the last state known to be good
     last_good_frames: int = 0                 # frames_counted when last_good was taken
     checkpoint_step: int | None = None        # step of the last checkpoint submitted
-    steps_by_table_schedule: dict = field(default_factory=dict)  # GPU: steps per build -> steps
-
-
-def _fit_device_memory(backend, count: int, grid: Grid, boundary: bool) -> list[str]:
-    """Check, before anything is allocated, that ``count`` particles fit the backend's device memory
-    (backends/memory.py; backends without ``free_device_bytes`` have nothing to check). A GPU backend's pair
-    list trades memory for speed: when the run fits only without it, the list is dropped (a note says so)
-    rather than the run refused. Raises DeviceMemoryError when it does not fit even then."""
-    free = getattr(backend, "free_device_bytes", None)
-    if not callable(free):
-        return []
-    from backends.memory import check_device_memory
-
-    table = getattr(backend, "cell_table_size", None)
-    cells = table(count, grid, boundary) if callable(table) else None
-    extra = getattr(backend, "extra_bytes_per_particle", None)
-    extra_bytes = extra() if callable(extra) else 0
-    free_bytes = free()
-    check = functools.partial(check_device_memory, count, grid, free_bytes, backend.dtype, backend.device_name(),
-                              cells=cells)
-    try:
-        check(extra_per_particle=extra_bytes)
-        return []
-    except DeviceMemoryError:
-        drop = getattr(backend, "drop_pair_list", None)
-        if not extra_bytes or not callable(drop):
-            raise
-        check(extra_per_particle=0)  # the plain refusal when even that does not fit
-        drop()
-        return [f"the pair list ({extra_bytes} B per particle) does not fit in the device's free memory: "
-                "running without it (the forces pass walks the cells: slower; the same pairs, equal up to rounding)"]
 
 
 def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end: float | None = None,
@@ -307,8 +274,9 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
     if resume is None:
         plan = RunPlan.for_case(case, steps, t_end)
         host = seed_particles(case)
-        digest = case_digest(case.source.read_bytes()) if case.source is not None else ""
-        case_dir = str(case.source.parent) if case.source is not None else ""
+        digest = case_digest(case_text(case).encode("utf-8"))
+        # Relative paths in the case (terrain images) resolve against the original's folder.
+        case_dir = str(case.source.parent) if case.source is not None else str(Path.cwd())
     else:
         plan = RunPlan(resume.total_steps, resume.steps_per_frame)
         if steps is not None or t_end is not None:
@@ -324,7 +292,7 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
 
         terrain = load_terrain(case.terrain)
     grid = Grid.for_domain(case.domain.min, case.domain.max, case.fluid.support_radius)
-    notes = _fit_device_memory(backend, host.count, grid, case.domain.boundary == "particles")
+    notes = backend.fit_memory(host.count, grid, case.domain.boundary == "particles")
 
     out_dir = prepare_output_folder(out_dir)
     if resume is None:
@@ -354,7 +322,7 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
         "dt": case.time.dt,
         "total_steps": plan.total_steps,
         "resumed_from_step": start_step if resume is not None else None,
-        "backend_options": backend.options() if hasattr(backend, "options") else {},
+        "backend_options": backend.options(),
         "notes": notes,
         "status": "running",
     }
@@ -364,7 +332,8 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
         writer.checkpoint(Checkpoint(
             state=host_state, frames=tuple(writer.frames[:frames_counted]), total_steps=plan.total_steps,
             steps_per_frame=plan.steps_per_frame, backend=backend.name, dtype=str(backend.dtype),
-            case_sha256=digest, case_dir=case_dir, table_schedule=int(getattr(backend, "table_schedule", 0))))
+            case_sha256=digest, case_dir=case_dir,
+            search_settings=backend.search_settings(solver.workspace)))
         record.checkpoint_step = host_state.step
 
     def write_regular_frame() -> None:
@@ -373,11 +342,6 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
         writer.submit(host_state, number)
         record.frames_counted += 1
         record.last_good, record.last_good_frames = host_state, record.frames_counted
-        # Any frame may become a resumed run's start: a checkpoint of it now, at a stop, after a blow-up or a
-        # crash (the last good frame), or the end of a run that a resume extends. A resumed run starts with a
-        # fresh cell table, so on a backend that keeps its table between builds (the GPU's rebuild_every) the
-        # step after every frame builds it, in every run: both sum the next steps in the same order.
-        _build_table_next(solver)
         if (number > 0 and number % every == 0) or host_state.step >= plan.total_steps:
             checkpoint(host_state, record.frames_counted)
 
@@ -396,9 +360,9 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
     stop = stop if stop is not None else StopRequest()
 
     def stopping() -> bool:
-        """A stop is requested and may happen now: where the uninterrupted run builds its cell table at the
-        next step too (as a resumed run does); at most rebuild_every - 1 steps after the request."""
-        return stop.requested and not _table_kept(solver)
+        """A stop is requested and may happen now: where a resumed run would take the same next step as this
+        one (``Backend.resumable_now``; on the GPU backend at most a few steps after the request)."""
+        return stop.requested and solver.resumable_now()
 
     bar = _progress_bar(plan.total_steps, start_step, progress)
     pacer = Pacer()
@@ -414,14 +378,13 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
                 write_regular_frame()
             while solver.state.step < plan.total_steps and not stopping():
                 target = plan.next_frame_step(solver.state.step)
-                _fit_search_to_flow(solver, resumed_from, plan)
-                resumed_from = None  # taken up: from here on the schedule is chosen at every frame
+                _start_interval(solver, resumed_from, plan)
+                resumed_from = None  # taken up: from here on the backend chooses at every frame
                 while solver.state.step < target and not stopping():
                     piece = 1 if stop.requested else pacer.piece(target - solver.state.step)
                     started = time.perf_counter()
                     solver.advance(piece)
                     backend.synchronize()
-                    _count_schedule(record, backend, piece)
                     seconds = time.perf_counter() - started
                     pacer.record(piece, seconds)
                     stepping_seconds += seconds
@@ -478,10 +441,31 @@ def _start_fresh_folder(case: Case, out_dir: Path) -> None:
         stale = checkpoint_path(out_dir)
         if stale.exists():
             stale.unlink()
-        if case.source is not None and case.source.resolve() != (out_dir / CASE_COPY).resolve():
-            shutil.copyfile(case.source, out_dir / CASE_COPY)
+        copy = out_dir / CASE_COPY
+        if case.source is None or case.source.resolve() != copy.resolve():
+            with atomic_path(copy) as temporary:
+                Path(temporary).write_text(case_text(case), encoding="utf-8")
     except OSError as error:
         raise OutputError(f"cannot prepare the run folder {out_dir}: {error.strerror or error}") from None
+
+
+def case_text(case: Case) -> str:
+    """The TOML text of ``case`` as it is run, which the run folder keeps as its copy (and a resumed run reads
+    back): ``case.text`` when it still describes the case (a case changed in code with dataclasses.replace
+    keeps the text of the one it came from)."""
+    import tomllib
+
+    from .config import case_from_dict
+
+    if case.text is not None:
+        base = case.source.parent if case.source is not None else Path.cwd()
+        try:
+            if case_from_dict(tomllib.loads(case.text), base=base, source=case.source) == case:
+                return case.text
+        except (SphError, tomllib.TOMLDecodeError):
+            pass
+    raise SphError("the case was changed in code after it was loaded, so no case file describes it for the run "
+                   "folder: give the changes as overrides (sph.config.load_case(path, overrides={...}))")
 
 
 def _write_summary(out_dir, summary, solver, writer, record, start_step, stepping_seconds, wall_start,
@@ -506,30 +490,12 @@ def _write_summary(out_dir, summary, solver, writer, record, start_step, steppin
             summary["diagnostics"] = solver.diagnostics()
     except Exception:  # a broken device must not hide the original error
         summary["diagnostics"] = None
-    table_grid = getattr(solver.backend, "table_grid", None)
-    if callable(table_grid):
-        # The GPU backend's neighbour grid as the last step fitted it: cells larger than R / 2 say the
-        # fluid's box outgrew the table (docs/gpu.md), which costs speed, not accuracy.
-        try:
-            grid = table_grid(solver.workspace)
-            summary["neighbour_grid"] = {"cell_size": grid.cell_size, "dims": list(grid.dims),
-                                         "support_radius": solver.params.support_radius}
-        except Exception:
-            summary["neighbour_grid"] = None
-    if record.steps_by_table_schedule:
-        # How often the GPU backend built its cell table, as the flow chose it (Solver.adapt_to_flow).
-        summary["steps_by_table_schedule"] = {f"built every {k} steps" if k > 1 else "built every step": n
-                                              for k, n in sorted(record.steps_by_table_schedule.items())}
-    overflow = getattr(solver.backend, "pair_list_overflow", None)
-    if callable(overflow):
-        # The share of particles whose neighbours outgrew the GPU's pair list at the last step (they walk the
-        # cells in the forces pass: slower, same results).
-        try:
-            fraction = overflow(solver.workspace)
-            summary["pair_list"] = None if fraction is None else {
-                "entries": solver.backend.pair_list, "overflowed_fraction": fraction}
-        except Exception:
-            summary["pair_list"] = None
+    try:
+        # What the backend records of its last steps (the GPU backend: its neighbour grid, the pair list's
+        # overflow, how often it built its cell table).
+        summary.update(solver.backend.report(solver.state, solver.workspace))
+    except Exception:  # a broken device must not hide the original error
+        pass
     try:
         write_json_atomic(out_dir / "summary.json", summary)
     except OSError:
@@ -545,39 +511,19 @@ def _keep_last_good(record: _Progress, checkpoint) -> None:
             pass  # the writer already failed; its error is reported at close
 
 
-def _table_kept(solver: Solver) -> bool:
-    """True when the backend keeps its cell table at the next step (CupyBackend.table_kept, rebuild_every)."""
-    kept = getattr(solver.backend, "table_kept", None)
-    return bool(kept(solver.state, solver.workspace)) if callable(kept) else False
-
-
-def _count_schedule(record: _Progress, backend, steps: int) -> None:
-    """Count ``steps`` under the GPU backend's cell-table schedule in effect (nothing on other backends)."""
-    schedule = getattr(backend, "table_schedule", None)
-    if schedule is not None:
-        record.steps_by_table_schedule[schedule] = record.steps_by_table_schedule.get(schedule, 0) + steps
-
-
-def _fit_search_to_flow(solver: Solver, resume: Checkpoint | None, plan: RunPlan) -> None:
-    """The neighbour search fitted to the flow for the frame interval that starts now (the GPU backend keeps
-    its cell table between builds only in slow flows: Solver.adapt_to_flow), chosen from the state at every
-    multiple of the frame interval. A run resumed between two of them (after a stop, or at the end of a run
-    it extends) takes up the schedule its checkpoint records, which the uninterrupted run chose at the last
-    multiple; so both choose the same schedule. (Whether they then build the table at the same steps is the
-    frames' and the stop's concern: docs/reliability.md.)"""
-    set_schedule = getattr(solver.backend, "set_table_schedule", None)
-    if (resume is not None and resume.table_schedule and callable(set_schedule)
-            and solver.state.step % plan.steps_per_frame != 0):
-        set_schedule(resume.table_schedule)
+def _start_interval(solver: Solver, resume: Checkpoint | None, plan: RunPlan) -> None:
+    """The start of a frame interval: a resume point, where the backend may fit its neighbour search to the
+    flow (``Solver.start_interval``). A run resumed between two frames (after a stop, or at the end of a run
+    it extends) instead takes up the choice its checkpoint records, which the uninterrupted run made at the
+    frame before; so both step the same way."""
+    if resume is not None and solver.state.step % plan.steps_per_frame != 0:
+        try:
+            solver.backend.restore_search_settings(solver.workspace, resume.search_settings)
+        except ValueError as error:
+            raise CheckpointError(f"the checkpoint's search settings {resume.search_settings} do not suit the "
+                                  f"{solver.backend.name} backend: {error}") from None
     else:
-        solver.adapt_to_flow()
-
-
-def _build_table_next(solver: Solver) -> None:
-    """Make the next step build the cell table anew (CupyBackend.positions_changed), as after a resume."""
-    forget = getattr(solver.backend, "positions_changed", None)
-    if callable(forget):
-        forget()
+        solver.start_interval()
 
 
 def _stop_with_final_frame(solver, writer, record: _Progress, checkpoint, stop: StopRequest, out_dir) -> None:
@@ -608,12 +554,11 @@ def _check_health(diagnostics: dict, solver: Solver, kept: str = "the last good 
     box; a particle that moves farther than the support radius R in one step (|v| dt > R), which the method
     cannot represent (it would skip its own neighbourhood) and which, with the walls clamping positions, is
     how an explosion shows while the numbers are still finite; on a backend that keeps its cell table for
-    some steps (the GPU's rebuild_every), particles that moved more than R since the table was built.
+    some steps (Backend.search_overrun), particles that moved farther than its search follows.
     ``kept`` says what stays on disk; ``since_step`` is the step of the last state known to be good.
     """
     params = solver.params
-    overrun = getattr(solver.backend, "search_overrun", None)
-    drifted = bool(overrun(solver.workspace)) if callable(overrun) else False
+    drifted = solver.backend.search_overrun(solver.workspace)
     limit = params.support_radius / params.dt  # m/s
     bad, out, vmax = diagnostics["non_finite"], diagnostics["out_of_domain"], diagnostics["max_speed"]
     too_fast = 0
@@ -634,7 +579,7 @@ def _check_health(diagnostics: dict, solver: Solver, kept: str = "the last good 
                     f"(max speed {vmax:.3g} m/s)")
     if drifted:
         what.append(f"particles that moved more than the support radius {params.support_radius:g} m in the "
-                    "steps since the cell table was built (rebuild_every)")
+                    "steps since the cell table was built")
     when = (f"between step {since_step} and step {solver.state.step}" if since_step is not None
             else f"by step {solver.state.step}")
     raise SimulationDiverged(

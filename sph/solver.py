@@ -26,25 +26,9 @@ import numpy as np
 
 from .boundary import build_boundary
 from .config import Case
-from .errors import SphError
 from .kernels import get_kernel
 from .model import Grid, Parameters, ParticleState
 from .seeding import seed_particles
-
-
-def check_boundary_support(backend) -> None:
-    """Raise one clear SphError if ``backend.allocate`` takes no ``boundary`` keyword (a backend that does
-    not implement boundary particles yet), instead of a TypeError from deep inside the solver."""
-    import inspect
-
-    try:
-        parameters = inspect.signature(backend.allocate).parameters
-    except (TypeError, ValueError):   # a builtin or wrapped callable: let the call decide
-        return
-    if "boundary" not in parameters and not any(p.kind is p.VAR_KEYWORD for p in parameters.values()):
-        raise SphError(f"the {getattr(backend, 'name', type(backend).__name__)} backend does not support "
-                       "boundary particles (domain.boundary = \"particles\") yet: run with --backend numpy, "
-                       "or set domain.boundary = \"reflect\"")
 
 
 class Solver:
@@ -71,11 +55,7 @@ class Solver:
             _check_bodies_above_terrain(case, host, terrain)
         self.boundary = build_boundary(case, terrain)
         self.state = backend.upload(host)
-        if self.boundary is None:
-            self.workspace = backend.allocate(self.state.count, self.grid, self.params)
-        else:
-            check_boundary_support(backend)
-            self.workspace = backend.allocate(self.state.count, self.grid, self.params, boundary=self.boundary)
+        self.workspace = backend.allocate(self.state.count, self.grid, self.params, boundary=self.boundary)
         self.terrain = backend.upload_terrain(terrain) if terrain is not None else None
 
     # The step, stage by stage. Kept free of host work so a backend may capture it as a CUDA graph.
@@ -103,16 +83,14 @@ class Solver:
         b.density_pressure(s, p, w)
         b.forces(s, p, w)
 
-    def adapt_to_flow(self) -> float:
-        """Let the backend fit its neighbour search to the flow now, from the fastest particle's step in support
-        radii (:func:`max_step_over_radius`, which it returns; on the GPU backend, whether it keeps its cell
-        table between builds: CupyBackend.adapt_table_schedule). One reduction and a transfer of one number;
-        the choice follows from the state alone, so a resumed run makes the same one."""
-        max_step = max_step_over_radius(self.state, self.params)
-        adapt = getattr(self.backend, "adapt_table_schedule", None)
-        if callable(adapt):
-            adapt(max_step)
-        return max_step
+    def start_interval(self) -> None:
+        """A resume point (each frame of a run): the backend may fit its neighbour search to the flow now, and
+        its next step starts as a resumed run's would (``backends.protocol.Backend.start_interval``)."""
+        self.backend.start_interval(self.state, self.params, self.workspace)
+
+    def resumable_now(self) -> bool:
+        """True when a stop now would resume bit for bit (``Backend.resumable_now``)."""
+        return self.backend.resumable_now(self.state, self.workspace)
 
     def host_state(self) -> ParticleState:
         """A host copy of the state (rows in the backend's current order)."""

@@ -140,3 +140,41 @@ def test_minimal_example_in_docs_loads(tmp_path):
     example = text.split("```toml\n", 1)[1].split("```", 1)[0]
     (tmp_path / "c.toml").write_text(example)
     assert load_case(tmp_path / "c.toml").case.name == "sphere_in_box"
+
+
+# --------------------------------------------------------------------------------------------------------
+# Overrides: keys of a case file set from code (sph.load_case(path, overrides=...)).
+
+
+def _write_good(tmp_path):
+    import tomli_w
+
+    path = tmp_path / "good.toml"
+    path.write_text(tomli_w.dumps(GOOD))
+    return path
+
+
+def test_overrides_set_keys_and_the_case_text_records_them(tmp_path):
+    import tomllib
+
+    path = _write_good(tmp_path)
+    case = load_case(path, overrides={"time.dt": 0.00025, "body[0].radius": 0.04, "case.description": "finer"})
+    assert (case.time.dt, case.bodies[0].radius, case.case.description) == (0.00025, 0.04, "finer")
+    assert case.fluid == load_case(path).fluid  # the rest as in the file
+    # The text is the document as run: read back, it is the same case.
+    assert case_from_dict(tomllib.loads(case.text), base=tmp_path) == case.__class__(**{
+        **case.__dict__, "source": None})
+    assert load_case(path).text == path.read_text()  # without overrides, the file's own text
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"time.dtt": 0.001}, r"time\.dtt"),                      # unknown key, named with its path
+    ({"fluid.viscosity": "thick"}, r"fluid\.viscosity"),      # wrong type
+    ({"time.dt": -1.0}, r"time\.dt"),                         # out of range
+    ({"body[3].radius": 0.01}, r"1 'body' entries, so no 'body\[3\]'"),
+    ({"time.dt.x": 1.0}, r"'time\.dt' is a value, not a table"),
+    ({"time..dt": 1.0}, r"is not a key"),
+])
+def test_bad_overrides_get_one_message_naming_the_key(tmp_path, overrides, message):
+    with pytest.raises(CaseError, match=message):
+        load_case(_write_good(tmp_path), overrides=overrides)

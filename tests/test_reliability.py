@@ -36,6 +36,7 @@ from sph.errors import (
 from sph.io.checkpoint import Checkpoint, read_checkpoint, write_checkpoint
 from sph.model import Grid, ParticleState
 from sph.run import Pacer, StopRequest, load_resume, run_case
+from sph.solver import Solver
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -168,11 +169,12 @@ def test_checkpoint_round_trip_is_exact(tmp_path, dtype):
         time=0.0125, step=25)
     written = Checkpoint(state=state, frames=(("particles_00000.vtu", 0.0), ("particles_00001.vtu", 0.0125)),
                          total_steps=100, steps_per_frame=25, backend="numpy", dtype=dtype,
-                         case_sha256="ab" * 32, case_dir="/somewhere", table_schedule=2)
+                         case_sha256="ab" * 32, case_dir="/somewhere",
+                         search_settings={"table_schedule": 2, "note": "kept", "exact": True})
     path = tmp_path / "checkpoint.npz"
     write_checkpoint(path, written)
     read = read_checkpoint(path)
-    assert read.table_schedule == 2
+    assert read.search_settings == written.search_settings
     for name in ParticleState.ARRAYS:
         assert getattr(read.state, name).dtype == getattr(state, name).dtype
         np.testing.assert_array_equal(getattr(read.state, name), getattr(state, name))  # row order kept
@@ -182,14 +184,20 @@ def test_checkpoint_round_trip_is_exact(tmp_path, dtype):
     with np.load(path, allow_pickle=False) as data:  # nothing in it needs a pickle
         assert all(data[name].dtype != object for name in data.files)
     assert list(tmp_path.iterdir()) == [path]  # the temporary sibling is gone
-    # A checkpoint written before the table schedule was recorded still reads: none recorded (0).
+    # Checkpoints written before the settings were general: none recorded, or the GPU's table schedule alone.
     with np.load(path, allow_pickle=False) as data:
-        older = {name: data[name] for name in data.files if name != "table_schedule"}
+        older = {name: data[name] for name in data.files if name != "search_settings"}
     np.savez(path, **older)
-    assert read_checkpoint(path).table_schedule == 0
+    assert read_checkpoint(path).search_settings == {}
+    np.savez(path, **older, table_schedule=np.int64(3))
+    assert read_checkpoint(path).search_settings == {"table_schedule": 3}
     np.savez(path, **older, table_schedule=np.int64(-3))
     with pytest.raises(CheckpointError, match="table_schedule"):
         read_checkpoint(path)
+    for bad in ("[1, 2]", '{"table_schedule": [2]}', "{not json"):  # only an object of scalars by name
+        np.savez(path, **older, search_settings=np.str_(bad))
+        with pytest.raises(CheckpointError, match="search_settings"):
+            read_checkpoint(path)
 
 
 def test_damaged_checkpoints_are_refused_with_a_message(tmp_path):
@@ -345,7 +353,7 @@ def test_resume_with_a_kept_cell_table_stops_where_the_table_is_built(tmp_path, 
     assert step == 29 and "at step 29" in message
     assert_same_runs(straight, tmp_path / "stopped")
 
-    monkeypatch.setattr("sph.run._table_kept", lambda solver: False)  # stop at once, on a kept table
+    monkeypatch.setattr(Solver, "resumable_now", lambda solver: True)  # stop at once, on a kept table
     step, _ = stop_and_resume(tmp_path / "at_once")
     assert step == 28
     assert read_series(tmp_path / "at_once") == read_series(straight)  # the same frames, other numbers:
@@ -357,7 +365,7 @@ def test_resume_with_a_kept_cell_table_stops_where_the_table_is_built(tmp_path, 
 
 
 def test_resume_takes_up_the_table_schedule_chosen_at_the_last_frame(tmp_path, monkeypatch):
-    """The run fits the GPU backend's neighbour search to the flow at every frame (Solver.adapt_to_flow): with
+    """The GPU backend fits its neighbour search to the flow at every frame (Backend.start_interval): with
     keep_table_below 0.036 R and a frame every 10 steps, the meeting blocks' fastest particle steps 0.0356 R at
     the frame of step 30 (the table kept for two steps) and 0.0389 R at step 34, as they meet; from the frame
     of step 40 on (0.0465 R) the table is built every step, and the summary counts both. A stop asked at step
@@ -387,9 +395,10 @@ def test_resume_takes_up_the_table_schedule_chosen_at_the_last_frame(tmp_path, m
         with pytest.raises(RunInterrupted) as caught:
             run_case(case, backend, folder, progress=False, stop=backend.stop)
         resumed_case, resumed_from = load_resume(folder)
-        assert (resumed_from.step, resumed_from.table_schedule) == (34, 2) and "at step 34" in str(caught.value)
+        assert resumed_from.step == 34 and "at step 34" in str(caught.value)
+        assert resumed_from.search_settings == {"table_schedule": 2}
         if forget_schedule:  # as a checkpoint without the schedule would resume
-            resumed_from = dataclasses.replace(resumed_from, table_schedule=0)
+            resumed_from = dataclasses.replace(resumed_from, search_settings={})
         run_case(resumed_case, backend_of(), folder, progress=False, resume=resumed_from)
 
     stop_and_resume(tmp_path / "stopped")
@@ -559,8 +568,9 @@ def test_device_memory_estimate_and_check():
 
 def test_run_refuses_a_case_too_large_for_the_device_before_allocating(tmp_path, monkeypatch, capsys):
     class SmallGpu(NumpyBackend):
-        def free_device_bytes(self):
-            return 2**20  # 1 MiB free
+        def fit_memory(self, count, grid, boundary):
+            check_device_memory(count, grid, free_bytes=2**20, dtype=self.dtype)  # 1 MiB free
+            return []
 
         def allocate(self, *args):
             raise AssertionError("allocated although the particles cannot fit")
@@ -642,7 +652,9 @@ def test_resume_of_a_terrain_case_finds_its_images_and_matches(tmp_path, monkeyp
     straight, stopped = tmp_path / "straight", tmp_path / "stopped"
     run_case(case, NumpyBackend(), straight, steps=30, progress=False)
     no_terrain = tmp_path / "no_terrain"  # the terrain takes part: without it the run differs
-    run_case(dataclasses.replace(case, terrain=None), NumpyBackend(), no_terrain, steps=30, progress=False)
+    flat = load_case(write_case(tmp_path / "cases" / "flat.toml", {
+        "body": [{"shape": "box", "min": [0.02, 0.02, 0.0], "max": [0.07, 0.07, 0.05]}]}))
+    run_case(flat, NumpyBackend(), no_terrain, steps=30, progress=False)
     with pytest.raises(AssertionError):
         assert_same_runs(straight, no_terrain)
     backend = StopAtStep(NumpyBackend(), 13, None)

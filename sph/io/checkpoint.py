@@ -9,7 +9,9 @@ A checkpoint is one ``.npz`` file (a zip of ``.npy`` arrays; never a pickle, and
 - where the run stood: step, simulated time, and the frames of the series index that the continued run keeps
   (their file names and times);
 - what the run was asked: the total number of steps, the steps per frame, the backend name and dtype, and a
-  SHA-256 of the case text, so that a changed case copy is noticed instead of silently mixed in.
+  SHA-256 of the case text, so that a changed case copy is noticed instead of silently mixed in;
+- the backend's search settings (``Backend.search_settings``, a small JSON object), which a run resumed
+  between two frames takes up.
 
 It is written to a sibling file, flushed to disk and renamed over the previous one, so at every moment the
 run folder holds one complete checkpoint (the previous or the new one), whatever kills the process.
@@ -18,9 +20,10 @@ run folder holds one complete checkpoint (the previous or the new one), whatever
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -46,9 +49,9 @@ class Checkpoint:
     backend, dtype:  where the state was computed ('numpy', 'cupy'; 'float32', 'float64')
     case_sha256:     hex digest of the case text the run was started with
     case_dir:        folder of the original case file (relative paths in the case resolve against it)
-    table_schedule:  steps per cell-table build in effect on the GPU backend (CupyBackend.table_schedule;
-                     0: none recorded, as in files written before it), which a run resumed between two
-                     frames takes up: the choice is made at frames (Solver.adapt_to_flow)
+    search_settings: what the backend chose for its neighbour search at the last frame
+                     (``backends.protocol.Backend.search_settings``: JSON numbers, text and booleans by name;
+                     {} for none), which a run resumed between two frames takes up
     """
 
     state: ParticleState
@@ -59,7 +62,7 @@ class Checkpoint:
     dtype: str
     case_sha256: str
     case_dir: str
-    table_schedule: int = 0
+    search_settings: dict = field(default_factory=dict)
 
     @property
     def step(self) -> int:
@@ -96,7 +99,7 @@ def write_checkpoint(path: str | Path, checkpoint: Checkpoint) -> None:
         dtype=np.str_(checkpoint.dtype),
         case_sha256=np.str_(checkpoint.case_sha256),
         case_dir=np.str_(checkpoint.case_dir),
-        table_schedule=np.int64(checkpoint.table_schedule),
+        search_settings=np.str_(json.dumps(checkpoint.search_settings, sort_keys=True)),
     )
     with atomic_path(path) as temporary:
         with open(temporary, "wb") as stream:
@@ -189,10 +192,28 @@ def _from_arrays(contents: dict) -> Checkpoint:
         dtype=dtype,
         case_sha256=_scalar(contents, "case_sha256", str),
         case_dir=_scalar(contents, "case_dir", str),
-        table_schedule=_scalar(contents, "table_schedule", int) if "table_schedule" in contents else 0,
+        search_settings=_search_settings(contents),
     )
     if checkpoint.step < 0 or checkpoint.total_steps <= 0 or checkpoint.steps_per_frame <= 0:
         raise ValueError("negative or zero step counts")
-    if checkpoint.table_schedule < 0:
-        raise ValueError(f"'table_schedule' must be 0 (none recorded) or more steps, got {checkpoint.table_schedule}")
     return checkpoint
+
+
+def _search_settings(contents: dict) -> dict:
+    """The backend's search settings: a JSON object of numbers, text and booleans. Files written before the
+    settings were general hold only the GPU backend's cell-table schedule, as ``table_schedule`` (0 for none)."""
+    if "search_settings" not in contents:
+        if "table_schedule" not in contents:
+            return {}
+        schedule = _scalar(contents, "table_schedule", int)
+        if schedule < 0:
+            raise ValueError(f"'table_schedule' must be 0 (none recorded) or more steps, got {schedule}")
+        return {"table_schedule": schedule} if schedule else {}
+    try:
+        settings = json.loads(_scalar(contents, "search_settings", str))
+    except json.JSONDecodeError as error:
+        raise ValueError(f"'search_settings' is not JSON: {error}") from None
+    if not isinstance(settings, dict) or not all(
+            isinstance(key, str) and isinstance(value, (bool, int, float, str)) for key, value in settings.items()):
+        raise ValueError("'search_settings' must be an object of numbers, text and booleans by name")
+    return settings
