@@ -8,6 +8,7 @@ from pathlib import Path
 
 from backends import get_backend
 
+from .. import api
 from ..errors import SphError
 from ..run import RunPlan, default_out_dir, load_resume, run_case, summary_text
 
@@ -35,12 +36,10 @@ def main(args) -> int:
         return _resume(args)
     if args.case is None:
         raise SphError("give a case file (sph run CASE.toml) or a run folder to continue (sph run --resume RUN_DIR)")
-    from ..config import load_case
-
-    case = load_case(args.case)
+    case = api.load_case(args.case)
     out_dir = args.out if args.out is not None else default_out_dir(case)
-    backend = get_backend(args.backend or "auto", args.dtype)
-    summary = run_case(case, backend, out_dir, steps=args.steps, t_end=args.t_end, progress=_progress(args))
+    summary = api.simulate(case, out_dir, backend=get_backend(args.backend or "auto", args.dtype), steps=args.steps,
+                           t_end=args.t_end, progress=_progress(args))
     _report(summary, out_dir)
     return 0
 
