@@ -484,12 +484,20 @@ def _wait_for_frames(run: Path, count: int, process: subprocess.Popen, timeout: 
     pytest.fail("no frames appeared")
 
 
-@pytest.mark.parametrize("signal_number", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_signal_to_sph_run_writes_final_frame_and_checkpoint(tmp_path, signal_number):
+@pytest.mark.parametrize("backend, signal_number, resume", [
+    ("numpy", signal.SIGINT, False),
+    ("numpy", signal.SIGTERM, True),
+    pytest.param("cupy", signal.SIGINT, True, marks=pytest.mark.gpu),  # float32, graphs, the kept cell table
+], ids=["SIGINT", "SIGTERM", "gpu-SIGINT"])
+def test_signal_to_sph_run_writes_final_frame_and_checkpoint(tmp_path, backend, signal_number, resume):
+    if backend == "cupy":
+        gpu_backend("float32")  # skips without a GPU
     case_file = write_case(tmp_path / "tiny.toml", {"output": {"interval": 0.005, "checkpoint_every": 1000}})
     run = tmp_path / "run"
-    steps = "1200"  # about a second of stepping: long enough to be signalled after its third frame
-    command = [sys.executable, "-m", "sph", "run", str(case_file), "--backend", "numpy", "--out", str(run),
+    # Long enough to be signalled after its third frame: about a second of stepping on NumPy; on the GPU the
+    # frames (one every 10 steps) set the pace.
+    steps = "1200" if backend == "numpy" else "20000"
+    command = [sys.executable, "-m", "sph", "run", str(case_file), "--backend", backend, "--out", str(run),
                "--steps", steps, "--no-progress"]
     process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_for_frames(run, 3, process)
@@ -503,16 +511,22 @@ def test_signal_to_sph_run_writes_final_frame_and_checkpoint(tmp_path, signal_nu
     checkpoint = read_checkpoint(run / "checkpoint.npz")  # written although checkpoint_every was not reached
     assert entries[-1][1] == pytest.approx(checkpoint.time)
     assert json.loads((run / "summary.json").read_text())["status"] == "interrupted"
-    if signal_number == signal.SIGINT:
+    if not resume:
         return
-    # The resumed run reaches the original end and equals a run that was never stopped.
+    # The resumed run reaches the original end and equals a run that was never stopped; on the GPU, so do two
+    # runs that were never stopped.
     resumed = subprocess.run([sys.executable, "-m", "sph", "run", "--resume", str(run), "--no-progress"],
-                             cwd=REPO, capture_output=True, text=True, timeout=120)
+                             cwd=REPO, capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     straight = tmp_path / "straight"
-    assert cli.main(["run", str(case_file), "--backend", "numpy", "--out", str(straight), "--steps", steps,
+    assert cli.main(["run", str(case_file), "--backend", backend, "--out", str(straight), "--steps", steps,
                      "--no-progress"]) == 0
     assert_same_runs(straight, run)
+    if backend == "cupy":
+        again = tmp_path / "again"
+        assert cli.main(["run", str(case_file), "--backend", backend, "--out", str(again), "--steps", steps,
+                         "--no-progress"]) == 0
+        assert_same_runs(straight, again)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -633,6 +647,21 @@ def test_run_drops_the_pair_list_when_only_that_fits(tmp_path):
     with pytest.raises(DeviceMemoryError):
         run_case(case, CupyBackend("float64", device=Device(without - 1)), tmp_path / "refused", steps=3,
                  progress=False)
+
+
+@pytest.mark.gpu
+def test_two_gpu_runs_of_the_shipped_terrain_case_are_identical(tmp_path, cases_dir):
+    """The GPU backend sums in a fixed order without atomics in the physics: the same case run twice gives the
+    same frames bit for bit (the paper's scene, through its splash, where the kept cell table switches)."""
+    from sph.config import load_case
+
+    case = load_case(cases_dir / "sphere_on_terrain.toml", overrides={"output.interval": 0.01})
+    runs = []
+    for name in ("first", "second"):
+        summary = run_case(case, gpu_backend("float32"), tmp_path / name, t_end=0.3, progress=False)
+        assert summary["status"] == "completed"
+        runs.append(tmp_path / name)
+    assert_same_runs(*runs)
 
 
 def test_resume_of_a_terrain_case_finds_its_images_and_matches(tmp_path, monkeypatch):
