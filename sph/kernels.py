@@ -2,8 +2,8 @@
 
 Every function takes distances ``r`` (an array, m), the support radius ``R`` (m, the distance beyond which
 the kernel is zero, also the neighbour-grid cell size) and the dimension ``dim`` (1, 2 or 3), and works
-with NumPy or CuPy arrays alike (``xp`` is taken from the input). The CUDA twins in
-``backends/cupy/kernels/smoothing.cuh`` carry the same names.
+on the arrays of any array-API namespace (NumPy, CuPy, ...: ``xp`` is taken from ``r`` with
+``array_api_compat``). The CUDA twins in ``backends/cupy/kernels/smoothing.cuh`` carry the same names.
 
 Three quantities per kernel:
 - ``w``: W(r) in 1/m^dim, integrating to 1 over its support;
@@ -22,16 +22,12 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
+import array_api_compat
+
 
 def _xp(r):
-    try:
-        import cupy
-
-        return cupy.get_array_module(r)
-    except ImportError:  # CuPy is optional
-        import numpy
-
-        return numpy
+    """The array-API namespace of ``r`` (NumPy, CuPy, or any namespace that follows the standard)."""
+    return array_api_compat.array_namespace(r)
 
 
 # --- the paper's cubic spline, eq. (3) -------------------------------------------------------------------

@@ -1,0 +1,142 @@
+"""The physical terms of the step, one small function each, written once against the array API.
+
+Every function takes its arrays' namespace from the arrays themselves (``array_api_compat.array_namespace``),
+so the same code runs on NumPy arrays (the reference backend ``numpy``), on CuPy arrays (``reference-gpu``) and
+on any other namespace that implements the standard. The reference backend (backends/numpy_ref.py) calls
+them in the stages; ``sph compare``'s rounding-error bounds (sph/compare.py) call them again on the
+reference's pairs, so an equation is written here once. The CUDA kernels (backends/cupy/kernels/) are the
+same equations in C++ and are verified against these functions by ``sph compare``.
+
+Notation (docs/method.md): for a neighbour pair (i, j), r = |x_i - x_j| (m), W the smoothing kernel, F(r) =
+(dW/dr)/r its gradient factor (grad_i W_ij = (x_i - x_j) F), L the viscosity kernel (sph/kernels.py), m the
+particle mass (kg), R the support radius (m). "Per pair" arrays are (P,); "per particle" arrays are (N,)
+or (N, 3). Boundary particles b (Akinci et al. 2012) carry Psi_b = rho0 V_b (kg).
+
+The sums over neighbours are scatter-adds (``scatter_sum``): the one operation the standard lacks.
+"""
+
+from __future__ import annotations
+
+import array_api_compat
+
+PRESSURE_FORCES = ("monaghan", "muller")
+
+
+def namespace(*arrays):
+    """The array-API namespace of ``arrays`` (array_api_compat's wrapper of NumPy or CuPy, or a namespace that
+    is standard itself)."""
+    return array_api_compat.array_namespace(*arrays)
+
+
+def scatter_sum(index, weights, count: int):
+    """(count,) totals: out[k] = sum of weights[p] over the p with index[p] == k, in float64.
+
+    ``index`` (P,) integer, ``weights`` (P,). The standard has no scatter-add, so this calls the array's own
+    library (NumPy or CuPy, both have ``bincount`` with weights; ``use_compat=False`` gives that library).
+    bincount accumulates in float64 whatever the weights' dtype, so a float32 run sums its neighbours in
+    float64 and rounds once when the result is stored.
+    """
+    native = array_api_compat.array_namespace(index, weights, use_compat=False)
+    return native.bincount(index, weights=weights, minlength=count)
+
+
+# --- density, eq. (2), and the equation of state, eq. (5) ----------------------------------------------------
+
+
+def fluid_density(kernel, pair_i, pair_j, pair_r, count: int, mass: float, support_radius):
+    """rho_i = m (W(0) + sum_j W(r_ij)) (2): the kernel sum over each particle's fluid neighbours, itself
+    included. ``pair_i``, ``pair_j``, ``pair_r`` (P,) list each unordered pair {i, j}, i != j, once; each adds
+    W to both of its particles. Returns (count,) kg/m^3 (float64 from the scatter-add)."""
+    xp = namespace(pair_r)
+    w = kernel.w(pair_r, support_radius)
+    self_term = kernel.w(xp.zeros(1, dtype=pair_r.dtype, device=array_api_compat.device(pair_r)),
+                         support_radius)[0]
+    sums = scatter_sum(pair_i, w, count) + scatter_sum(pair_j, w, count)
+    return mass * (self_term + sums)
+
+
+def boundary_density(kernel, wall_i, wall_r, wall_psi, count: int, support_radius):
+    """sum_b Psi_b W(r_ib): the boundary particles' share of rho_i (Akinci et al. 2012, eq. 5).
+    ``wall_i`` (Q,) fluid particle of each fluid-boundary pair, ``wall_r`` (Q,) distance, ``wall_psi`` (Q,) the
+    pair's Psi_b. Returns (count,) kg/m^3."""
+    return scatter_sum(wall_i, wall_psi * kernel.w(wall_r, support_radius), count)
+
+
+def equation_of_state(density, rest_density: float, stiffness: float, clamp_negative: bool):
+    """P = k (rho - rho0) (5) in Pa; with ``clamp_negative``, max(P, 0) (no suction at a free surface)."""
+    xp = namespace(density)
+    pressure = stiffness * (density - rest_density)
+    return xp.maximum(pressure, 0.0) if clamp_negative else pressure
+
+
+# --- forces, eq. (6) and the symmetric pressure force ------------------------------------------------------
+
+
+def pressure_term(form: str, p_i, rho_i, p_j, rho_j):
+    """Pi_ij (m^5/(kg s^2)) of the symmetric pressure force a_i = -sum_j m Pi_ij grad_i W_ij:
+    ``"monaghan"``: P_i/rho_i^2 + P_j/rho_j^2 (Monaghan 1992);
+    ``"muller"``:   (P_i + P_j) / (2 rho_i rho_j) (Mueller et al. 2003, the paper's reading). On a uniform
+    lattice this is half of grad P / rho (docs/method.md)."""
+    if form == "muller":
+        return (p_i + p_j) / (2.0 * (rho_i * rho_j))
+    if form == "monaghan":
+        return p_i / (rho_i * rho_i) + p_j / (rho_j * rho_j)
+    raise ValueError(f"unknown pressure_force '{form}'; expected one of: " + ", ".join(PRESSURE_FORCES))
+
+
+def pressure_coefficient(form: str, mass: float, p_i, rho_i, p_j, rho_j, grad_factor):
+    """-m Pi_ij F(r_ij) per pair (1/s^2): the pressure acceleration of i from j is this times (x_i - x_j)."""
+    return -mass * pressure_term(form, p_i, rho_i, p_j, rho_j) * grad_factor
+
+
+def viscosity_coefficient(viscosity: float, mass: float, rho_i, rho_j, laplacian):
+    """mu m L(r_ij) / (rho_i rho_j) per pair (1/s): the viscous acceleration of i from j is this times
+    (v_j - v_i) (6); symmetric in i and j."""
+    return (viscosity * mass) / (rho_i * rho_j) * laplacian
+
+
+def pair_forces(pressure_coeff, viscous_coeff, pair_i, pair_j, pair_dx, dv, count: int, gravity):
+    """a_i = sum_j T_ij + g (m/s^2), (count, 3) as a list of three (count,) components, with the pair term
+    T_ij = pressure_coeff (x_i - x_j) + viscous_coeff (v_j - v_i). For equal masses T_ji = -T_ij, so each
+    unordered pair (``pair_i``, ``pair_j``, P of them) adds T to i and subtracts it from j: total momentum is
+    conserved to rounding. ``pair_dx`` = x_i - x_j and ``dv`` = v_j - v_i are (P, 3); ``gravity`` (3,) m/s^2."""
+    components = []
+    for axis in range(3):
+        contribution = pressure_coeff * pair_dx[:, axis] + viscous_coeff * dv[:, axis]
+        components.append(scatter_sum(pair_i, contribution, count) - scatter_sum(pair_j, contribution, count)
+                          + gravity[axis])
+    return components
+
+
+def boundary_pressure_coefficient(wall_psi, p_i, rho_i, grad_factor):
+    """-Psi_b (P_i / rho_i^2) F(r_ib) per fluid-boundary pair (1/s^2): the boundary's pressure acceleration
+    of i is this times (x_i - x_b) (Akinci et al. 2012, eq. 10 divided by m_i), whatever the fluid's
+    ``pressure_force``. No boundary viscosity (free slip). The boundary is external: no reaction."""
+    return -wall_psi * p_i / (rho_i * rho_i) * grad_factor
+
+
+def boundary_forces(wall_coeff, wall_i, wall_dx, count: int):
+    """sum_b wall_coeff_ib (x_i - x_b) per fluid particle, as three (count,) components; ``wall_dx`` (Q, 3)."""
+    return [scatter_sum(wall_i, wall_coeff * wall_dx[:, axis], count) for axis in range(3)]
+
+
+# --- time integration, eqs. (7)-(8), and the walls of the domain box ---------------------------------------
+
+
+def integrate(position, velocity, acceleration, dt) -> None:
+    """Semi-implicit Euler, in place: v += dt a, then x += dt v (the new velocity moves the particle).
+    (N, 3) arrays in m, m/s, m/s^2; ``dt`` in s (a scalar of the arrays' dtype keeps float32 in float32)."""
+    velocity += dt * acceleration
+    position += dt * velocity
+
+
+def collide_with_box(position, velocity, domain_min, domain_max, restitution: float) -> None:
+    """Clamp particles into the box [domain_min, domain_max] (m), in place; a particle that crossed a wall
+    moving outwards has its normal velocity reversed and scaled by the restitution e: v_n <- -e v_n."""
+    xp = namespace(position, velocity)
+    for axis in range(3):
+        x, v = position[:, axis], velocity[:, axis]
+        low = x < domain_min[axis]
+        high = x > domain_max[axis]
+        v[:] = xp.where((low & (v < 0)) | (high & (v > 0)), -restitution * v, v)
+        x[:] = xp.clip(x, domain_min[axis], domain_max[axis])
