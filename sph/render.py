@@ -3,10 +3,11 @@
 A run folder (written by ``sph run``) holds the particle frames (``particles_00000.vtu``, ... listed with
 their simulated times in ``particles.vtu.series`` and ``particles.pvd``), ``terrain.vts`` where the case
 has a terrain, and ``case.toml``, from which the domain box and the up axis are read. This module reads
-that folder (:class:`RunFolder`, NumPy only), then draws it with pyvista (:class:`Scene`): the terrain as
-a shaded surface, the particles as sphere splats of about one particle spacing, coloured by speed, density
-or pressure with a colour bar, the domain box as an outline, and the simulated time as text. One frame
-becomes a PNG; the series a GIF, or an MP4 where imageio-ffmpeg is installed.
+that folder through :class:`sph.io.run_folder.RunFolder` (NumPy only), then draws it with pyvista
+(:class:`Scene`): the terrain as a shaded surface, the particles as sphere splats of about one particle
+spacing, coloured by speed, density or pressure with a colour bar, the domain box as an outline, and the
+simulated time as text. One frame becomes a PNG; the series a GIF, or an MP4 where imageio-ffmpeg is
+installed.
 
 Rendering needs a working OpenGL. With no display (a server, CI) VTK's PyPI wheels (9.4 and later) render
 through EGL or OSMesa, which come from the system, not from pip. A missing one makes VTK crash the
@@ -17,23 +18,18 @@ where that fails, says which Debian packages to install (:data:`HEADLESS_PACKAGE
 from __future__ import annotations
 
 import importlib.util
-import json
 import os
 import re
 import subprocess
 import sys
-import tomllib
-import xml.etree.ElementTree as ElementTree
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .errors import SphError
 from .io.atomic import atomic_path
-
-FRAME_STEM = "particles"  # as sph.run writes it
-TERRAIN_FILE = "terrain.vts"
+from .io.run_folder import Frame, RunFolder
 
 #: Debian packages that give VTK an OpenGL without a display: EGL (libegl1, which brings Mesa's EGL
 #: vendor library libegl-mesa0) and Mesa's DRI drivers with the llvmpipe software rasteriser that EGL
@@ -104,149 +100,68 @@ SPLAT_RADIUS = 0.6
 
 
 # --------------------------------------------------------------------------------------------------------
-# The run folder (no pyvista needed)
+# What a picture takes from the run folder (no pyvista needed)
 
 
 @dataclass(frozen=True)
-class FrameEntry:
-    """One frame file of the series and its simulated time in s (NaN where no index gave one)."""
+class CaseLayout:
+    """What a picture takes from the run's copy of its case; a picture can do without each of them.
 
-    path: Path
-    time: float
-
-
-@dataclass
-class RunFolder:
-    """What a picture needs from a run folder.
-
-    frames:   the particle frames in order, with their simulated times
-    terrain:  path of terrain.vts, or None for a case without terrain
-    domain:   ((3,), (3,)) the domain box's min and max corners in m, from case.toml, or None
-    up:       index of the up axis (opposite to gravity; 2 = z where case.toml says nothing)
-    name:     the case's name, for the picture's caption
+    domain:  ((3,), (3,)) the domain box's min and max corners in m, or None
+    up:      index of the up axis (opposite to gravity; 2 = z where the case says nothing)
+    name:    the case's name, for the picture's caption
     """
 
-    directory: Path
-    frames: list[FrameEntry]
-    terrain: Path | None = None
     domain: tuple[np.ndarray, np.ndarray] | None = None
     up: int = 2
     name: str = ""
 
     @classmethod
-    def open(cls, directory: str | Path) -> "RunFolder":
-        """Read the series index (``.vtu.series``, else ``.pvd``, else the ``particles_*.vtu`` files)."""
-        directory = Path(directory)
-        if not directory.exists():
-            raise SphError(f"no run folder at {directory}")
-        if not directory.is_dir():
-            raise SphError(f"{directory} is a file, not a run folder (give the folder that `sph run` wrote)")
-        frames = _read_series(directory) or _read_pvd(directory) or _glob_frames(directory)
-        if not frames:
-            raise SphError(f"{directory} holds no particle frames ({FRAME_STEM}.vtu.series, {FRAME_STEM}.pvd or "
-                           f"{FRAME_STEM}_*.vtu): is it a folder written by `sph run`?")
-        missing = [entry.path.name for entry in frames if not entry.path.is_file()]
-        if missing:
-            raise SphError(f"the series index in {directory} lists {len(missing)} frame file(s) that are not there, "
-                           f"e.g. {missing[0]}")
-        terrain = directory / TERRAIN_FILE
-        run = cls(directory, frames, terrain if terrain.is_file() else None)
-        run._read_case(directory / "case.toml")
-        return run
-
-    def _read_case(self, path: Path) -> None:
-        """Domain box, up axis and name from the copy of the case; a picture can do without them."""
+    def of(cls, run: RunFolder) -> "CaseLayout":
+        """Read from the case copy as a plain TOML table, so that a case copy sph.config would reject (a
+        terrain image that moved since the run) still gets its picture."""
+        document = run.case_document() or {}
+        name = str(document.get("case", {}).get("name", ""))
+        domain, up = None, 2
         try:
-            document = tomllib.loads(path.read_text(encoding="utf-8"))
-        except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError):
-            return
-        self.name = str(document.get("case", {}).get("name", ""))
-        domain = document.get("domain", {})
-        try:
-            low, high = np.asarray(domain["min"], float), np.asarray(domain["max"], float)
+            low, high = (np.asarray(document["domain"][key], float) for key in ("min", "max"))
             if low.shape == high.shape == (3,):
-                self.domain = (low, high)
+                domain = (low, high)
         except (KeyError, TypeError, ValueError):
             pass
         try:
             gravity = np.asarray(document["fluid"]["gravity"], float)
             if gravity.shape == (3,) and np.any(gravity):
-                self.up = int(np.argmax(np.abs(gravity)))
+                up = int(np.argmax(np.abs(gravity)))
         except (KeyError, TypeError, ValueError):
             pass
-
-    def pick(self, frame: int | None = None, time: float | None = None) -> int:
-        """Index of the frame asked for: ``frame`` (negative counts from the end), else the one nearest
-        ``time``, else the last."""
-        count = len(self.frames)
-        if frame is not None:
-            if not -count <= frame < count:
-                raise SphError(f"--frame {frame} is out of range: {self.directory} has {count} frames "
-                               f"(0..{count - 1}, or -1 for the last)")
-            return frame % count
-        if time is not None:
-            times = np.array([entry.time for entry in self.frames])
-            if np.all(np.isnan(times)):
-                raise SphError(f"{self.directory} has no series index with frame times; pick a frame with --frame")
-            return int(np.nanargmin(np.abs(times - time)))
-        return count - 1
+        return cls(domain, up, name)
 
 
-def _read_series(directory: Path) -> list[FrameEntry]:
-    path = directory / f"{FRAME_STEM}.vtu.series"
-    if not path.is_file():
-        return []
-    try:
-        files = json.loads(path.read_text(encoding="utf-8"))["files"]
-        return [FrameEntry(directory / f["name"], float(f["time"])) for f in files]
-    except (ValueError, KeyError, TypeError) as error:
-        raise SphError(f"cannot read {path}: {error}") from None
+def pick_frame(run: RunFolder, frame: int | None = None, time: float | None = None) -> int:
+    """Index of the frame asked for: ``frame`` (negative counts from the end), else the one nearest the
+    simulated time ``time`` in s, else the last."""
+    count = len(run.frames)
+    if frame is not None:
+        if not -count <= frame < count:
+            raise SphError(f"--frame {frame} is out of range: {run.directory} has {count} frames "
+                           f"(0..{count - 1}, or -1 for the last)")
+        return frame % count
+    if time is not None:
+        return int(np.argmin(np.abs(run.times - time)))
+    return count - 1
 
 
-def _read_pvd(directory: Path) -> list[FrameEntry]:
-    path = directory / f"{FRAME_STEM}.pvd"
-    if not path.is_file():
-        return []
-    try:
-        root = ElementTree.parse(path).getroot()
-        return [FrameEntry(directory / d.attrib["file"], float(d.attrib.get("timestep", "nan")))
-                for d in root.iter("DataSet")]
-    except (ElementTree.ParseError, KeyError, ValueError) as error:
-        raise SphError(f"cannot read {path}: {error}") from None
-
-
-def _glob_frames(directory: Path) -> list[FrameEntry]:
-    return [FrameEntry(path, float("nan")) for path in sorted(directory.glob(f"{FRAME_STEM}_*.vtu"))]
-
-
-@dataclass
-class Particles:
-    """One frame's particles: position (N, 3) m and the point arrays by name ((N,) or (N, 3))."""
-
-    position: np.ndarray
-    point_data: dict[str, np.ndarray] = field(default_factory=dict)
-
-    @classmethod
-    def read(cls, path: Path) -> "Particles":
-        from .io.vtk import read_frame
-
-        try:
-            mesh = read_frame(path)
-        except Exception as error:  # meshio raises several types for a damaged file
-            raise SphError(f"cannot read the frame {path}: {error}") from None
-        return cls(np.asarray(mesh.points, dtype=np.float64),
-                   {name: np.asarray(values) for name, values in mesh.point_data.items()})
-
-    def scalar(self, color: str) -> np.ndarray:
-        """The (N,) field to colour by; speed is |velocity| where the frame has no ``speed`` array."""
-        data = self.point_data
-        if color in data:
-            return np.asarray(data[color], dtype=np.float64).reshape(len(self.position))
-        if color == "speed" and "velocity" in data:
-            return np.linalg.norm(np.asarray(data["velocity"], dtype=np.float64), axis=1)
-        have = ", ".join(sorted(data)) or "none"
-        raise SphError(f"the frames have no '{color}' field to colour by (they have: {have}); "
-                       "add it to the case's [output] fields or pick another --color")
+def color_values(frame: Frame, color: str) -> np.ndarray:
+    """The (N,) field to colour by; speed is |velocity| where the frame has no ``speed`` array."""
+    values = frame.field(color)
+    if values is not None:
+        return values.reshape(len(frame.position))
+    if color == "speed" and frame.velocity is not None:
+        return np.linalg.norm(frame.velocity, axis=1)
+    have = ", ".join(sorted(frame.point_data)) or "none"
+    raise SphError(f"the frames have no '{color}' field to colour by (they have: {have}); "
+                   "add it to the case's [output] fields or pick another --color")
 
 
 def spacing_of(position: np.ndarray) -> float:
@@ -427,7 +342,7 @@ class Scene:
 
     def __init__(self, pyvista, run: RunFolder, view: View, spacing: float, clim: tuple[float, float]):
         self.pv = pyvista
-        self.run = run
+        self.layout = CaseLayout.of(run)
         self.view = view
         self.field = COLOR_FIELDS[view.color]
         self.spacing = spacing
@@ -437,13 +352,14 @@ class Scene:
         plotter.set_background("white", top="#b9cde0")
         self.plotter = plotter
         self.bounds = None
-        if run.terrain is not None:
-            self._add_terrain(run.terrain)
-        if run.domain is not None:
-            low, high = run.domain
+        terrain = run.terrain_path
+        if terrain is not None:
+            self._add_terrain(terrain)
+        if self.layout.domain is not None:
+            low, high = self.layout.domain
             box = pyvista.Box(bounds=(low[0], high[0], low[1], high[1], low[2], high[2]))
             plotter.add_mesh(box.outline(), color="#7a8799", line_width=1)
-            if run.terrain is None:
+            if terrain is None:
                 self._add_floor(low, high)
                 self._extend_bounds(np.array([low, high]))
 
@@ -458,7 +374,7 @@ class Scene:
         except TypeError:  # pyvista before the `algorithm` keyword
             surface = terrain.extract_surface()
         # Sand, darker in the valleys: the relief reads even where the light falls flat on it.
-        height = np.asarray(surface.points)[:, self.run.up]
+        height = np.asarray(surface.points)[:, self.layout.up]
         surface["terrain height"] = height
         from matplotlib.colors import LinearSegmentedColormap
 
@@ -469,7 +385,7 @@ class Scene:
 
     def _add_floor(self, low: np.ndarray, high: np.ndarray) -> None:
         """Without a terrain, the domain's floor as a pale plane, so that the fluid has something to land on."""
-        up = self.run.up
+        up = self.layout.up
         centre = (low + high) / 2
         centre[up] = low[up]
         normal = np.zeros(3)
@@ -485,18 +401,18 @@ class Scene:
         else:
             self.bounds = (np.minimum(self.bounds[0], low), np.maximum(self.bounds[1], high))
 
-    def place_camera(self, particles: Particles) -> None:
+    def place_camera(self, particles: Frame) -> None:
         """Look at the terrain (or the box) and the particles from above one side, the up axis upright."""
         self._extend_bounds(particles.position)
         low, high = self.bounds
         up = np.zeros(3)
-        up[self.run.up] = 1.0
-        horizontal = [a for a in range(3) if a != self.run.up]
+        up[self.layout.up] = 1.0
+        horizontal = [a for a in range(3) if a != self.layout.up]
         azimuth, elevation = np.radians(self.view.azimuth), np.radians(self.view.elevation)
         direction = np.zeros(3)  # from the focal point towards the camera
         direction[horizontal[0]] = np.cos(elevation) * np.cos(azimuth)
         direction[horizontal[1]] = np.cos(elevation) * np.sin(azimuth)
-        direction[self.run.up] = np.sin(elevation)
+        direction[self.layout.up] = np.sin(elevation)
         focus = (low + high) / 2
         camera = self.plotter.camera
         camera.focal_point = focus
@@ -517,11 +433,11 @@ class Scene:
         towards /= np.linalg.norm(towards, axis=1, keepdims=True)
         return position + SPLAT_RADIUS * self.spacing * towards
 
-    def show(self, particles: Particles, time: float) -> np.ndarray:
+    def show(self, particles: Frame, time: float) -> np.ndarray:
         """Draw one frame; returns the image as (height, width, 3) uint8."""
         pv = self.pv
         cloud = pv.PolyData(self._towards_camera(particles.position))
-        cloud[self.field.name] = particles.scalar(self.view.color)
+        cloud[self.field.name] = color_values(particles, self.view.color)
         font = self.view.size[1] / 800  # text scales with the picture's height
         actor = self.plotter.add_mesh(
             cloud, name="particles", scalars=self.field.name, cmap=self.field.cmap, clim=self.clim,
@@ -535,8 +451,8 @@ class Scene:
         actor.mapper.scale_factor = SPLAT_RADIUS * self.spacing
         caption = f"t = {time:.3f} s" if np.isfinite(time) else ""
         self.plotter.add_text(caption, position="upper_left", font_size=max(6, round(14 * font)), color="black", name="time")
-        if self.run.name:
-            self.plotter.add_text(self.run.name, position="lower_left", font_size=max(5, round(9 * font)), color="#44505e", name="case")
+        if self.layout.name:
+            self.plotter.add_text(self.layout.name, position="lower_left", font_size=max(5, round(9 * font)), color="#44505e", name="case")
         self.plotter.render()
         return np.asarray(self.plotter.screenshot(return_img=True))[..., :3].copy()
 
@@ -559,7 +475,7 @@ def render_run(run_dir: str | Path, out: str | Path | None = None, frame: int | 
     view = view or View()
     if view.color not in COLOR_FIELDS:
         raise SphError(f"--color must be one of {', '.join(COLOR_FIELDS)}, got '{view.color}'")
-    run = RunFolder.open(run_dir)
+    run = RunFolder(run_dir)
     out = Path(out) if out is not None else run.directory / "render.png"
     suffix = out.suffix.lower()
     if suffix not in FORMATS:
@@ -567,7 +483,7 @@ def render_run(run_dir: str | Path, out: str | Path | None = None, frame: int | 
     if not out.parent.is_dir():
         raise SphError(f"the folder of --out does not exist: {out.parent}")
     if suffix == ".png":
-        indices = [run.pick(frame, time)]
+        indices = [pick_frame(run, frame, time)]
     else:
         if frame is not None or time is not None:
             raise SphError("--frame and --time pick one frame for a .png; a .gif or .mp4 shows the whole series "
@@ -581,24 +497,24 @@ def render_run(run_dir: str | Path, out: str | Path | None = None, frame: int | 
         if importlib.util.find_spec("imageio") is None:
             raise RenderUnavailable(INSTALL_RENDER_EXTRA)
 
-    first = Particles.read(run.frames[indices[0]].path)
+    first = run.read_frame(indices[0])
     clim = view.clim
     if clim is None:
-        values = [first.scalar(view.color)]
-        values += [Particles.read(run.frames[i].path).scalar(view.color) for i in indices[1:]]
+        values = [color_values(first, view.color)]
+        values += [color_values(run.read_frame(i), view.color) for i in indices[1:]]
         clim = color_limits(values, view.color)
     else:
-        first.scalar(view.color)  # say now if the field is missing
+        color_values(first, view.color)  # say now if the field is missing
 
     pyvista = _import_pyvista()
     scene = Scene(pyvista, run, view, spacing_of(first.position), clim)
     try:
         scene.place_camera(first)
         if suffix == ".png":
-            _write_png(out, scene.show(first, run.frames[indices[0]].time))
+            _write_png(out, scene.show(first, first.time))
         else:
-            images = (scene.show(first if k == 0 else Particles.read(run.frames[i].path), run.frames[i].time)
-                      for k, i in enumerate(indices))
+            frames = (first if k == 0 else run.read_frame(i) for k, i in enumerate(indices))
+            images = (scene.show(frame, frame.time) for frame in frames)
             _write_animation(out, images, fps)
     finally:
         scene.close()

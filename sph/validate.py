@@ -1,7 +1,8 @@
 """Validation against solutions no one here wrote: the dam break and the hydrostatic tank.
 
-Everything here post-processes a run folder written by ``sph run`` (any backend, any resolution): the frame
-series ``particles.vtu.series`` and the case file copied beside it as ``case.toml``. Nothing is re-run. The
+Everything here post-processes a run folder written by ``sph run`` (any backend, any resolution), read
+through :class:`sph.io.run_folder.RunFolder`: the frame series and the case file copied beside it as
+``case.toml``. Nothing is re-run. The
 last section writes variants of a case with some keys set otherwise (``sph validate variant``), so that what
 each solver option changes can be measured on the same set-up.
 ``sph validate dam-break RUN_DIR`` and ``sph validate hydrostatic RUN_DIR`` (sph/commands/validate.py) write
@@ -40,89 +41,17 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from .config import BoxBody, Case, load_case
 from .errors import SphError
-from .io.series import SeriesIndex
-
-FRAME_STEM = "particles"
+from .io.run_folder import CASE_COPY, RunFolder
 
 
 class ValidationError(SphError):
-    """A run folder that cannot be validated (missing frames, a case of the wrong shape, ...)."""
-
-
-# --------------------------------------------------------------------------------------------------------
-# Reading a run folder.
-
-
-@dataclass
-class Frame:
-    """One output frame on the host, rows in particle-id order.
-
-    time:      s
-    position:  (N, 3) m
-    velocity:  (N, 3) m/s, or None if the run did not write it
-    density:   (N,) kg/m^3, or None
-    pressure:  (N,) Pa, or None
-    """
-
-    time: float
-    position: np.ndarray
-    velocity: np.ndarray | None = None
-    density: np.ndarray | None = None
-    pressure: np.ndarray | None = None
-
-
-@dataclass
-class RunFolder:
-    """A run folder: its case and the (file, time) of each frame, read lazily."""
-
-    directory: Path
-    case: Case
-    frames: list[tuple[str, float]]
-
-    @property
-    def times(self) -> np.ndarray:
-        return np.array([t for _, t in self.frames])
-
-    def frame(self, index: int) -> Frame:
-        from .io.vtk import read_frame
-
-        name, time = self.frames[index]
-        try:
-            mesh = read_frame(self.directory / name)
-        except Exception as error:  # meshio raises many kinds on a damaged file
-            raise ValidationError(f"cannot read frame {self.directory / name}: {error}") from None
-        data = mesh.point_data
-
-        def get(key):
-            return np.asarray(data[key], dtype=np.float64) if key in data else None
-
-        return Frame(time=time, position=np.asarray(mesh.points, dtype=np.float64), velocity=get("velocity"),
-                     density=get("density"), pressure=get("pressure"))
-
-    def iter_frames(self, indices=None) -> Iterator[Frame]:
-        for index in range(len(self.frames)) if indices is None else indices:
-            yield self.frame(index)
-
-
-def open_run(directory: str | Path, case_path: str | Path | None = None) -> RunFolder:
-    """The run folder ``directory``; its case is ``case.toml`` inside it unless ``case_path`` is given."""
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise ValidationError(f"run folder not found: {directory}")
-    index = SeriesIndex.read(directory, FRAME_STEM)
-    if not index.frames:
-        raise ValidationError(f"{directory} holds no frame series ({index.series_path.name}): "
-                              "is it the output folder of 'sph run'?")
-    case_file = Path(case_path) if case_path is not None else directory / "case.toml"
-    if not case_file.is_file():
-        raise ValidationError(f"no case file {case_file}: pass the case with --case")
-    return RunFolder(directory, load_case(case_file), index.frames)
+    """A run that cannot be validated: a case of the wrong shape, fields missing from its frames, ...
+    (a folder that is not a readable run folder raises sph.io.run_folder.RunFolderError)."""
 
 
 def gravity_magnitude(case: Case) -> float:
@@ -631,7 +560,7 @@ def case_variant(case_path: Path, settings: dict[str, str], out_dir: Path) -> Ca
     out_dir = Path(out_dir)
     made = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
-    copy = out_dir / "case.toml"
+    copy = out_dir / CASE_COPY
     copy.write_text(text, encoding="utf-8")
     try:
         return load_case(copy, base=case_path.parent)
@@ -728,7 +657,7 @@ def plot_dam_break_snapshots(runs, times_T, path: Path) -> None:
         for col, T in enumerate(times_T):
             ax = axes[row, col]
             k = int(np.argmin(np.abs(T_frames - T)))
-            frame = run.frame(k)
+            frame = run.read_frame(k)
             x = frame.position
             speed = np.linalg.norm(frame.velocity, axis=1) if frame.velocity is not None else np.zeros(len(x))
             order = np.argsort(x[:, 1])            # draw the layers nearest the viewer last

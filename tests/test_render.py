@@ -15,6 +15,7 @@ import pytest
 
 from sph import render
 from sph.cli import main as sph_main
+from sph.io.run_folder import CASE_COPY, FRAME_STEM, TERRAIN_NAME, RunFolder, frame_name
 from sph.io.series import SeriesIndex
 from sph.io.vtk import write_frame
 from sph.model import ParticleState
@@ -59,13 +60,13 @@ def sphere_state(centre, radius, spacing, time) -> ParticleState:
 def write_run(folder, frames=3, terrain=True, fields=("velocity", "density", "id")):
     """A run folder as `sph run` writes it: frames with their index, case.toml and (optionally) terrain.vts."""
     folder.mkdir(parents=True, exist_ok=True)
-    index = SeriesIndex(folder, "particles")
+    index = SeriesIndex(folder, FRAME_STEM)
     for k in range(frames):
         state = sphere_state((0.15, 0.15, 0.16 - 0.03 * k), 0.05, 0.009, time=0.02 * k)
-        name = f"particles_{k:05d}.vtu"
+        name = frame_name(k)
         write_frame(folder / name, state, fields)
         index.add(name, state.time)
-    (folder / "case.toml").write_text(CASE_TOML)
+    (folder / CASE_COPY).write_text(CASE_TOML)
     if terrain:
         from sph.terrain import Terrain, write_terrain_vts
 
@@ -76,7 +77,7 @@ def write_run(folder, frames=3, terrain=True, fields=("velocity", "density", "id
         normals = np.stack([-gx, -gy, np.ones_like(heights)], axis=-1)
         normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
         write_terrain_vts(Terrain(heights=heights, normals=normals, origin=np.zeros(2),
-                                  spacing=np.full(2, x[1] - x[0])), folder / "terrain.vts")
+                                  spacing=np.full(2, x[1] - x[0])), folder / TERRAIN_NAME)
     return folder
 
 
@@ -200,7 +201,7 @@ def test_missing_folder_is_one_message(tmp_path, capsys):
 def test_folder_without_frames(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     code, err = run_cli(capsys, tmp_path / "empty")
-    assert code == 2 and "holds no particle frames" in err and "Traceback" not in err
+    assert code == 2 and "holds no frame index" in err and "Traceback" not in err
 
 
 def test_index_naming_missing_frames(tmp_path, capsys):
@@ -229,11 +230,24 @@ def test_bad_arguments(tmp_path, capsys, argv, expected):
     assert code == 2 and expected in err, err
 
 
-def test_frame_choice():
-    folder = render.RunFolder("run", [render.FrameEntry(render.Path(f"f{k}"), 0.02 * k) for k in range(5)])
-    assert folder.pick() == 4
-    assert folder.pick(frame=-1) == 4 and folder.pick(frame=1) == 1
-    assert folder.pick(time=0.031) == 2 and folder.pick(time=9.0) == 4
+def test_frame_choice(tmp_path):
+    folder = RunFolder(write_run(tmp_path / "run", frames=5, terrain=False))  # frames at t = 0, 0.02, ... 0.08 s
+    assert render.pick_frame(folder) == 4
+    assert render.pick_frame(folder, frame=-1) == 4 and render.pick_frame(folder, frame=1) == 1
+    assert render.pick_frame(folder, time=0.031) == 2 and render.pick_frame(folder, time=9.0) == 4
+
+
+def test_layout_from_the_case_copy(tmp_path):
+    """Domain box, up axis and caption come from case.toml; a case copy that is missing or not TOML leaves
+    the defaults (a picture can do without them)."""
+    run = write_run(tmp_path / "run", frames=1, terrain=False)
+    layout = render.CaseLayout.of(RunFolder(run))
+    assert layout.name == "synthetic" and layout.up == 2
+    np.testing.assert_array_equal(layout.domain[1], [0.3, 0.3, 0.3])
+    (run / CASE_COPY).write_text(CASE_TOML.replace("[0.0, 0.0, -9.81]", "[0.0, -9.81, 0.0]"))
+    assert render.CaseLayout.of(RunFolder(run)).up == 1
+    (run / CASE_COPY).write_text("not [toml")
+    assert render.CaseLayout.of(RunFolder(run)) == render.CaseLayout()
 
 
 def test_missing_pyvista_says_install_the_render_extra(tmp_path, capsys, monkeypatch):

@@ -18,6 +18,7 @@ import pytest
 from backends import get_backend
 from sph.cli import main as cli_main
 from sph.config import load_case
+from sph.io.run_folder import CASE_COPY, FRAME_STEM, RunFolder, frame_name
 from sph.io.series import SeriesIndex
 from sph.io.vtk import write_frame
 from sph.model import ParticleState
@@ -28,7 +29,6 @@ from sph.validate import (
     case_text_with_settings,
     case_variant,
     free_surface,
-    open_run,
     surge_front,
     validate_dam_break,
     validate_hydrostatic,
@@ -47,14 +47,14 @@ def write_run(folder: Path, case_file: Path, frames):
     """A run folder as 'sph run' writes it: case.toml, frames and the series index.
     ``frames`` yields (time, position, velocity, density, pressure)."""
     folder.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(case_file, folder / "case.toml")
-    index = SeriesIndex(folder, "particles")
+    shutil.copyfile(case_file, folder / CASE_COPY)
+    index = SeriesIndex(folder, FRAME_STEM)
     for k, (time, x, v, rho, p) in enumerate(frames):
         state = ParticleState.at_rest(x, v, 1000.0)
         state.density[:] = rho
         state.pressure[:] = p
         state.time = time
-        name = f"particles_{k:05d}.vtu"
+        name = frame_name(k)
         write_frame(folder / name, state, ("velocity", "density", "pressure", "id"))
         index.add(name, time)
     return folder
@@ -143,7 +143,7 @@ def test_hydrostatic_validation_measures_the_pressure_slope(tmp_path, scale):
         v = np.zeros_like(x)
         v[:, 2] = 0.01 * math.exp(-5.0 * t)            # a decaying settling motion
         frames.append((t, x, v, rho, p))
-    run = open_run(write_run(tmp_path / "run", case_file, frames))
+    run = RunFolder(write_run(tmp_path / "run", case_file, frames))
     s = validate_hydrostatic(run).summary
     assert s["pressure_slope_over_rho0_g"] == pytest.approx(scale, rel=0.01)
     if scale == 1.0:
@@ -251,7 +251,7 @@ def test_plots_are_written_and_a_missing_matplotlib_is_one_clear_error(tmp_path,
 
 def test_validate_reports_a_folder_that_is_not_a_run(tmp_path, capsys):
     assert cli_main(["validate", "dam-break", str(tmp_path)]) != 0
-    assert "no frame series" in capsys.readouterr().err
+    assert "holds no frame index" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -299,7 +299,7 @@ DAM_SMALL = {"spacing": "0.00714375", "support_radius": "0.0142875", "dt": "8.5e
 def dam_small(tmp_path_factory):
     folder = tmp_path_factory.mktemp("dam")
     case_file = small_case_file(folder, "dam_break.toml", DAM_SMALL)
-    return {name: validate_dam_break(open_run(run_small(folder, case_file, name, settings))).summary
+    return {name: validate_dam_break(RunFolder(run_small(folder, case_file, name, settings))).summary
             for name, settings in (("shipped", None), ("paper", PAPER))}
 
 
@@ -345,7 +345,7 @@ def tank_small(tmp_path_factory):
     case_file.write_text(text)
     results = {}
     for name, settings in (("shipped", None), ("reflect", REFLECT)):
-        run = open_run(run_small(folder, case_file, name, settings))
+        run = RunFolder(run_small(folder, case_file, name, settings))
         results[name] = validate_hydrostatic(run, side_margin=0.0).summary
     return results
 

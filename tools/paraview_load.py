@@ -31,6 +31,12 @@ except ModuleNotFoundError:  # ParaView bundles Pythons older than 3.11
 
 from paraview import simple as pv  # noqa: E402  (ParaView's module: this script needs pvpython)
 
+# The run folder's file names, as sph/io/run_folder.py defines them. ParaView's Python has neither meshio
+# nor the project's other dependencies, so this script names them itself rather than importing the package.
+PVD_INDEX = "particles.pvd"
+CASE_COPY = "case.toml"
+TERRAIN_NAME = "terrain.vts"
+
 SAND = [0.79, 0.71, 0.56]
 INK = [0.1, 0.1, 0.1]
 DEFAULT_SPACING = 0.00928  # m: (0.0008 kg / 1000 kg/m^3)^(1/3), the shipped cases' particle spacing
@@ -38,7 +44,7 @@ DEFAULT_SPACING = 0.00928  # m: (0.0008 kg / 1000 kg/m^3)^(1/3), the shipped cas
 
 def particle_spacing(run: Path) -> float:
     """(m / rho0)^(1/3) from the run's copy of its case, in m; the shipped cases' value where unreadable."""
-    case = run / "case.toml"
+    case = run / CASE_COPY
     if tomllib is None or not case.is_file():
         return DEFAULT_SPACING
     try:
@@ -50,7 +56,7 @@ def particle_spacing(run: Path) -> float:
 
 def load(run: Path, view=None):
     """Open ``run`` in ``view`` (the active render view by default); returns (particles display, view)."""
-    pvd = run / "particles.pvd"
+    pvd = run / PVD_INDEX
     if not pvd.is_file():
         raise SystemExit(f"{pvd} not found: give the folder that `sph run` wrote")
     view = view or pv.GetActiveViewOrCreate("RenderView")
@@ -81,7 +87,7 @@ def load(run: Path, view=None):
     bar.WindowLocation = "Upper Right Corner"
     bar.TitleColor = bar.LabelColor = INK
 
-    terrain_file = run / "terrain.vts"
+    terrain_file = run / TERRAIN_NAME
     if terrain_file.is_file():
         terrain = pv.XMLStructuredGridReader(registrationName="terrain", FileName=[str(terrain_file)])
         surface = pv.Show(terrain, view)

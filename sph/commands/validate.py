@@ -101,15 +101,16 @@ def _variant(args) -> int:
 
 
 def _dam_break(args) -> int:
-    from ..validate import open_run, validate_dam_break, write_dam_break
+    from ..io.run_folder import RunFolder
+    from ..validate import validate_dam_break, write_dam_break
 
-    run = open_run(args.run_dir, args.case)
+    run = RunFolder(args.run_dir, args.case)
     result = validate_dam_break(run, band=args.band, quantile=args.quantile)
     references = [(label, Path(path)) for label, path in args.reference]
     for _, path in references:
         if not path.is_file():
             raise SphError(f"reference file not found: {path}")
-    others = [(label, validate_dam_break(open_run(Path(path)), band=args.band, quantile=args.quantile))
+    others = [(label, validate_dam_break(RunFolder(path), band=args.band, quantile=args.quantile))
               for label, path in args.compare]
     written = write_dam_break(result, _out_dir(args), plot=not args.no_plot, references=references,
                               others=others, label=args.label)
@@ -120,7 +121,7 @@ def _dam_break(args) -> int:
             times = [float(v) for v in args.snapshots.split(",")]
         except ValueError:
             raise SphError(f"--snapshots wants numbers separated by commas, got {args.snapshots!r}") from None
-        runs = [(args.label, run)] + [(label, open_run(Path(path))) for label, path in args.compare]
+        runs = [(args.label, run)] + [(label, RunFolder(path)) for label, path in args.compare]
         written.append(_out_dir(args) / "dam_break_snapshots.png")
         plot_dam_break_snapshots(runs, times, written[-1])
     s = result.summary
@@ -138,11 +139,12 @@ def _dam_break(args) -> int:
 
 
 def _hydrostatic(args) -> int:
-    from ..validate import open_run, validate_hydrostatic, write_hydrostatic
+    from ..io.run_folder import RunFolder
+    from ..validate import validate_hydrostatic, write_hydrostatic
 
-    run = open_run(args.run_dir, args.case)
+    run = RunFolder(args.run_dir, args.case)
     result = validate_hydrostatic(run, settled_from=args.settled_from, side_margin=args.side_margin)
-    others = [(label, validate_hydrostatic(open_run(Path(path)), settled_from=args.settled_from,
+    others = [(label, validate_hydrostatic(RunFolder(path), settled_from=args.settled_from,
                                            side_margin=args.side_margin)) for label, path in args.compare]
     written = write_hydrostatic(result, _out_dir(args), plot=not args.no_plot, others=others, label=args.label)
     s = result.summary

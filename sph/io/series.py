@@ -1,12 +1,14 @@
 """Indices of a frame series: a ParaView ``.pvd`` collection and a ``.vtu.series`` JSON file.
 
 Both carry the simulated time of each frame and are rewritten atomically after every frame, so that at any
-moment they list exactly the frames that are complete on disk.
+moment they list exactly the frames that are complete on disk. They list the same frames; the reader takes the
+``.vtu.series`` file (its times are written with every digit) and falls back to the ``.pvd``.
 """
 
 from __future__ import annotations
 
 import json
+import xml.etree.ElementTree as ElementTree
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -51,9 +53,24 @@ class SeriesIndex:
         write_text_atomic(self.series_path, json.dumps(series, indent=1) + "\n")
 
     @classmethod
-    def read(cls, directory: str | Path, stem: str) -> "SeriesIndex":
+    def read(cls, directory: str | Path, stem: str) -> "SeriesIndex | None":
+        """The index as written: from the ``.vtu.series`` file, else from the ``.pvd``; None where neither
+        exists. A file that is not such an index raises ValueError naming it."""
         index = cls(directory, stem)
-        if index.series_path.exists():
-            document = json.loads(index.series_path.read_text())
-            index.frames = [(f["name"], float(f["time"])) for f in document["files"]]
+        if index.series_path.is_file():
+            path = index.series_path
+            try:
+                files = json.loads(path.read_text(encoding="utf-8"))["files"]
+                index.frames = [(str(f["name"]), float(f["time"])) for f in files]
+            except (OSError, ValueError, KeyError, TypeError) as error:
+                raise ValueError(f"cannot read the frame index {path}: {error!r}") from None
+        elif index.pvd_path.is_file():
+            path = index.pvd_path
+            try:
+                root = ElementTree.parse(path).getroot()
+                index.frames = [(d.attrib["file"], float(d.attrib["timestep"])) for d in root.iter("DataSet")]
+            except (OSError, ElementTree.ParseError, KeyError, ValueError) as error:
+                raise ValueError(f"cannot read the frame index {path}: {error!r}") from None
+        else:
+            return None
         return index

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import meshio
+import meshio.vtu
 import numpy as np
 
 from ..model import ParticleState
@@ -42,4 +43,6 @@ def write_frame(path: str | Path, state: ParticleState, fields) -> None:
 
 
 def read_frame(path: str | Path) -> meshio.Mesh:
-    return meshio.read(path, file_format="vtu")
+    """Read a frame written by :func:`write_frame`. A damaged file raises an exception (meshio's own
+    ``meshio.read`` prints the error and calls sys.exit instead, so its VTU reader is called directly)."""
+    return meshio.vtu.read(str(path))
