@@ -1,7 +1,8 @@
 """Backends: the only place a backend name is looked up.
 
-``get_backend("numpy")`` is the reference; ``"cupy"`` the GPU backend; ``"auto"`` the GPU where a GPU and
-CuPy work, NumPy otherwise (and it says so).
+``get_backend("numpy")`` is the reference; ``"cupy"`` the GPU backend (CUDA kernels); ``"reference-gpu"`` the
+reference's own code on CuPy arrays on the GPU (a third implementation for ``sph compare``); ``"auto"`` the
+CUDA backend where a GPU and CuPy work, NumPy otherwise (and it says so).
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import sys
 
 from sph.errors import BackendUnavailable
 
-NAMES = ("auto", "numpy", "cupy")
+NAMES = ("auto", "numpy", "cupy", "reference-gpu")
 DTYPES = ("float32", "float64")
 
 
@@ -34,8 +35,8 @@ def cupy_problem() -> str | None:
 
 
 def get_backend(name: str = "numpy", dtype: str | None = None, announce=None):
-    """The backend called ``name``; ``dtype`` is 'float32' or 'float64' (default: float64 on NumPy,
-    float32 on CuPy). ``announce`` receives a line when 'auto' falls back to NumPy."""
+    """The backend called ``name``; ``dtype`` is 'float32' or 'float64' (default: float64 on the reference,
+    NumPy or reference-gpu, float32 on CuPy). ``announce`` receives a line when 'auto' falls back to NumPy."""
     if name not in NAMES:
         raise BackendUnavailable(f"unknown backend '{name}'; expected one of: " + ", ".join(NAMES))
     if dtype is not None and dtype not in DTYPES:
@@ -54,7 +55,11 @@ def get_backend(name: str = "numpy", dtype: str | None = None, announce=None):
         return NumpyBackend(dtype or "float64")
     problem = cupy_problem()
     if problem is not None:
-        raise BackendUnavailable(f"the cupy backend cannot run: {problem}")
+        raise BackendUnavailable(f"the {name} backend cannot run: {problem}")
+    if name == "reference-gpu":
+        from .numpy_ref import ReferenceGpuBackend
+
+        return ReferenceGpuBackend(dtype or "float64")
     from .cupy import CupyBackend
 
     return CupyBackend(dtype or "float32")

@@ -1,13 +1,17 @@
-"""The GPU backend against the reference: same case, same initial state, same float type, step by step.
+"""Two backends against each other: same case, same initial state, same float type, step by step.
 
-:func:`compare_case` runs both backends from one seeded state and reports, for density, pressure,
+Any two of the three implementations can be set against each other: ``numpy`` (the reference, the default
+reference side), ``cupy`` (the CUDA kernels, the default test side) and ``reference-gpu`` (the reference's
+code on CuPy arrays). :func:`compare_case` runs both from one seeded state and reports, for density, pressure,
 acceleration, position and velocity (particles matched by ``id``), two errors relative to the reference:
 
     rel_l2  = ||test - ref||_2 / ||ref||_2          (over all particles and components)
     rel_max = max |test - ref| / max |ref|
 
 after the first step and after N steps, each beside a bound. The bounds are first-order rounding-error
-bounds, computed from the reference's own state and neighbour pairs after step 1 (docs/gpu.md derives them):
+bounds, computed after step 1 from the state and neighbour pairs of whichever of the two is a reference
+backend (the reference side if both are), with the physical terms of sph/physics.py (docs/gpu.md derives
+them):
 
 * density, a sum of n (the neighbours, itself included) positive terms m W_ij: each term is evaluated with a
   few roundings and the sum adds n - 1 more, so |d rho| <= C_W u n rho with u the unit roundoff
@@ -41,6 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import physics
 from .config import Case
 from .kernels import get_kernel
 from .model import ParticleState
@@ -70,26 +75,29 @@ def relative_errors(test: np.ndarray, reference: np.ndarray) -> tuple[float, flo
     return float(np.linalg.norm(difference)) / scale_l2, float(np.max(np.abs(difference), initial=0.0)) / scale_max
 
 
-def ordered_pairs(workspace, count: int):
-    """Both orders (i, j) and (j, i) of every neighbour pair i != j of the reference's last build_grid, as
-    float64 (i, j, r, dx = x_i - x_j). The reference keeps each unordered pair once; a full list (with the
-    self pairs) is accepted too, its self pairs dropped."""
-    i, j = np.asarray(workspace.pair_i), np.asarray(workspace.pair_j)
-    r = np.asarray(workspace.pair_r, dtype=np.float64)
-    dx = np.asarray(workspace.pair_dx, dtype=np.float64)
+def ordered_pairs(workspace, to_numpy):
+    """Both orders (i, j) and (j, i) of every neighbour pair i != j of a reference backend's last build_grid
+    (backends.numpy_ref.Workspace), as host float64 (i, j, r, dx = x_i - x_j); ``to_numpy`` is the
+    backend's copy to the host. The reference keeps each unordered pair once; a full list (with the self
+    pairs) is accepted too, its self pairs dropped."""
+    i, j = to_numpy(workspace.pair_i), to_numpy(workspace.pair_j)
+    r = to_numpy(workspace.pair_r).astype(np.float64)
+    dx = to_numpy(workspace.pair_dx).astype(np.float64)
     if np.any(i == j):  # a full list already
         keep = i != j
         return i[keep], j[keep], r[keep], dx[keep]
     return np.concatenate([i, j]), np.concatenate([j, i]), np.concatenate([r, r]), np.concatenate([dx, -dx])
 
 
-def wall_pairs(workspace):
-    """The reference's fluid-boundary pairs of its last build_grid, (i, b, r, dx = x_i - x_b) in float64;
-    empty arrays where the case has no boundary particles."""
-    if getattr(workspace, "wall_i", None) is None:
-        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0), np.empty((0, 3))
-    return (np.asarray(workspace.wall_i), np.asarray(workspace.wall_b),
-            np.asarray(workspace.wall_r, dtype=np.float64), np.asarray(workspace.wall_dx, dtype=np.float64))
+def wall_pairs(workspace, to_numpy):
+    """A reference backend's fluid-boundary pairs of its last build_grid, (i, b, r, dx = x_i - x_b, Psi_b) as
+    host float64; empty arrays where the case has no boundary particles."""
+    if workspace.wall_i is None:
+        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0), np.empty((0, 3)), np.empty(0)
+    b = to_numpy(workspace.wall_b)
+    return (to_numpy(workspace.wall_i), b, to_numpy(workspace.wall_r).astype(np.float64),
+            to_numpy(workspace.wall_dx).astype(np.float64),
+            to_numpy(workspace.boundary_psi).astype(np.float64)[b])
 
 
 @dataclass
@@ -108,32 +116,31 @@ class Bounds:
 
 
 def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> Bounds:
-    """The bounds of the module docstring, from the reference solver right after its first step.
+    """The bounds of the module docstring, from a reference solver right after its first step.
 
-    Uses the reference's neighbour pairs of that step (backends.numpy_ref.Workspace: pair_i, pair_j, pair_r,
-    pair_dx), its state (density, pressure and acceleration of the step, position and velocity after it) and
-    ``initial_velocity`` (N, 3), the velocities the step started from (the reference keeps seeding order).
+    ``reference`` runs a reference backend (backends.numpy_ref: NumPy or CuPy arrays); its neighbour pairs of
+    that step (Workspace: pair_i, pair_j, pair_r, pair_dx and the wall pairs), its state (density, pressure
+    and acceleration of the step, position and velocity after it) and ``initial_velocity`` (N, 3), the
+    velocities the step started from (the reference keeps seeding order), are taken to the host in float64.
+    The pair terms are those of sph/physics.py, in absolute value.
     """
     u = unit_roundoff(dtype)
-    state, params = reference.state, reference.params
+    state, params, to_numpy = reference.state, reference.params, reference.backend.to_numpy
     n = state.count
-    i, j, r, dx = ordered_pairs(reference.workspace, n)
-    walls = wall_pairs(reference.workspace)
-    neighbours = (len(i) + len(walls[0])) / max(n, 1) + 1.0   # boundary neighbours are terms of the sums too
+    i, j, r, dx = ordered_pairs(reference.workspace, to_numpy)
+    wi, wb, wr, wdx, psi = wall_pairs(reference.workspace, to_numpy)
+    neighbours = (len(i) + len(wi)) / max(n, 1) + 1.0   # boundary neighbours are terms of the sums too
 
-    rho = state.density.astype(np.float64)
-    p = state.pressure.astype(np.float64)
-    v = state.velocity.astype(np.float64)
-    x = state.position.astype(np.float64)
-    a = state.acceleration.astype(np.float64)
+    rho, p, v, x, a = (to_numpy(getattr(state, name)).astype(np.float64)
+                       for name in ("density", "pressure", "velocity", "position", "acceleration"))
     l2, mx = {}, {}
 
     l2["density"] = DENSITY_TERM_ROUNDINGS * u * math.sqrt(neighbours)
     mx["density"] = DENSITY_TERM_ROUNDINGS * u * neighbours
     # P / k: rho - rho0, or max(0, rho - rho0) under the clamp (1-Lipschitz, so |dP| <= k |d rho| still).
-    excess = p / params.stiffness if params.stiffness else rho - params.rest_density
+    excess = physics.equation_of_state(rho, params.rest_density, 1.0, params.clamp_negative_pressure)
     tiny = np.finfo(np.float64).tiny
-    excess_l2, excess_max = float(np.linalg.norm(excess)), float(np.max(np.abs(excess)))
+    excess_l2, excess_max = float(np.linalg.norm(excess)), float(np.max(np.abs(excess), initial=0.0))
     # Every pressure zero (all clamped): relative_errors then measures in Pa (scale 1), so the bound is the
     # absolute k |d rho| <= k eps rho.
     amp_l2 = float(np.linalg.norm(rho)) / excess_l2 if excess_l2 > 0 else params.stiffness * float(np.linalg.norm(rho))
@@ -142,53 +149,51 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
     l2["pressure"] = l2["density"] * amp_l2 + 2 * u
     mx["pressure"] = mx["density"] * amp_max + 2 * u
 
-    # Pair terms of the force of step 1, with the velocities the step started from.
+    # |t_ij| of the force of step 1, with the velocities the step started from: |pressure coefficient| |x_ij|
+    # + |viscosity coefficient| |v_j - v_i| (physics.pressure_coefficient, physics.viscosity_coefficient).
     kernel = get_kernel(params.kernel)
     R = params.support_radius
     m = params.particle_mass
     v_before = np.asarray(initial_velocity, dtype=np.float64)
-    rho_ij = rho[i] * rho[j]
-    grad = np.abs(kernel.grad_factor(r, R))
+    grad = kernel.grad_factor(r, R)
     distance = np.linalg.norm(dx, axis=1)
-    if getattr(params, "pressure_force", "muller") == "monaghan":
-        # Pi_ij = P_i/rho_i^2 + P_j/rho_j^2; d(P/rho^2)/d rho = k/rho^2 - 2P/rho^3, so a relative density
-        # error eps carries |d Pi_ij| <= eps sum over i and j of (k rho + 2|P|)/rho^2.
-        pressure_coeff = m * np.abs(p[i] / rho[i] ** 2 + p[j] / rho[j] ** 2) * grad
-        sensitivity = (params.stiffness * rho + 2.0 * np.abs(p)) / rho ** 2
-        carried = m * grad * distance * (sensitivity[i] + sensitivity[j])
+    pressure_coeff = np.abs(physics.pressure_coefficient(params.pressure_force, m, p[i], rho[i], p[j], rho[j], grad))
+    viscous_coeff = np.abs(physics.viscosity_coefficient(params.viscosity, m, rho[i], rho[j],
+                                                         kernel.laplacian(r, R)))
+    term = pressure_coeff * distance + viscous_coeff * np.linalg.norm(v_before[j] - v_before[i], axis=1)
+    # The density error eps carried into each term (module docstring). d(P/rho^2)/d rho = k/rho^2 - 2P/rho^3,
+    # so P/rho^2 moves by at most eps (k rho + 2|P|)/rho^2: Monaghan's Pi_ij (a sum of two such) and the
+    # boundary's term carry that; Mueller's carries 2 k rho_max m |F| |x| / (2 rho_i rho_j).
+    sensitivity = (params.stiffness * rho + 2.0 * np.abs(p)) / rho ** 2
+    if params.pressure_force == "monaghan":
+        carried = m * np.abs(grad) * distance * (sensitivity[i] + sensitivity[j])
     else:
-        pressure_coeff = m * np.abs(p[i] + p[j]) / (2.0 * rho_ij) * grad
-        carried = params.stiffness * float(np.max(rho)) * m * grad / rho_ij * distance  # 2 k rho_max m |F||x|/(2 rho rho)
-    viscous_coeff = params.viscosity * m / rho_ij * np.abs(kernel.laplacian(r, R))
-    speed_difference = np.linalg.norm(v_before[j] - v_before[i], axis=1)
-    term = pressure_coeff * distance + viscous_coeff * speed_difference          # |t_ij|
-    term_sum = np.bincount(i, weights=term, minlength=n)
-    carried_sum = np.bincount(i, weights=carried, minlength=n)
-    wi, wb, wr, wdx = walls
+        carried = params.stiffness * float(np.max(rho)) * m * np.abs(grad) / (rho[i] * rho[j]) * distance
+    term_sum = physics.scatter_sum(i, term, n)
+    carried_sum = physics.scatter_sum(i, carried, n)
     if len(wi):
-        # Boundary terms |t_ib| = Psi_b |P_i| / rho_i^2 |F| |x_ib|; a density error eps carries
-        # eps Psi_b (k rho_i + 2|P_i|) / rho_i^2 |F| |x_ib| into each (d(P/rho^2)/d rho, as above).
-        psi = np.asarray(reference.workspace.boundary_psi, dtype=np.float64)[wb]
-        wall_grad = np.abs(kernel.grad_factor(wr, R)) * np.linalg.norm(wdx, axis=1) * psi
-        term_sum += np.bincount(wi, weights=wall_grad * np.abs(p[wi]) / rho[wi] ** 2, minlength=n)
-        carried_sum += np.bincount(wi, weights=wall_grad * (params.stiffness * rho[wi] + 2.0 * np.abs(p[wi]))
-                                   / rho[wi] ** 2, minlength=n)
+        # Boundary terms |t_ib| = |Psi_b (P_i / rho_i^2) F(r_ib)| |x_ib| (physics.boundary_pressure_coefficient).
+        wall_grad = kernel.grad_factor(wr, R)
+        wall_distance = np.linalg.norm(wdx, axis=1)
+        term_sum += physics.scatter_sum(
+            wi, np.abs(physics.boundary_pressure_coefficient(psi, p[wi], rho[wi], wall_grad)) * wall_distance, n)
+        carried_sum += physics.scatter_sum(wi, psi * np.abs(wall_grad) * wall_distance * sensitivity[wi], n)
     eps_rho = mx["density"]
     bound_a = eps_rho * (carried_sum + 2 * term_sum) + (neighbours + FORCE_TERM_ROUNDINGS) * u * term_sum
     a_norm = np.linalg.norm(a, axis=1)
     l2["acceleration"] = float(np.linalg.norm(bound_a)) / max(float(np.linalg.norm(a_norm)), tiny)
-    mx["acceleration"] = float(np.max(bound_a)) / max(float(np.max(np.abs(a))), tiny)
+    mx["acceleration"] = float(np.max(bound_a, initial=0.0)) / max(float(np.max(np.abs(a), initial=0.0)), tiny)
     cancellation = (float(np.linalg.norm(term_sum)) / max(float(np.linalg.norm(a_norm)), tiny),
-                    float(np.max(term_sum)) / max(float(np.max(a_norm)), tiny))
+                    float(np.max(term_sum, initial=0.0)) / max(float(np.max(a_norm, initial=0.0)), tiny))
 
     v_norm = np.linalg.norm(v, axis=1)
     bound_v = params.dt * bound_a + 4 * u * v_norm
     l2["velocity"] = float(np.linalg.norm(bound_v)) / max(float(np.linalg.norm(v_norm)), tiny)
-    mx["velocity"] = float(np.max(bound_v)) / max(float(np.max(np.abs(v))), tiny)
+    mx["velocity"] = float(np.max(bound_v, initial=0.0)) / max(float(np.max(np.abs(v), initial=0.0)), tiny)
     x_norm = np.linalg.norm(x, axis=1)
     bound_x = params.dt * bound_v + 4 * u * x_norm
     l2["position"] = float(np.linalg.norm(bound_x)) / max(float(np.linalg.norm(x_norm)), tiny)
-    mx["position"] = float(np.max(bound_x)) / max(float(np.max(np.abs(x))), tiny)
+    mx["position"] = float(np.max(bound_x, initial=0.0)) / max(float(np.max(np.abs(x), initial=0.0)), tiny)
     return Bounds(l2, mx, neighbours, (amp_l2, amp_max), cancellation)
 
 
@@ -212,6 +217,8 @@ class Report:
     particles: int
     dtype: str
     steps: int
+    reference_backend: str   # backend names, as backends.get_backend knows them
+    test_backend: str
     reference_device: str
     test_device: str
     bounds: Bounds
@@ -224,6 +231,7 @@ class Report:
     def as_dict(self) -> dict:
         return {
             "case": self.case, "particles": self.particles, "dtype": self.dtype, "steps": self.steps,
+            "reference_backend": self.reference_backend, "test_backend": self.test_backend,
             "reference_device": self.reference_device, "test_device": self.test_device, "passed": self.passed,
             "mean_neighbours_with_self": self.bounds.neighbours,
             "pressure_amplification": self.bounds.pressure_amplification,
@@ -243,9 +251,18 @@ def _rows(step: int, test: ParticleState, reference: ParticleState, bounds: Boun
 
 
 def compare_case(case: Case, test_backend, reference_backend, steps: int = 100) -> Report:
-    """Run ``reference_backend`` and ``test_backend`` (same dtype) on ``case`` from the same seeded state."""
+    """Run ``reference_backend`` and ``test_backend`` (same dtype) on ``case`` from the same seeded state.
+
+    Errors are measured relative to the reference side. The bounds come from whichever side is a reference
+    backend (backends.numpy_ref.ReferenceBackend: ``numpy`` or ``reference-gpu``), the reference side if both
+    are; one of the two must be."""
+    from backends.numpy_ref import ReferenceBackend
+
     if np.dtype(test_backend.dtype) != np.dtype(reference_backend.dtype):
         raise ValueError("both backends must use the same dtype")
+    if not isinstance(reference_backend, ReferenceBackend) and not isinstance(test_backend, ReferenceBackend):
+        raise ValueError("one of the two backends must be a reference backend (numpy or reference-gpu): "
+                         "the bounds are computed from its neighbour pairs")
     steps = max(1, int(steps))
     host = seed_particles(case)
     reference = Solver(case, reference_backend, state=host)
@@ -254,9 +271,10 @@ def compare_case(case: Case, test_backend, reference_backend, steps: int = 100) 
 
     reference.advance(1)
     test.advance(1)
-    bounds = one_step_bounds(reference, dtype, host.velocity)
-    report = Report(case.case.name, host.count, dtype, steps, reference_backend.device_name(),
-                    test_backend.device_name(), bounds)
+    bounds_source = reference if isinstance(reference_backend, ReferenceBackend) else test
+    bounds = one_step_bounds(bounds_source, dtype, host.velocity)
+    report = Report(case.case.name, host.count, dtype, steps, reference_backend.name, test_backend.name,
+                    reference_backend.device_name(), test_backend.device_name(), bounds)
     report.rows += _rows(1, test.host_state().sorted_by_id(), reference.host_state().sorted_by_id(), bounds)
     if steps > 1:
         reference.advance(steps - 1)
@@ -269,8 +287,8 @@ def compare_case(case: Case, test_backend, reference_backend, steps: int = 100) 
 def format_report(report: Report) -> str:
     b = report.bounds
     lines = [
-        f"{report.case}: {report.particles} particles, {report.dtype}; reference {report.reference_device}, "
-        f"test {report.test_device}",
+        f"{report.case}: {report.particles} particles, {report.dtype}; test {report.test_backend} "
+        f"({report.test_device}) against reference {report.reference_backend} ({report.reference_device})",
         f"  neighbours per particle (itself included) {b.neighbours:.1f}; pressure cancellation "
         f"||rho||/||rho-rho0|| = {b.pressure_amplification[0]:.3g} (max {b.pressure_amplification[1]:.3g}); "
         f"force cancellation sum|t_ij|/|a| = {b.acceleration_cancellation[0]:.3g} "

@@ -2,6 +2,7 @@
 
 import math
 
+import array_api_compat
 import numpy as np
 import pytest
 from scipy import integrate
@@ -89,3 +90,15 @@ def test_morris_laplacian_second_moment_matches_laplacian():
         lap = kernels.get_kernel(name).laplacian
         value, _ = integrate.quad(lambda r: float(lap(np.array(r), R, 3)) * r**2 * r**2, 0, R, limit=200)
         assert 4 * math.pi * value == pytest.approx(6.0, rel=tolerance)
+
+
+@pytest.mark.parametrize("name", ["cubic_spline", "gaussian", "muller"])
+def test_kernels_run_on_a_namespace_that_holds_to_the_standard(name):
+    """The namespace comes from the array: on array_api_strict arrays each kernel gives its NumPy values."""
+    strict = pytest.importorskip("array_api_strict")
+    kernel = kernels.get_kernel(name)
+    r = np.linspace(0.0, 1.2, 61) * R
+    for function in (kernel.w, kernel.grad_factor, kernel.laplacian):
+        on_strict = function(strict.asarray(r), R)
+        assert array_api_compat.is_array_api_strict_namespace(array_api_compat.array_namespace(on_strict))
+        np.testing.assert_array_equal(np.asarray(on_strict), function(r, R))
