@@ -47,19 +47,14 @@ from .io.checkpoint import (
     read_checkpoint,
     write_checkpoint,
 )
+from .io.run_folder import CASE_COPY, FRAME_STEM, SUMMARY_NAME, TERRAIN_NAME, frame_name
 from .io.series import SeriesIndex
 from .io.vtk import write_frame
 from .model import Grid, ParticleState
 from .seeding import seed_particles
 from .solver import Solver
 
-FRAME_STEM = "particles"
-CASE_COPY = "case.toml"
 MAX_STEPS = 2**53
-
-
-def frame_name(number: int) -> str:
-    return f"{FRAME_STEM}_{number:05d}.vtu"
 
 
 @dataclass
@@ -302,9 +297,9 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
         from .terrain import write_terrain_vts
 
         try:
-            write_terrain_vts(terrain, out_dir / "terrain.vts")
+            write_terrain_vts(terrain, out_dir / TERRAIN_NAME)
         except OSError as error:
-            raise OutputError(f"cannot write {out_dir / 'terrain.vts'}: {error.strerror or error}") from None
+            raise OutputError(f"cannot write {out_dir / TERRAIN_NAME}: {error.strerror or error}") from None
 
     writer = FrameWriter(out_dir, case.output.fields, frames=list(resume.frames) if resume else [])
     record = _Progress(frames_counted=len(writer.frames))
@@ -497,7 +492,7 @@ def _write_summary(out_dir, summary, solver, writer, record, start_step, steppin
     except Exception:  # a broken device must not hide the original error
         pass
     try:
-        write_json_atomic(out_dir / "summary.json", summary)
+        write_json_atomic(out_dir / SUMMARY_NAME, summary)
     except OSError:
         pass  # a disk refusing the summary must not hide the error that ended the run
 
