@@ -33,7 +33,6 @@ import numpy as np
 from .config import Case, load_case
 from .errors import (
     CheckpointError,
-    DeviceMemoryError,
     OutputError,
     RunInterrupted,
     SimulationDiverged,
