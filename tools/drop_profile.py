@@ -3,7 +3,7 @@
 Steps the bench's case (cases/sphere_on_terrain.toml scaled to COUNT particles, as `sph bench` scales it) on
 a backend and prints, every EVERY steps up to END, |v|_max dt / R (``sph.solver.max_step_over_radius``): the
 margin a walk over a kept cell table needs, which the GPU backend compares with ``keep_table_below`` to
-choose whether to keep its table (CupyBackend.adapt_table_schedule), and the time since the drop. Use it to
+choose whether to keep its table at each resume point (Backend.start_interval), and the time since the drop. Use it to
 pick ``sph bench --start-step`` values for the free fall, the landing and the splash.
 
     python tools/drop_profile.py [COUNT] [--end STEPS] [--every STEPS] [--backend numpy|cupy]
