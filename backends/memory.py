@@ -1,9 +1,9 @@
 """How much device memory a run needs, estimated before anything is allocated.
 
-A GPU backend calls :func:`check_device_memory` with the free memory the driver reports (for CuPy,
-``cupy.cuda.runtime.memGetInfo()[0]``), or exposes ``free_device_bytes()`` so that ``sph run`` makes the check
-before uploading the particles. Either way a case too large for the GPU stops with one message saying how much
-it needs and how much is free, instead of a CUDA out-of-memory error halfway through allocation.
+A GPU backend's ``fit_memory`` (backends/protocol.py) calls :func:`check_device_memory` with the free memory
+the driver reports (for CuPy, ``cupy.cuda.runtime.memGetInfo()[0]`` plus the memory pool's cached blocks),
+before the particles are uploaded. A case too large for the GPU stops with one message saying how much it
+needs and how much is free, instead of a CUDA out-of-memory error halfway through allocation.
 
 The estimate is deliberately generous (an upper bound for the layout the backends use), since running out of
 memory late costs more than refusing a case that would just have fitted:
@@ -13,8 +13,8 @@ per particle  2 x (11 floats + int32 id)   the state (position 3, velocity 3, de
               + 3 x int64                  cell hash, sort order, sorted hashes
               + 16 B                       radix-sort scratch (keys and values, double-buffered)
               + 4 B                        health flags
-              + extra                      what a backend's options add (the GPU's pair list of c entries:
-                                           2 c + 4 B in 16-bit steps, 4 (c + 1) B as int32)
+              + extra                      what a backend's options add (the GPU's pair list of c 16-bit
+                                           entries and its count: 4 ceil(c / 2) + 4 B)
 per cell      2 x int64                    first particle and count of each cell of the neighbour grid (the
                                            GPU's fluid grid: table_cells (4) per particle, the domain's
                                            only for boundary particles)
@@ -45,9 +45,8 @@ def estimate_device_bytes(count: int, grid, dtype="float32", cells: int | None =
                           extra_per_particle: int = 0) -> int:
     """Device bytes needed for ``count`` particles on ``grid`` (a :class:`sph.solver.Grid`) in ``dtype``;
     ``cells``: the cells of the backend's cell tables where they are not the grid's (the GPU backend's
-    fluid grid holds a table sized by the particle count, ``CupyBackend.cell_table_size``);
-    ``extra_per_particle``: bytes per particle that the backend's options add
-    (``CupyBackend.extra_bytes_per_particle``)."""
+    fluid grid holds a table sized by the particle count); ``extra_per_particle``: bytes per particle that
+    the backend's options add (the GPU's pair list)."""
     cells = math.prod(grid.dims) if cells is None else int(cells)
     per_particle = bytes_per_particle(dtype) + int(extra_per_particle)
     return int(MARGIN * (count * per_particle + cells * CELL_BYTES + FIXED_BYTES))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -158,29 +159,13 @@ def test_program_text_inlines_each_header_once():
 # The neighbour search against brute force.
 
 
-@pytest.mark.parametrize("layout", [{}, {"packed": True}, {"run_list": True}, {"direct_loop": True, "fast_rows": True},
-                                    {"run_list": True, "block": 1024, "subdivision": 4}, {"block": 1024},
-                                    {"subdivision": 1}, {"subdivision": 3},
-                                    {"subdivision": 4, "packed": True}, {"table_cells": 0.5},
-                                    {"prefetch_rows": True, "subdivision": 3},
-                                    {"fluid_grid": False}, {"fluid_grid": False, "packed": True},
-                                    {"fluid_grid": False, "x_window": True},
-                                    {"fluid_grid": False, "x_window": True, "packed": True},
-                                    {"fluid_grid": False, "compact": True},
-                                    {"fluid_grid": False, "compact": True, "x_window": True, "packed": True}],
-                         ids=["fluid-grid", "fluid-grid-packed", "fluid-grid-run-list", "fluid-grid-direct-fast-rows",
-                              "fluid-grid-run-list-block-1024-cells-R/4", "fluid-grid-block-1024",
-                              "fluid-grid-cells-R", "fluid-grid-cells-R/3",
-                              "fluid-grid-cells-R/4-packed", "fluid-grid-small-table",
-                              "fluid-grid-prefetch-rows-cells-R/3", "domain-grid",
-                              "domain-grid-packed", "x-window", "x-window-packed", "compact",
-                              "compact-x-window-packed"])
-@pytest.mark.parametrize("reorder", [True, False])
-def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
+@pytest.mark.parametrize("options", [{}, {"table_cells": 0.5}, {"fast_math": False}],
+                         ids=["defaults", "small-table", "exact-row-widths"])
+def test_neighbour_lists_equal_brute_force(make_backend, options):
     """Random points with clusters, points on cell faces and on the far corner: every row's neighbour set
-    (itself included) equals an O(N^2)-free exact KD-tree query, in float64 so that no distance ties R.
-    For the fluid's grid (cells of R / subdivision over the particles' box, coarser when the table is
-    small), also at radii other than the cell size's multiple."""
+    (itself included) equals an O(N^2)-free exact KD-tree query, in float64 so that no distance ties R, on
+    the fluid's grid (cells of R / 2 over the particles' box, coarser when the table is small), also at radii
+    that are not a multiple of the cell size."""
     rng = np.random.default_rng(1)
     lower, upper, radius = np.zeros(3), np.array([0.2, 0.13, 0.1]), 0.02
     n = 3000
@@ -192,7 +177,7 @@ def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
     from sph.model import Grid, Parameters
 
     grid = Grid.for_domain(lower, upper, radius)
-    backend = make_backend("float64", reorder=reorder, **layout)
+    backend = make_backend("float64", **options)
     host = ParticleState.at_rest(x, np.zeros_like(x), 1000.0)
     state = backend.upload(host)
     params = Parameters(0.001, 1000.0, 1.0, 0.0, radius, "cubic_spline", (0, 0, 0), 1e-4, tuple(lower),
@@ -204,8 +189,7 @@ def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
     assert sorted(ids.tolist()) == list(range(n))
     np.testing.assert_array_equal(position, x[ids])  # the reorder moved whole rows
     tree = cKDTree(x)
-    radii = [radius] if not backend.fluid_grid else [radius, 0.7 * radius, 1.6 * radius]
-    for probe in radii:
+    for probe in (radius, 0.7 * radius, 1.6 * radius):
         counts, rows = backend.neighbour_lists(state, grid, workspace, radius=probe - 1e-12, capacity=1024)
         expected = tree.query_ball_point(x, probe - 1e-12)
         assert counts.max() <= 1024
@@ -213,30 +197,29 @@ def test_neighbour_lists_equal_brute_force(make_backend, reorder, layout):
             found = ids[rows[row, :counts[row]]]
             assert len(set(found.tolist())) == counts[row], "a neighbour was visited twice"
             assert set(found.tolist()) == set(expected[ids[row]]), f"radius {probe}: row {row} (particle {ids[row]})"
-    if backend.fluid_grid:
-        table = backend.table_grid(workspace)
-        # The fluid's grid spans the points' box (clipped to the domain) with cells of R / subdivision,
-        # unless the table's cells are too few: then coarser, and within the table.
-        assert table.cell_count <= workspace.capacity
-        np.testing.assert_allclose(table.origin, x.min(axis=0), rtol=0, atol=1e-6)
-        cells_needed = np.prod(np.floor((x.max(axis=0) - x.min(axis=0)) / (radius / backend.subdivision)) + 1)
-        if cells_needed <= workspace.capacity:
-            assert table.cell_size == pytest.approx(radius / backend.subdivision, rel=1e-12)
-            # The box's upper corner too (bounding_box keeps it as float32): the grid ends at its cell.
-            lo, hi = x.min(axis=0).astype(np.float32), x.max(axis=0).astype(np.float32)
-            expected = np.floor((hi.astype(float) - lo.astype(float)) / table.cell_size) + 1
-            assert tuple(table.dims) == tuple(expected.astype(int))
-        else:
-            assert table.cell_size > radius / backend.subdivision
+    table = backend.table_grid(workspace)
+    # The fluid's grid spans the points' box (clipped to the domain) with cells of R / 2, unless the table's
+    # cells are too few: then coarser, and within the table.
+    assert table.cell_count <= workspace.capacity
+    np.testing.assert_allclose(table.origin, x.min(axis=0), rtol=0, atol=1e-6)
+    cells_needed = np.prod(np.floor((x.max(axis=0) - x.min(axis=0)) / (radius / 2)) + 1)
+    if cells_needed <= workspace.capacity:
+        assert table.cell_size == pytest.approx(radius / 2, rel=1e-12)
+        # The box's upper corner too (bounding_box keeps it as float32): the grid ends at its cell.
+        lo, hi = x.min(axis=0).astype(np.float32), x.max(axis=0).astype(np.float32)
+        expected = np.floor((hi.astype(float) - lo.astype(float)) / table.cell_size) + 1
+        assert tuple(table.dims) == tuple(expected.astype(int))
+    else:
+        assert options.get("table_cells") == 0.5 and table.cell_size > radius / 2
 
 
 @pytest.mark.parametrize("n", [1, 3, 4, 4001, 4002, 4003, 70_001])
-@pytest.mark.parametrize("dtype, packed", [("float32", False), ("float32", True), ("float64", False)])
-def test_bounding_box_is_the_particles_box_whatever_their_count(make_backend, n, dtype, packed):
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_bounding_box_is_the_particles_box_whatever_their_count(make_backend, n, dtype):
     """The fluid's grid starts at the particles' minimum and ends at the cell of their maximum, NaN coordinates
     skipped, for counts around multiples of four and of the block (a corner that only the last particle
-    holds, one in the first rows, a NaN row; a vectorised reading of the positions, tried in round 5, had a
-    tail of n % 4 particles), and the counting sort places every particle once, in its cell."""
+    holds, one in the first rows, a NaN row; a vectorised reading of the positions would have a tail of
+    n % 4 particles), and the counting sort places every particle once, in its cell."""
     from sph.model import Grid, Parameters
 
     rng = np.random.default_rng(n)
@@ -247,7 +230,7 @@ def test_bounding_box_is_the_particles_box_whatever_their_count(make_backend, n,
         x[1, 2] = 0.01                                   # in the first group
         x[n // 2, 0] = np.nan                            # a NaN coordinate: not part of the box
     finite = np.where(np.isnan(x), np.inf, x).min(axis=0), np.where(np.isnan(x), -np.inf, x).max(axis=0)
-    backend = make_backend(dtype, packed=packed)
+    backend = make_backend(dtype)
     radius = 0.05
     params = Parameters(0.001, 1000.0, 1.0, 0.0, radius, "cubic_spline", (0, 0, 0), 1e-4, tuple(lower),
                         tuple(upper), 0.5)
@@ -310,33 +293,31 @@ def test_fluid_grid_coarser_than_the_support_radius_finds_every_neighbour(make_b
         assert set(found.tolist()) == set(expected[ids[row]]), f"row {row} (particle {ids[row]})"
 
 
-@pytest.mark.parametrize("fluid_grid", [True, False], ids=["fluid-grid", "domain-grid"])
-def test_cell_table_and_order_are_a_stable_sort(make_backend, fluid_grid):
-    """After build_grid without reorder, ``order`` is the stable sort of the rows by cell hash and
-    ``cell_start`` the first slot of every cell of the table's grid, start[C] = N, with C + 1 the entries in
-    use that ``table_used`` reports (with the fluid's grid, fewer than the table's capacity: the entries past
-    them are not cleared or scanned). The hash is the reference's (backends.numpy_ref) on the table's grid."""
+def test_cell_table_and_the_reorder_are_a_stable_sort(make_backend):
+    """After build_grid the state's rows are the rows before it stably sorted by cell hash (position,
+    velocity and id moved together), and ``cell_start`` is the first slot of every cell of the table's grid,
+    start[C] = N, with C + 1 the entries in use that ``table_used`` reports (fewer than the table's capacity:
+    the entries past them are not cleared or scanned). The hash is the reference's (backends.numpy_ref) on
+    the table's grid."""
     case = small_case_with_dense_domain()
-    backend = make_backend("float32", reorder=False, fluid_grid=fluid_grid)
+    backend = make_backend("float32")
     solver = Solver(case, backend, state=stirred(case))
+    before = backend.download(solver.state)
     backend.build_grid(solver.state, solver.grid, solver.workspace)
     from backends.numpy_ref import cell_coordinates, cell_hash
 
-    x = backend.to_numpy(solver.state.position)
     grid = backend.table_grid(solver.workspace)
-    if fluid_grid:
-        assert grid.cell_size == pytest.approx(solver.grid.cell_size / 2, rel=1e-6)
-        assert grid.cell_count < solver.grid.cell_count * 8
-    else:
-        assert grid.dims == solver.grid.dims and grid.cell_size == pytest.approx(solver.grid.cell_size, rel=1e-7)
-        np.testing.assert_allclose(grid.origin, solver.grid.origin, rtol=1e-7)
+    assert grid.cell_size == pytest.approx(solver.grid.cell_size / 2, rel=1e-6)
+    assert grid.cell_count < solver.grid.cell_count * 8
     grid = dataclasses.replace(grid, origin=tuple(np.float32(grid.origin)), cell_size=np.float32(grid.cell_size))
-    hashes = cell_hash(cell_coordinates(x, grid), grid)
-    np.testing.assert_array_equal(backend.to_numpy(solver.workspace.order), np.argsort(hashes, kind="stable"))
+    hashes = cell_hash(cell_coordinates(before.position, grid), grid)
+    order = np.argsort(hashes, kind="stable")
+    after = backend.download(solver.state)
+    for name in ("id", "position", "velocity"):
+        np.testing.assert_array_equal(getattr(after, name), getattr(before, name)[order], err_msg=name)
     used = int(backend.to_numpy(solver.workspace.table_used)[0])
     assert used == grid.cell_count + 1
-    if fluid_grid:
-        assert used < solver.workspace.capacity + 1  # the test covers a table only partly in use
+    assert used < solver.workspace.capacity + 1  # the test covers a table only partly in use
     counts = np.bincount(hashes, minlength=grid.cell_count)
     start = np.concatenate([[0], np.cumsum(counts)])
     np.testing.assert_array_equal(backend.to_numpy(solver.workspace.cell_start)[:used], start)
@@ -364,21 +345,6 @@ def test_exclusive_scan_is_cumsum_over_the_entries_in_use(make_backend, size, us
     end = min(size, used)
     np.testing.assert_array_equal(scanned[:end], (np.cumsum(counts[:end]) - counts[:end]).astype(np.int32))
     np.testing.assert_array_equal(scanned[end:], counts[end:])
-
-
-def test_x_window_sorts_each_cell_by_x(make_backend):
-    """With x_window (the default), ``order`` sorts the rows by (cell hash, x, row), and cell_start is
-    unchanged."""
-    case = small_case_with_dense_domain()
-    backend = make_backend("float32", reorder=False, x_window=True, fluid_grid=False)
-    solver = Solver(case, backend, state=stirred(case))
-    backend.build_grid(solver.state, solver.grid, solver.workspace)
-    from backends.numpy_ref import cell_coordinates, cell_hash
-
-    x = backend.to_numpy(solver.state.position)
-    hashes = cell_hash(cell_coordinates(x, solver.grid), solver.grid)
-    expected = np.lexsort((np.arange(len(x)), x[:, 0], hashes))
-    np.testing.assert_array_equal(backend.to_numpy(solver.workspace.order), expected)
 
 
 def small_case_with_dense_domain():
@@ -448,18 +414,8 @@ def test_each_stage_on_identical_inputs(make_backend, cases_dir, dtype):
 # Whole steps.
 
 
-@pytest.mark.parametrize("options", [{}, {"fast_math": False, "reorder": False},
-                                     {"packed": True}, {"packed": True, "reorder": False}, {"subdivision": 1},
-                                     {"fast_sqrt": False}, {"fast_sqrt": True, "packed": True},
-                                     {"fluid_grid": False},
-                                     {"fluid_grid": False, "fast_math": False, "reorder": False},
-                                     {"fluid_grid": False, "x_window": True},
-                                     {"fluid_grid": False, "x_window": True, "packed": True, "reorder": False},
-                                     {"fluid_grid": False, "compact": True, "packed": True, "x_window": True}],
-                         ids=["default", "exact-unordered", "packed", "packed-unordered", "cells-R", "ieee-sqrt",
-                              "fast-sqrt-packed",
-                              "domain-grid", "domain-grid-exact-unordered", "x-window",
-                              "x-window-packed-unordered", "compact-packed-x-window"])
+@pytest.mark.parametrize("options", [{}, {"fast_math": False}, {"table_cells": 0.5}],
+                         ids=["default", "exact", "small-table"])
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_one_step_and_n_steps_within_bounds(make_backend, cases_dir, dtype, options):
     """sph compare's check: after 1 and after 30 steps, every quantity within its bound."""
@@ -576,57 +532,13 @@ def bumpy_terrain_in_a_tight_box(seed: int, dt: float):
     return terrain, params, ParticleState.at_rest(position, rng.normal(size=(4000, 3)), 1000.0)
 
 
-def test_fused_collide_is_terrain_then_walls_bit_for_bit(make_backend):
-    """fused_collide runs the terrain contact and the domain walls in one kernel, particle by particle: the
-    same positions and velocities as the two kernels one after the other, for particles under the terrain,
-    beyond the walls, and both (a tight box clips the terrain's corners)."""
-    terrain, params, host = bumpy_terrain_in_a_tight_box(seed=17, dt=1e-4)
-    position = host.position
-    results = []
-    for fused in (False, True):
-        backend = make_backend("float32", fused_collide=fused)
-        state = backend.upload(host)
-        backend.collide(state, params, backend.upload_terrain(terrain))
-        results.append(backend.download(state))
-    below = position[:, 2] < 0.08
-    outside = np.any((position < params.domain_min) | (position > params.domain_max), axis=1)
-    assert below.sum() > 500 and outside.sum() > 500 and (below & outside).sum() > 100
-    np.testing.assert_array_equal(results[1].position, results[0].position)
-    np.testing.assert_array_equal(results[1].velocity, results[0].velocity)
-
-
-@pytest.mark.parametrize("packed", [False, True], ids=["unpacked", "packed"])
 @pytest.mark.parametrize("with_terrain", [True, False], ids=["terrain", "walls-only"])
-def test_fused_move_is_integrate_then_collide_bit_for_bit(make_backend, packed, with_terrain):
-    """fused_move integrates and collides in one kernel, particle by particle: the same positions and
-    velocities as the integrate and collide kernels one after the other (move_particles without the option),
-    for particles that the step carries under the terrain and beyond the walls."""
-    terrain, params, host = bumpy_terrain_in_a_tight_box(seed=18, dt=1e-3)
-    host.acceleration = np.random.default_rng(19).normal(scale=100.0, size=host.position.shape)
-    position = host.position
-    results = []
-    for fused in (False, True):
-        backend = make_backend("float32", fused_move=fused, packed=packed)
-        state = backend.upload(host)
-        backend.move_particles(state, params, backend.upload_terrain(terrain) if with_terrain else None)
-        results.append(backend.download(state))
-    moved = np.any(results[0].position != position.astype(np.float32), axis=1)
-    assert moved.all()
-    np.testing.assert_array_equal(results[1].position, results[0].position)
-    np.testing.assert_array_equal(results[1].velocity, results[0].velocity)
-    reference = NumpyBackend("float32")
-    state = reference.upload(host)
-    reference.move_particles(state, params, reference.upload_terrain(terrain) if with_terrain else None)
-    np.testing.assert_allclose(results[1].position, state.position, rtol=0, atol=1e-6)
-
-
-@pytest.mark.parametrize("packed", [False, True], ids=["unpacked", "packed"])
-@pytest.mark.parametrize("with_terrain", [True, False], ids=["terrain", "walls-only"])
-def test_fused_forces_is_forces_then_move_bit_for_bit(make_backend, packed, with_terrain):
-    """fused_forces sums the forces, integrates and collides in one kernel (forces_move), writing the moved
+def test_forces_move_is_forces_then_move_bit_for_bit(make_backend, with_terrain):
+    """forces_and_move sums the forces, integrates and collides in one kernel (forces_move), writing the moved
     particles to the second buffers: the same acceleration, positions and velocities (and the density and
-    pressure the state keeps) as forces and then move_particles, for a dense cloud whose step carries many
-    particles under the terrain and beyond the walls; and within rounding of the reference's step."""
+    pressure the state keeps) as the forces, integrate and collide kernels one after the other, for a dense
+    cloud whose step carries many particles under the terrain and beyond the walls; and within rounding of
+    the reference's step."""
     from sph.model import Grid
 
     terrain, params, host = bumpy_terrain_in_a_tight_box(seed=21, dt=1e-3)
@@ -636,13 +548,19 @@ def test_fused_forces_is_forces_then_move_bit_for_bit(make_backend, packed, with
                                  gravity=(0.0, 0.0, -9.81))
     grid = Grid.for_domain(params.domain_min, params.domain_max, params.support_radius)
     results = []
-    for backend in (make_backend("float32", fused_forces=False, packed=packed),
-                    make_backend("float32", fused_forces=True, packed=packed), NumpyBackend("float32")):
+    for backend, fused in ((make_backend("float32"), False), (make_backend("float32"), True),
+                           (NumpyBackend("float32"), True)):
         state = backend.upload(host)
         workspace = backend.allocate(state.count, grid, params)
         backend.build_grid(state, grid, workspace)
         backend.density_pressure(state, params, workspace)
-        backend.forces_and_move(state, params, workspace, backend.upload_terrain(terrain) if with_terrain else None)
+        surface = backend.upload_terrain(terrain) if with_terrain else None
+        if fused:
+            backend.forces_and_move(state, params, workspace, surface)
+        else:
+            backend.forces(state, params, workspace)
+            backend.integrate(state, params)
+            backend.collide(state, params, surface)
         results.append(by_id(backend, state))
     separate, fused, reference = results
     assert_bit_for_bit(fused, separate)
@@ -650,51 +568,6 @@ def test_fused_forces_is_forces_then_move_bit_for_bit(make_backend, packed, with
     outside = np.any((host.position < params.domain_min) | (host.position > params.domain_max), axis=1)
     assert outside.mean() > 0.1  # the walls acted (and the terrain: heights 0.02-0.08 m over z from 0)
     np.testing.assert_allclose(fused.position, reference.position, rtol=0, atol=2e-5)
-
-
-@pytest.mark.parametrize("dtype, packed", [("float32", False), ("float32", True), ("float64", False)])
-def test_box_in_move_hands_the_moved_box_to_the_next_grid(make_backend, cases_dir, dtype, packed):
-    """With box_in_move, forces_move leaves the moved particles' box per block and tags it with their array;
-    the next build_grid lays the grid over that box instead of reading the positions again: the same grid
-    and results as without it, step after step (graphs replayed). The tagged box is what the grid uses (a
-    planted box moves the grid), and a change of the positions by another stage, by an upload or by the
-    caller (positions_changed) makes the next grid read the positions again."""
-    case = small_case(cases_dir, "sphere_on_terrain.toml")
-    host = stirred(case, seed=31)
-    runs = []
-    for box_in_move in (False, True):  # (the table built every step: each build_grid below builds)
-        backend = make_backend(dtype, packed=packed, box_in_move=box_in_move, rebuild_every=1)
-        solver = Solver(case, backend, state=host)
-        solver.advance(5)
-        runs.append((backend, solver))
-    (plain, plain_solver), (taking, solver) = runs
-    assert_bit_for_bit(by_id(taking, solver.state), by_id(plain, plain_solver.state))
-    w = solver.workspace
-    tag = taking.to_numpy(w.box_tag).astype(np.int64) & 0xFFFFFFFF
-    address = taking.device.pointer(taking._arrays(solver.state)[0])
-    assert tag[0] + (tag[1] << 32) == address  # the box of the positions the state now holds
-    grid_of = lambda: (taking.build_grid(solver.state, solver.grid, w), taking.table_grid(w))[1]
-    true_grid = (plain.build_grid(plain_solver.state, plain_solver.grid, plain_solver.workspace),
-                 plain.table_grid(plain_solver.workspace))[1]
-    # A planted box (the domain's lower corner to the particles' upper one) is what the next grid uses.
-    x = taking.to_numpy(solver.state.position).astype(np.float64)
-    planted = np.tile(np.concatenate([np.array(case.domain.min) + 1e-6, x.max(axis=0)]), w.box_blocks)
-    w.box_partials[...] = taking.xp.asarray(planted.astype(taking.dtype))
-    assert grid_of().origin[0] < true_grid.origin[0] - 10 * true_grid.cell_size
-    # After build_grid the rows are in the other buffers: the tag names none of them, the positions are read.
-    assert grid_of() == true_grid
-    # Positions changed by another stage, by the caller, or a new upload: the tag is forgotten.
-    for change in ("move_particles", "caller", "upload"):
-        solver.advance(1)  # forces_move tags its box again
-        assert taking.to_numpy(w.box_tag).any()
-        if change == "move_particles":
-            params = dataclasses.replace(solver.params, dt=0.0)  # moves nothing, but runs in place
-            taking.move_particles(solver.state, params, solver.terrain)
-        elif change == "caller":
-            taking.positions_changed()
-        else:
-            taking.upload(host)
-        assert not taking.to_numpy(w.box_tag).any()
 
 
 def fast_cloud(speed: float, seed: int = 41):
@@ -731,7 +604,7 @@ def test_kept_table_finds_every_neighbour_after_the_particles_moved(make_backend
         return [set(rows[i, :counts[i]].tolist()) for i in range(state.count)]
 
     for age in range(3):
-        assert backend.table_kept(state, workspace) == (age > 0)
+        assert backend.resumable_now(state, workspace) == (age == 0)
         backend.build_grid(state, grid, workspace)
         if age > 0:
             x = backend.to_numpy(state.position).astype(np.float64)
@@ -742,13 +615,15 @@ def test_kept_table_finds_every_neighbour_after_the_particles_moved(make_backend
             workspace.table_age = age
         backend.density_pressure(state, params, workspace)
         backend.forces_and_move(state, params, workspace, None)
-    assert not backend.table_kept(state, workspace)  # three steps on one table: the next builds it
+    assert backend.resumable_now(state, workspace)  # three steps on one table: the next builds it
     # A walk without that build (here the neighbour lists) still reaches as far as all three steps moved.
     x = backend.to_numpy(state.position).astype(np.float64)
     assert neighbour_sets() == [set(found) for found in cKDTree(x).query_ball_point(x, R * (1 - 1e-9))]
     assert not backend.search_overrun(workspace)
-    # So does one after a step on the schedule that builds every step (adapt_table_schedule in a fast flow).
-    assert backend.adapt_table_schedule(1.0) == 1
+    # So does one after a step on the schedule that builds every step, which start_interval chooses for a
+    # flow this fast (a fifth of R per step).
+    backend.start_interval(state, params, workspace)
+    assert backend.search_settings(workspace) == {"table_schedule": 1}
     backend.build_grid(state, grid, workspace)
     backend.density_pressure(state, params, workspace)
     backend.forces_and_move(state, params, workspace, None)
@@ -774,7 +649,7 @@ def test_kept_table_steps_within_rounding_of_a_table_built_every_step(make_backe
         solver.refresh_fields()
         for piece in (3, 1, 5):  # runs that start graphs in every phase, and direct steps between
             solver.advance(piece)
-        solver.backend.positions_changed()  # as sph bench's restore does: the next step builds
+        solver.backend.state_written(solver.state)  # as sph bench's restore does: the next step builds
         solver.advance(2)
         finals.append(by_id(backend, solver.state))
     every_step, kept, direct = finals
@@ -823,20 +698,24 @@ def test_kept_tables_of_two_solvers_on_one_backend(make_backend, cases_dir):
 
 def test_kept_table_is_built_again_when_positions_change_otherwise(make_backend, cases_dir):
     """Only forces_move measures how far the particles move: a stage that moves them in place, the caller's
-    positions_changed (sph bench's restore) and a new upload each make the next build_grid build the table."""
+    state_written (sph bench's restore), a new upload and start_interval (a resume point) each make the next
+    build_grid build the table."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     backend = make_backend("float32", rebuild_every=4)
     solver = Solver(case, backend, state=stirred(case, seed=44))
-    for change in ("move_particles", "caller", "upload"):
+    for change in ("move_particles", "caller", "upload", "resume point"):
         solver.advance(1)
-        assert backend.table_kept(solver.state, solver.workspace)
+        assert not backend.resumable_now(solver.state, solver.workspace)
         if change == "move_particles":
             backend.move_particles(solver.state, dataclasses.replace(solver.params, dt=0.0), solver.terrain)
         elif change == "caller":
-            backend.positions_changed()
-        else:
+            backend.state_written(solver.state)
+        elif change == "upload":
             backend.upload(solver.host_state())
-        assert not backend.table_kept(solver.state, solver.workspace), change
+        else:
+            backend.start_interval(solver.state, solver.params, solver.workspace)
+            assert backend.search_settings(solver.workspace) == {"table_schedule": 4}  # a slow flow
+        assert backend.resumable_now(solver.state, solver.workspace), change
 
 
 def test_kept_table_beyond_the_support_radius_is_reported(make_backend):
@@ -852,48 +731,58 @@ def test_kept_table_beyond_the_support_radius_is_reported(make_backend):
         backend.forces_and_move(state, params, workspace, None)
     # The run's health check reads the flag and stops the run with its diagnosis, though every number is
     # finite, inside the box, and slower than R / dt.
-    from types import SimpleNamespace
-
     from sph.errors import SimulationDiverged
     from sph.run import _check_health
 
     solver = SimpleNamespace(params=params, backend=backend, workspace=workspace, state=state)
     healthy = {"non_finite": 0, "out_of_domain": 0, "max_speed": 1.0}
-    with pytest.raises(SimulationDiverged, match=r"blew up .*: particles that moved more than the support radius .*rebuild_every"):
+    with pytest.raises(SimulationDiverged, match=r"blew up .*: particles that moved more than the support radius"):
         _check_health(healthy, solver)
     assert not backend.search_overrun(workspace)  # reported once
     _check_health(healthy, solver)
 
 
 def test_table_schedule_follows_the_flow(make_backend, cases_dir):
-    """adapt_table_schedule keeps the table for rebuild_every steps while the fastest particle moves less than
-    keep_table_below R per step, and builds it every step otherwise; a change of schedule makes the next step
-    build. A run whose schedule changes three times, between uneven pieces, agrees to rounding with a table
-    built every step, and graph replay (graphs of either schedule in one cache) equals direct steps bit for
-    bit."""
+    """start_interval keeps the table for rebuild_every steps while the fastest particle moves less than
+    keep_table_below R per step (s = |v|_max dt / R, measured here on the host), and builds it every step
+    otherwise; a change of schedule makes the next step build. restore_search_settings takes a checkpoint's
+    schedule up (within 1..rebuild_every), ignores keys it does not know and refuses a schedule that is none. A run whose schedule changes
+    between uneven pieces agrees to rounding with a table built every step, and graph replay (graphs of
+    either schedule in one cache) equals direct steps bit for bit; the report counts the steps per schedule."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
-    backend = make_backend("float32", rebuild_every=3, keep_table_below=0.05)
-    solver = Solver(case, backend, state=stirred(case, seed=48))
-    assert backend.adapt_table_schedule(0.049) == 3 and backend.step_period == 6
-    solver.advance(1)
-    assert backend.table_kept(solver.state, solver.workspace)
-    assert backend.adapt_table_schedule(0.05) == 1 and backend.step_period == 2
-    assert not backend.table_kept(solver.state, solver.workspace)  # the change builds at the next step
-    solver.advance(1)
-    assert not backend.table_kept(solver.state, solver.workspace)  # and every step from then on
-    assert backend.adapt_table_schedule(0.0) == 3
-    assert (backend.set_table_schedule(7), backend.set_table_schedule(0)) == (3, 1)  # within 1..rebuild_every
-    assert backend.options()["keep_table_below"] == 0.05
+    host = stirred(case, seed=48)
+    params = Solver(case, NumpyBackend("float32"), state=host).params
+    v = host.velocity.astype(np.float32)
+    s = float((v * v).sum(axis=1).max()) ** 0.5 * params.dt / params.support_radius
+    for below, schedule in ((1.001 * s, 3), (0.999 * s, 1)):
+        backend = make_backend("float32", rebuild_every=3, keep_table_below=below)
+        solver = Solver(case, backend, state=host)
+        solver.start_interval()
+        assert backend.search_settings(solver.workspace) == {"table_schedule": schedule}
+        assert backend.step_period == 2 * schedule
+        solver.advance(1)
+        assert backend.resumable_now(solver.state, solver.workspace) == (schedule == 1)
+    assert backend.options()["keep_table_below"] == 0.999 * s
+    backend.restore_search_settings(solver.workspace, {"table_schedule": 2})
+    assert backend.resumable_now(solver.state, solver.workspace)  # the change builds at the next step
+    for settings, taken in (({"table_schedule": 7}, 3), ({"other": 1}, 3), ({}, 3), ({"table_schedule": 1}, 1)):
+        backend.restore_search_settings(solver.workspace, settings)
+        assert backend.search_settings(solver.workspace) == {"table_schedule": taken}
+    for bad in (0, -2, 1.5, "2", True):
+        with pytest.raises(ValueError, match="table_schedule"):
+            backend.restore_search_settings(solver.workspace, {"table_schedule": bad})
 
-    host = stirred(case, seed=49)
     finals = []
     for options in ({"rebuild_every": 1}, {"rebuild_every": 2}, {"rebuild_every": 2, "graphs": False}):
         backend = make_backend("float64", **options)
         solver = Solver(case, backend, state=host)
-        for piece, step_over_radius in ((3, 0.01), (5, 0.5), (6, 0.01), (2, 0.5), (4, 0.5)):
-            backend.adapt_table_schedule(step_over_radius)
+        for piece, schedule in ((3, 2), (5, 1), (6, 2), (2, 1), (4, 1)):
+            backend.restore_search_settings(solver.workspace, {"table_schedule": schedule})
             solver.advance(piece)
         finals.append(by_id(backend, solver.state))
+        report = backend.report(solver.state, solver.workspace)["steps_by_table_schedule"]
+        assert report == ({"built every step": 20} if options["rebuild_every"] == 1 else
+                          {"built every step": 11, "built every 2 steps": 9})
     every_step, adapted, direct = finals
     assert_bit_for_bit(adapted, direct)
     for name in ("position", "velocity"):
@@ -907,7 +796,7 @@ def test_table_schedule_follows_the_flow(make_backend, cases_dir):
         backend = make_backend("float64", rebuild_every=3, graphs=graphs)
         solver = Solver(case, backend, state=host)
         for schedule, piece in ((3, 6), (2, 8)):
-            backend.set_table_schedule(schedule)
+            backend.restore_search_settings(solver.workspace, {"table_schedule": schedule})
             solver.advance(piece)
         finals.append(by_id(backend, solver.state))
     assert_bit_for_bit(*finals)
@@ -925,38 +814,18 @@ def test_rebuild_every_out_of_range_is_refused(make_backend, rebuild_every):
         make_backend("float32", rebuild_every=rebuild_every)
 
 
-@pytest.mark.parametrize("option", [{"fluid_grid": False}, {"reorder": False}, {"fused_forces": False}])
-def test_rebuild_every_without_forces_move_or_the_fluid_grid_builds_every_step(make_backend, cases_dir, option):
-    """Without forces_move (which measures the drift) or the fluid grid's walk (which reaches farther) the
-    table is built every step, and options() says so."""
-    case = small_case(cases_dir)
-    launched = {}
-    for options in ({}, option):
-        backend = make_backend("float32", rebuild_every=3, **options)
-        solver = Solver(case, backend, state=stirred(case, seed=45))
-        solver.advance(1)
-        names = []
-        backend.observe_launches(names.append)
-        backend.build_grid(solver.state, solver.grid, solver.workspace)
-        launched[bool(options)] = names
-    assert backend.options()["rebuild_every"] == 1
-    assert "hash_count" in launched[True]  # built again
-    assert launched[False] == []  # kept, where forces_move and the fluid grid are there
-
-
 # --------------------------------------------------------------------------------------------------------
 # Graph replay.
 
 
-@pytest.mark.parametrize("packed", [False, True], ids=["unpacked", "packed"])
-def test_graph_replay_equals_direct_steps_bit_for_bit(make_backend, cases_dir, packed):
+def test_graph_replay_equals_direct_steps_bit_for_bit(make_backend, cases_dir):
     """``repeat`` replays a captured graph of the step (two steps, since the reorder swaps buffers); the
     result equals stepping stage by stage exactly, including an odd number of steps."""
     case = small_case(cases_dir)
     host = stirred(case, seed=3)
     results = []
     for graphs in (True, False):
-        backend = make_backend("float32", graphs=graphs, packed=packed)
+        backend = make_backend("float32", graphs=graphs)
         solver = Solver(case, backend, state=host)
         solver.advance(7)
         solver.advance(6)
@@ -979,37 +848,6 @@ def test_runs_are_repeatable(make_backend, cases_dir):
         np.testing.assert_array_equal(getattr(finals[0], name), getattr(finals[1], name), err_msg=name)
 
 
-@pytest.mark.parametrize("option", [{"flat_runs": True}, {"prune_rows": True}, {"direct_loop": True},
-                                    {"block": 64}, {"packed": True}, {"x_window": True}, {"compact": True},
-                                    {"compact": True, "block": 1024}, {"fluid_grid": True},
-                                    {"fluid_grid": True, "block": 64}, {"fluid_grid": True, "packed": True},
-                                    {"fluid_grid": True, "table_cells": 0.5}, {"fluid_grid": True, "run_list": True},
-                                    {"fluid_grid": True, "block": 1024}],
-                         ids=lambda o: "-".join(f"{k}={v}" for k, v in o.items()))
-def test_loop_options_change_nothing_but_speed(make_backend, cases_dir, option):
-    """Row pruning, the loop's shape and the block size visit the same neighbours in the same order: the
-    results equal the default's bit for bit. The specialised direct loop is other machine code, in which
-    the GPU compiler may fuse a multiply-add differently (seen: 1 ulp at a few particles, grown to 1e-6 of
-    the velocity in 6 steps by the pressure's cancellation): there the two must agree within sph compare's
-    6-step bounds. The same holds for the packed layout (same arithmetic, other loads)."""
-    case = small_case(cases_dir, "sphere_on_terrain.toml")
-    host = stirred(case, seed=6)
-    steps = 6
-    # Against the 27-cell loop over the domain's grid: the fluid's grid finds the same neighbours in
-    # another order.
-    finals, backend = finals_after(make_backend, case, host, steps,
-                                   ({"fluid_grid": False}, {"fluid_grid": False, **option}))
-    # The x window and the flat runs visit the same neighbours in another order (sorted by x inside each
-    # cell): other sums, the same within rounding.
-    if ("x_window" in option or "flat_runs" in option or "fluid_grid" in option or
-            ("direct_loop" in option or "packed" in option or "compact" in option)
-            and "emulated" not in backend.device_name()):
-        np.testing.assert_array_equal(finals[0].id, finals[1].id)
-        assert_within_step_bounds(case, host, steps, finals[1], finals[0])
-        return
-    assert_bit_for_bit(finals[1], finals[0])
-
-
 # --------------------------------------------------------------------------------------------------------
 # Boundary particles (domain.boundary = "particles", sph/boundary.py).
 
@@ -1024,17 +862,14 @@ def _boundary_case(cases_dir, name="hydrostatic.toml"):
     return with_changes(case, fluid=fluid, domain=dataclasses.replace(case.domain, boundary="particles"))
 
 
-@pytest.mark.parametrize("layout", [{}, {"packed": True},
-                                    {"fluid_grid": False, "packed": True, "x_window": True, "compact": True}],
-                         ids=["plain", "packed", "domain-grid-packed-x-window-compact"])
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_boundary_particles_within_bounds(make_backend, cases_dir, dtype, layout):
+def test_boundary_particles_within_bounds(make_backend, cases_dir, dtype):
     """The hydrostatic tank lined with boundary particles, stirred so that fluid particles press on every wall:
     sph compare's bounds (which count the boundary terms) after 1 and 20 steps."""
     case = _boundary_case(cases_dir)
     body = dataclasses.replace(case.bodies[0], velocity=(0.4, -0.3, -0.5))
     case = dataclasses.replace(case, bodies=(body,))
-    report = compare_case(case, make_backend(dtype, **layout), NumpyBackend(dtype), steps=20)
+    report = compare_case(case, make_backend(dtype), NumpyBackend(dtype), steps=20)
     assert report.passed, "\n".join(f"{r.step} {r.quantity} {r.rel_l2:.3g}/{r.bound_l2:.3g} "
                                     f"{r.rel_max:.3g}/{r.bound_max:.3g}" for r in report.rows)
 
@@ -1095,17 +930,20 @@ def test_too_many_particles_is_one_clear_error(make_backend):
     backend = make_backend("float32")
     grid = Grid.for_domain((0, 0, 0), (1, 1, 1), 0.1)
     params = Parameters(0.001, 1000.0, 1.0, 0.0, 0.1, "cubic_spline", (0, 0, 0), 1e-4, (0, 0, 0), (1, 1, 1), 0.5)
-    with pytest.raises(SphError, match="int32: at most 715 827 882 particles"):  # unpacked: 3 N < 2^31
+    with pytest.raises(SphError, match="int32: at most 715 827 882 particles"):  # 3 N < 2^31
         backend.allocate(800_000_000, grid, params)
+    # The boundary particles' static table spans the domain's grid: one of 4e9 cells is refused.
     huge = Grid((0.0, 0.0, 0.0), 1e-4, (2000, 2000, 1000))
+    boundary = SimpleNamespace(position=np.zeros((1, 3)), psi=np.ones(1))
     with pytest.raises(SphError, match="grid cells"):
-        make_backend("float32", fluid_grid=False).allocate(10, huge, params)
+        backend.allocate(10, huge, params, boundary=boundary)
 
 
 def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
-    """A domain of 8e9 cells of R, beyond the int32 cell index of the domain grid's table: the fluid grid's
-    table is sized by the particle count, so the run allocates (the domain grid's is refused) and finds every
-    neighbour, with a far-away particle stretching the particles' box over most of the domain."""
+    """A domain of 8e9 cells of R, beyond the int32 cell index of a table over the domain's grid: the fluid
+    grid's table is sized by the particle count, so the run allocates (with boundary particles, whose table
+    spans the domain, it is refused) and finds every neighbour, with a far-away particle stretching the
+    particles' box over most of the domain."""
     from sph.errors import SphError
     from sph.model import Grid, Parameters
 
@@ -1114,12 +952,13 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
     assert grid.cell_count > 2**31
     params = Parameters(0.001, 1000.0, 1.0, 0.0, radius, "cubic_spline", (0, 0, 0), 1e-4, lower, upper, 0.5)
     with pytest.raises(SphError, match="grid cells"):
-        make_backend("float64", fluid_grid=False).allocate(1000, grid, params)
+        make_backend("float64").allocate(1000, grid, params, boundary=SimpleNamespace(position=np.zeros((1, 3)),
+                                                                                       psi=np.ones(1)))
     rng = np.random.default_rng(11)
     x = 10.0 + rng.uniform(0.0, 0.1, size=(1000, 3))
     x[-1] = (19.5, 0.5, 18.0)
     backend = make_backend("float64")
-    assert backend.cell_table_size(1000, grid) == 4096
+    assert backend._cell_table_size(1000, grid) == 4096
     state = backend.upload(ParticleState.at_rest(x, np.zeros_like(x), 1000.0))
     workspace = backend.allocate(len(x), grid, params)
     backend.build_grid(state, grid, workspace)
@@ -1131,50 +970,24 @@ def test_fluid_grid_does_not_depend_on_the_domains_size(make_backend):
         assert set(ids[rows[row, :counts[row]]].tolist()) == set(expected[ids[row]])
 
 
-@pytest.mark.parametrize("option", [{"block": 64}, {"fast_rows": False}, {"forces_blocks": 0}, {"density_blocks": 0},
-                                    {"fused_collide": True, "fused_forces": False},
-                                    {"fused_move": True, "fused_forces": False}, {"fused_forces": False},
-                                    {"prefetch_rows": True}, {"ftz_approx": True}, {"box_in_move": True},
-                                    {"direct_loop": True}],
-                         ids=lambda o: next(iter(o)))
-def test_fluid_grid_options_change_nothing(make_backend, cases_dir, option):
-    """On the fluid grid the block size, the launch bounds of forces and density, terrain and walls (and the
-    integration, and the forces) in one kernel, loading the next row's run early, the flush-to-zero approximate
-    rsqrt and division (the same bits for normal operands: r^2 above 1.2e-38 m^2) and the approximate row widths (whose error is
-    far inside the loop's margin) change how the loop runs, not which candidates it visits or in what order:
-    bit for bit the same results. The loop specialised for reordered data is other machine code, where the
-    GPU compiler may fuse a multiply-add differently: there within sph compare's 6-step bounds."""
-    case = small_case(cases_dir, "sphere_on_terrain.toml")
-    host = stirred(case, seed=12)
-    steps = 6
-    # Without forces_move the table is built every step (rebuild_every falls back to 1): so in the baseline.
-    baseline = {"rebuild_every": 1} if option.get("fused_forces") is False else {}
-    finals, backend = finals_after(make_backend, case, host, steps, (baseline, option))
-    if "direct_loop" in option and "emulated" not in backend.device_name():
-        assert_within_step_bounds(case, host, steps, finals[1], finals[0])
-        return
-    assert_bit_for_bit(finals[1], finals[0])
-
-
-@pytest.mark.parametrize("encoding", [{"pair_short": False}, {"pair_short": True},
-                                      {"pair_short": True, "pair_vector": True}], ids=["int32", "steps16", "groups"])
 @pytest.mark.parametrize("capacity", [40, 22, 4], ids=["all-listed", "some-walk", "all-walk"])
-def test_pair_list_gives_the_walks_results(make_backend, cases_dir, capacity, encoding):
+def test_pair_list_gives_the_walks_results(make_backend, cases_dir, capacity):
     """The forces pass over density's pair list sees the walk's pairs in the walk's order: bit for bit the
     walk's results in the emulation, whether every particle fits the list (40 entries), some overflow it
-    and walk (22: about a third here) or all do (4), in each encoding (int32 rows; 16-bit steps stored a
-    word or a 16-byte group at a time). On the GPU the list's
-    loop is other machine code, where a multiply-add may be fused differently: there within sph compare's
-    6-step bounds."""
+    and walk (22: about a third here) or all do (4); the summary's report says which share overflowed. On
+    the GPU the list's loop is other machine code, where a multiply-add may be fused differently: there
+    within sph compare's 6-step bounds."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     host = stirred(case, seed=13)
     steps = 6
     finals, _ = finals_after(make_backend, case, host, steps, ({"pair_list": 0},))
-    backend = make_backend("float32", pair_list=capacity, **encoding)
+    backend = make_backend("float32", pair_list=capacity)
     solver = Solver(case, backend, state=host)
     solver.advance(steps)
     finals.append(by_id(backend, solver.state))
-    overflowed = backend.pair_list_overflow(solver.workspace)  # at the last step
+    report = backend.report(solver.state, solver.workspace)["pair_list"]  # at the last step
+    assert report["entries"] == capacity
+    overflowed = report["overflowed_fraction"]
     expected = {40: (0.0, 0.0), 22: (0.05, 0.95), 4: (1.0, 1.0)}[capacity]
     assert expected[0] <= overflowed <= expected[1], overflowed
     if "emulated" not in backend.device_name():
@@ -1183,11 +996,10 @@ def test_pair_list_gives_the_walks_results(make_backend, cases_dir, capacity, en
     assert_bit_for_bit(finals[1], finals[0])
 
 
-@pytest.mark.parametrize("short", [False, True], ids=["int32", "steps16"])
-def test_forces_uses_the_pair_list_only_right_after_the_density_pass(make_backend, cases_dir, short):
+def test_forces_uses_the_pair_list_only_right_after_the_density_pass(make_backend, cases_dir):
     """The list is the last density pass's: forces reads it (a corrupted list changes the forces) while the
     rows and positions are that pass's, and walks the cells once build_grid has moved the rows, or integrate
-    or the step's last stage (forces_and_move, fused or not; with dt = 0, so that the positions stay and only
+    or the step's last stage (forces_and_move, or its stages one by one; with dt = 0, so that the positions stay and only
     the bookkeeping can tell) has moved the positions: the same corruption then changes nothing (the walk's
     forces, from a backend without a list running the same stages)."""
     case = small_case(cases_dir, "sphere_in_box.toml")
@@ -1205,18 +1017,20 @@ def test_forces_uses_the_pair_list_only_right_after_the_density_pass(make_backen
             backend.build_grid(state, solver.grid, w)  # same positions, same rows, yet a list no longer trusted
         elif moves == "integrate":
             backend.integrate(state, p)
-        elif moves in ("fused", "separate"):  # the step's last stage, in one kernel or as its stages
-            backend.fused_forces = moves == "fused"
+        elif moves == "fused":  # the step's last stage, in one kernel
             backend.forces_and_move(state, dataclasses.replace(p, dt=0.0), w, solver.terrain)
+        elif moves == "separate":  # or as its stages
+            backend.forces(state, p, w)
+            backend.move_particles(state, dataclasses.replace(p, dt=0.0), solver.terrain)
         if listing:
             assert backend.pair_list_current(state, w) == (moves == "none")
         if corrupt:
             with backend.device.context():
-                w.pairs[:] = 0  # every listed neighbour becomes row 0 (in both encodings)
+                w.pairs[:] = 0  # every listed neighbour becomes row 0
         backend.forces(state, p, w)
         return backend.to_numpy(state.acceleration), backend
 
-    listed = {"pair_list": 48, "pair_short": short}
+    listed = {"pair_list": 48}
     walked, _ = forces_after({"pair_list": 0}, "none", False)
     assert not np.allclose(forces_after(listed, "none", True)[0], walked)
     for moves in ("build", "integrate", "fused", "separate"):
@@ -1227,25 +1041,6 @@ def test_forces_uses_the_pair_list_only_right_after_the_density_pass(make_backen
         else:
             np.testing.assert_allclose(corrupted, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max(),
                                        err_msg=moves)
-
-
-@pytest.mark.parametrize("option", [{"reorder": False}, {"fluid_grid": False, "x_window": True}],
-                         ids=["through-order", "x-window"])
-def test_pair_list_where_slots_do_not_increase_is_the_int32_list(make_backend, cases_dir, option):
-    """Rows reached through `order`, or cells walked backwards (x_window): the 16-bit steps would be negative,
-    so the backend keeps the int32 list, which every particle fits, with the walk's results."""
-    case = small_case(cases_dir, "sphere_on_terrain.toml")
-    host = stirred(case, seed=16)
-    finals, _ = finals_after(make_backend, case, host, 3, ({**option, "pair_list": 0},))
-    backend = make_backend("float32", **option)
-    assert backend.pair_list == 36 and not backend.pair_short
-    solver = Solver(case, backend, state=host)
-    solver.advance(3)
-    assert backend.pair_list_overflow(solver.workspace) < 0.01
-    if "emulated" in backend.device_name():
-        assert_bit_for_bit(by_id(backend, solver.state), finals[0])
-    else:
-        assert_within_step_bounds(case, host, 3, by_id(backend, solver.state), finals[0])
 
 
 def test_short_pair_list_steps_over_gaps_of_more_than_2_15_slots(make_backend):
@@ -1267,8 +1062,7 @@ def test_short_pair_list_steps_over_gaps_of_more_than_2_15_slots(make_backend):
     grid = Grid.for_domain(lower, upper, radius)
     params = Parameters(2e-6, 1000.0, 1.0, 1e-3, radius, "cubic_spline", (0, 0, -9.81), 1e-4, lower, upper, 0.5)
     results = []
-    for options in ({"pair_list": 0}, {"pair_list": 40, "pair_short": True},
-                    {"pair_list": 37, "pair_short": True, "pair_vector": True}):
+    for options in ({"pair_list": 0}, {"pair_list": 40}, {"pair_list": 37}):
         backend = make_backend("float64", **options)
         state = backend.upload(ParticleState.at_rest(x, v, 1000.0))
         workspace = backend.allocate(len(x), grid, params)
@@ -1291,8 +1085,8 @@ def test_short_pair_list_steps_over_gaps_of_more_than_2_15_slots(make_backend):
             np.testing.assert_allclose(listed.acceleration, results[0].acceleration, rtol=0, atol=1e-12 * scale)
 
 
-@pytest.mark.parametrize("run_list", [False, True], ids=["nested", "run-list"])
-def test_fluid_grid_keeps_pairs_at_r_near_R_on_a_long_float32_grid(make_backend, run_list):
+@pytest.mark.parametrize("fast_math", [True, False], ids=["fast-math", "exact"])
+def test_fluid_grid_keeps_pairs_at_r_near_R_on_a_long_float32_grid(make_backend, fast_math):
     """A float32 grid of 34 000 cells along x, where the cell coordinate f = (x - origin) / cell is rounded
     by ~1e-3 cell: the pair at r = 0.9998 R (fl(dx)^2 < fl(R^2)) is still found. The pruning margin grows
     with the grid's length (cells.cuh); a fixed 1e-3 cell lost this pair."""
@@ -1309,7 +1103,7 @@ def test_fluid_grid_keeps_pairs_at_r_near_R_on_a_long_float32_grid(make_backend,
     lower, upper = (-10.0, 0.0, 0.0), (300.0, 1.0, 1.0)
     grid = Grid.for_domain(lower, upper, radius)
     params = Parameters(0.001, 1000.0, 1.0, 0.0, radius, "cubic_spline", (0, 0, 0), 1e-4, lower, upper, 0.5)
-    backend = make_backend("float32", run_list=run_list)
+    backend = make_backend("float32", fast_math=fast_math)
     state = backend.upload(ParticleState.at_rest(x, np.zeros_like(x), 1000.0))
     workspace = backend.allocate(len(x), grid, params)
     backend.build_grid(state, grid, workspace)
@@ -1321,15 +1115,65 @@ def test_fluid_grid_keeps_pairs_at_r_near_R_on_a_long_float32_grid(make_backend,
         assert b in set(ids[rows[row_of[a], :counts[row_of[a]]]].tolist())
 
 
-def test_run_list_walks_the_nested_loops_candidates_in_their_order(make_backend, cases_dir):
-    """The fluid grid's two-phase loop (runs noted in shared memory, then walked flat) visits the nested
-    loop's candidates in the same order: bit for bit the same sums in the emulation, and within sph
-    compare's bounds on the GPU (other machine code, where a multiply-add may be fused differently)."""
-    case = small_case(cases_dir, "sphere_on_terrain.toml")
-    host = stirred(case, seed=9)
-    steps = 6
-    finals, backend = finals_after(make_backend, case, host, steps, ({"run_list": False}, {"run_list": True}))
-    if "emulated" in backend.device_name():
-        assert_bit_for_bit(finals[1], finals[0])
-        return
-    assert_within_step_bounds(case, host, steps, finals[1], finals[0])
+# --------------------------------------------------------------------------------------------------------
+# The protocol's optional capabilities (backends/protocol.py).
+
+
+def test_backend_implements_the_protocol(make_backend, cases_dir):
+    """The backend is a protocol Backend; its report holds the neighbour grid the last build fitted, the pair
+    list's overflow and the steps per table schedule; its timing marks measure the queued work; release_memory
+    keeps the state intact; an empty restore changes nothing."""
+    from backends.protocol import Backend
+
+    case = small_case(cases_dir)
+    backend = make_backend("float32")
+    assert isinstance(backend, Backend)
+    solver = Solver(case, backend, state=stirred(case, seed=50))
+    solver.start_interval()
+    start = backend.timing_mark()
+    solver.advance(5)
+    seconds = backend.seconds_between(start, backend.timing_mark())
+    assert seconds > 0 and isinstance(backend.timing, str)
+    report = backend.report(solver.state, solver.workspace)
+    grid = backend.table_grid(solver.workspace)
+    R = case.fluid.support_radius
+    assert report["neighbour_grid"] == {"cell_size": grid.cell_size, "dims": list(grid.dims), "support_radius": R}
+    assert report["neighbour_grid"]["cell_size"] == pytest.approx(R / 2, rel=1e-6)
+    assert report["pair_list"]["entries"] == 36 and report["pair_list"]["overflowed_fraction"] < 0.05
+    assert sum(report["steps_by_table_schedule"].values()) == 5
+    import json
+
+    json.dumps(report)  # summary.json takes it as it is
+    before = backend.download(solver.state)
+    backend.release_memory()
+    backend.restore_search_settings(solver.workspace, {})
+    assert_bit_for_bit(backend.download(solver.state), before)
+    assert make_backend("float32", pair_list=0).report(solver.state, solver.workspace)["pair_list"] is None
+
+
+def test_fit_memory_drops_the_pair_list_only_when_the_run_needs_it(make_backend):
+    """fit_memory checks backends/memory.py's estimate against the device's free memory: with room, no note;
+    when only the run without the pair list fits, the list is dropped (the next allocate has none) and the note
+    says so; with less still, DeviceMemoryError."""
+    from backends.memory import estimate_device_bytes
+    from sph.errors import DeviceMemoryError
+    from sph.model import Grid
+
+    grid = Grid.for_domain((0, 0, 0), (1, 1, 1), 0.05)
+    count = 100_000
+    probe = make_backend("float32")
+    cells = probe._cell_table_size(count, grid, True)
+    with_list = estimate_device_bytes(count, grid, "float32", cells, probe._extra_bytes_per_particle())
+    without = estimate_device_bytes(count, grid, "float32", cells)
+    assert with_list > without
+    for free, notes in ((with_list, 0), (with_list - 1, 1), (without - 1, None)):
+        backend = make_backend("float32")
+        backend.device.free_bytes = lambda free=free: free
+        if notes is None:
+            with pytest.raises(DeviceMemoryError):
+                backend.fit_memory(count, grid, True)
+            continue
+        found = backend.fit_memory(count, grid, True)
+        assert len(found) == notes and backend.options()["pair_list"] == (0 if notes else 36)
+        if notes:
+            assert "pair list (76 B per particle)" in found[0]

@@ -68,24 +68,13 @@ def defines_of(dtype: str, **options) -> dict:
     return CupyBackend(dtype, device=_NoDevice(), **options).compile_defines()
 
 
-# Every option that changes the program, each on its own, and the combinations the backend allows.
+# Every option that changes the program, each on its own.
 CONFIGURATIONS = {
     "defaults": {},
     "no-pair-list": {"pair_list": 0},
-    "int32-pairs": {"pair_short": False},
-    "pair-vector": {"pair_vector": True},
-    "prefetch-rows": {"prefetch_rows": True},
-    "ftz-approx": {"ftz_approx": True},
-    "box-in-move": {"box_in_move": True},
-    "no-launch-bounds": {"density_blocks": 0, "forces_blocks": 0},
-    "packed": {"packed": True},
-    "run-list": {"run_list": True, "fast_rows": False},
-    "direct-loop": {"direct_loop": True},
+    "odd-pair-list": {"pair_list": 37},
+    "table-every-step": {"rebuild_every": 1},
     "exact-math": {"fast_math": False},
-    "block-1024": {"block": 1024},
-    "domain-grid": {"fluid_grid": False, "flat_runs": True, "prune_rows": True},
-    "x-window": {"fluid_grid": False, "x_window": True, "packed": True},
-    "compact": {"fluid_grid": False, "compact": True},
 }
 
 
@@ -119,19 +108,21 @@ def test_a_broken_program_is_refused(monkeypatch):
 
 
 def test_launch_bounds_hold_the_register_counts():
-    """ptxas's report through tools/kernel_registers.py: the launch bounds ask for registers that fit
-    forces_blocks (density_blocks) blocks of 256 threads on one SM's 65 536, and get them; without the
-    pair list the density pass needs fewer registers than with it (the list's writer holds its own)."""
+    """ptxas's report through tools/kernel_registers.py: the launch bounds ask for registers that fit 5 blocks
+    of 256 threads (the force kernels) and 6 (density_pressure) on one SM's 65 536, and get them; without the
+    bounds the kernels take more; without the pair list the density pass needs fewer registers than with it
+    (the list's writer holds its own)."""
     import importlib.util
 
     path = Path(__file__).resolve().parent.parent / "tools" / "kernel_registers.py"
     spec = importlib.util.spec_from_file_location("kernel_registers", path)
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
-    defaults = tool.report(NVRTC, {})  # forces_blocks 5, density_blocks 6
+    defaults = tool.report(NVRTC, {})
     assert defaults["forces"][0] <= 65536 // (5 * 256) and defaults["forces_move"][0] <= 65536 // (5 * 256)
     assert defaults["density_pressure"][0] <= 65536 // (6 * 256)
-    unbounded = tool.report(NVRTC, {"density_blocks": 0, "forces_blocks": 0})
-    assert tool.report(NVRTC, {"pair_list": 0, "density_blocks": 0})["density_pressure"][0] < unbounded["density_pressure"][0]
+    unbounded = tool.report(NVRTC, {}, defines={"SPH_LAUNCH_BOUNDS": 0})
+    without_list = tool.report(NVRTC, {"pair_list": 0}, defines={"SPH_LAUNCH_BOUNDS": 0})
+    assert without_list["density_pressure"][0] < unbounded["density_pressure"][0]
     assert unbounded["forces_move"][0] > defaults["forces_move"][0]  # the step's force kernel
     assert unbounded["density_pressure"][0] > defaults["density_pressure"][0]

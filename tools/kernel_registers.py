@@ -7,7 +7,7 @@ and spills. Needs the nvidia-cuda-nvrtc wheel (a test dependency on x86-64 Linux
 may allocate a few registers differently; the occupancy a count allows is what matters:
 65 536 registers per SM / (registers x threads per block) blocks.
 
-    python tools/kernel_registers.py "" "pair_list=0" "density_blocks=6" [--kernels density_pressure,forces,forces_move]
+    python tools/kernel_registers.py "" "pair_list=0" "fast_math=0" [--kernels density_pressure,forces,forces_move]
 
 With --sass it also disassembles the sm_90 binary (cuobjdump and nvdisasm: on the PATH, or from the
 nvidia-cuda-cuobjdump and nvidia-cuda-nvdisasm wheels, `pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm`)
@@ -53,19 +53,21 @@ def parse_options(text: str) -> dict:
     return _options([item for item in text.split(",") if item])
 
 
-def report(library, options: dict, dtype=np.float32, kernel_id: int = 0) -> dict[str, tuple[int, int, int]]:
+def report(library, options: dict, dtype=np.float32, kernel_id: int = 0,
+           defines: dict | None = None) -> dict[str, tuple[int, int, int]]:
     """kernel name -> (registers, stack frame bytes, spill store bytes)."""
-    return compile_report(library, options, dtype, kernel_id)[0]
+    return compile_report(library, options, dtype, kernel_id, defines)[0]
 
 
-def compile_report(library, options: dict, dtype=np.float32, kernel_id: int = 0):
-    """(report's table, the sm_90 binary) for one configuration."""
+def compile_report(library, options: dict, dtype=np.float32, kernel_id: int = 0, defines: dict | None = None):
+    """(report's table, the sm_90 binary) for one configuration: the backend's options, with ``defines``
+    (CUDA macros, e.g. SPH_LAUNCH_BOUNDS=0) overriding what the options compile with."""
     from backends.cupy import CupyBackend
 
     class NoDevice:
         xp = np
 
-    defines = CupyBackend(np.dtype(dtype).name, device=NoDevice(), **options).compile_defines()
+    defines = {**CupyBackend(np.dtype(dtype).name, device=NoDevice(), **options).compile_defines(), **(defines or {})}
     program = ctypes.c_void_p()
     library.nvrtcCreateProgram(ctypes.byref(program), loader.program_text(defines=defines).encode(), b"p.cu", 0,
                                None, None)

@@ -22,6 +22,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -176,6 +177,17 @@ class EmulatedDevice:
 
     def free_bytes(self) -> int:
         return 2**40
+
+    def release_memory(self) -> None:
+        pass
+
+    timing = "host clock (emulated kernels)"
+
+    def mark(self) -> float:
+        return time.perf_counter()
+
+    def seconds_between(self, start: float, end: float) -> float:
+        return end - start
 
 
 # --- NumPy stand-ins for scan.cu, same arguments and results -----------------------------------------------

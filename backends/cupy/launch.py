@@ -6,7 +6,7 @@ size, so a float32 kernel handed a Python float reads garbage. :class:`KernelSet
 range-checked), and arrays must be C-contiguous and of the declared type.
 
 The device itself is behind a small interface (:class:`CupyDevice` here, ``emulate.EmulatedDevice`` for CPU
-tests): array namespace, stream, compile, launch, graph capture.
+tests): array namespace, stream, compile, launch, graph capture, timing marks, memory.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import numpy as np
 
 from . import loader
 
+# Threads per block of every per-particle launch: sph.cu SPH_BLOCK, which its launch bounds assume.
 THREADS_PER_BLOCK = 256
 INT32_MAX = 2**31 - 1
 
@@ -30,9 +31,7 @@ class KernelSet:
     THREADS_PER_BLOCK, or ``blocks``/``block`` given explicitly for the cooperative scan kernels).
     """
 
-    def __init__(self, device, dtype, kernel_id: int, defines: dict | None = None,
-                 threads_per_block: int = THREADS_PER_BLOCK):
-        self.threads_per_block = int(threads_per_block)
+    def __init__(self, device, dtype, kernel_id: int, defines: dict | None = None):
         self.device = device
         self.dtype = np.dtype(dtype)
         self.kernel_id = kernel_id
@@ -88,7 +87,7 @@ class KernelSet:
 
     def __call__(self, name: str, threads: int, *args, blocks: int | None = None, block: int | None = None):
         if blocks is None:
-            block = self.threads_per_block
+            block = THREADS_PER_BLOCK
             blocks = max(1, -(-int(threads) // block))
         self.device.launch(self._function(name), int(blocks), int(block), self.pack(name, args))
         if self.observer is not None:
@@ -154,5 +153,23 @@ class CupyDevice:
         return name.decode() if isinstance(name, bytes) else str(name)
 
     def free_bytes(self) -> int:
+        """Device memory free for new arrays: the driver's free memory plus the pool's cached blocks, bytes."""
         free, _ = self._cupy.cuda.runtime.memGetInfo()
         return int(free) + int(self._cupy.get_default_memory_pool().free_bytes())
+
+    def release_memory(self) -> None:
+        """Give the memory pool's cached blocks back to the driver, once the stream's work is done."""
+        self.stream.synchronize()
+        self._cupy.get_default_memory_pool().free_all_blocks()
+
+    timing = "CUDA events"
+
+    def mark(self):
+        """A CUDA event recorded on the stream: the time at which the work queued so far is done."""
+        event = self._cupy.cuda.Event()
+        event.record(self.stream)
+        return event
+
+    def seconds_between(self, start, end) -> float:
+        end.synchronize()
+        return self._cupy.cuda.get_elapsed_time(start, end) / 1e3

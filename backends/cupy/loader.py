@@ -22,18 +22,18 @@ import numpy as np
 
 # The seven scalars of GRID_PARAMS(T) in cells.cuh: origin x, y, z (m), cell size (m), nx, ny, nz (the
 # domain's grid, which the boundary's static table uses). The fluid's grid is a "T*" array of the same seven
-# values in device memory (cells.cuh load_grid), written by fit_grid every step or once by the host.
+# values in device memory (cells.cuh load_grid), written by fit_grid every step.
 GRID = ("T", "T", "T", "T", "i", "i", "i")
 
 # The boundary particles' arguments of the SPH kernels: positions (B, 3) and Psi (B,) sorted by cell, their
 # cell table (C + 1,), and the flag that they exist (else the arrays are one-element placeholders).
 BOUNDARY = ("T*", "T*", "i*", "i")
 
-# sph.cu FORCE_PARAMS: the inputs of the force sum (positions, velocities, densities, pressures, order, the
-# indirect flag, the cell table, N, the fluid's grid, the domain's grid, R, R^2, m, mu m, gravity, the
+# sph.cu FORCE_PARAMS: the inputs of the force sum (positions, velocities, densities, pressures, the cell
+# table, N, the fluid's grid, the domain's grid, R, R^2, m, mu m, gravity, the
 # pressure form, the boundary, the pair list, its count per particle and the flag that it is current, the
 # table's drift and how many steps ago it was built: cells.cuh table_drift).
-FORCE_INPUTS = ("T*", "T*", "T*", "T*", "i*", "i", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "T", "T", "i",
+FORCE_INPUTS = ("T*", "T*", "T*", "T*", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "T", "T", "i",
                 *BOUNDARY, "i*", "i*", "i", "i*", "i")
 
 # sph.cu TERRAIN_PARAMS (height and normal maps, their size, origin and spacing along the two horizontal axes,
@@ -46,27 +46,22 @@ SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "clear_table": ("neighbours.cu", (), ("i*", "i", "i*", "i*")),
     "hash_count": ("neighbours.cu", ("T",), ("T*", "i", "T*", "i*")),
     "scatter_to_cells": ("neighbours.cu", ("T",), ("T*", "i", "T*", "i*", "i*")),
-    "reorder_by_cell": ("neighbours.cu", ("T",),
-                        ("i*", "i*", "i", "T*", "i", "T*", "T*", "i*", "T*", "T*", "i*", "i*")),
-    "neighbour_list": ("neighbours.cu", ("T",),
-                       ("T*", "i*", "i", "i*", "i", "T*", "T", "i", "i*", "i*", "i*", "i", "T")),
-    "bounding_box": ("neighbours.cu", ("T",), ("T*", "i", "i*", "T*", "i", "i*")),
+    "reorder_by_cell": ("neighbours.cu", ("T",), ("i*", "i*", "i", "T*", "T*", "T*", "i*", "T*", "T*", "i*")),
+    "neighbour_list": ("neighbours.cu", ("T",), ("T*", "i*", "i", "T*", "T", "i", "i*", "i*", "i*", "i", "T")),
+    "bounding_box": ("neighbours.cu", ("T",), ("T*", "i", "i*")),
     "clear_bounds": ("neighbours.cu", (), ("i*",)),
     "fit_grid": ("neighbours.cu", ("T",), ("i*", "T", "T", "T", "T", "T", "T", "T", "i", "T*", "i*")),
     "scan_tile_sums": ("scan.cu", (), ("i*", "i", "i*", "i*")),
     "scan_tile_offsets": ("scan.cu", (), ("i*", "i", "i*")),
     "scan_tiles": ("scan.cu", (), ("i*", "i", "i*", "i*", "i*")),
     "density_pressure": ("sph.cu", ("T", "K"),
-                         ("T*", "i*", "i", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "i", *BOUNDARY, "T*", "T*",
+                         ("T*", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "i", *BOUNDARY, "T*", "T*",
                           "i*", "i*", "i*", "i")),
     "forces": ("sph.cu", ("T", "K"), (*FORCE_INPUTS, "T*")),
-    "forces_move": ("sph.cu", ("T", "K"), (*FORCE_INPUTS, "T*", "T", "i", *TERRAIN, *WALLS, "T*", "T*",
-                                           "i", "T*", "i*", "i")),
+    "forces_move": ("sph.cu", ("T", "K"), (*FORCE_INPUTS, "T*", "T", "i", *TERRAIN, *WALLS, "T*", "T*", "i")),
     "integrate": ("sph.cu", ("T",), ("T*", "T*", "T*", "i", "T")),
     "collide_box": ("sph.cu", ("T",), ("T*", "T*", "i", *WALLS)),
     "collide_terrain": ("sph.cu", ("T",), ("T*", "T*", "i", *TERRAIN)),
-    "integrate_collide": ("sph.cu", ("T",), ("T*", "T*", "T*", "i", "T", "i", *TERRAIN, *WALLS)),
-    "collide_terrain_box": ("sph.cu", ("T",), ("T*", "T*", "i", *TERRAIN, *WALLS)),
 }
 
 SOURCES = ("neighbours.cu", "sph.cu", "scan.cu")

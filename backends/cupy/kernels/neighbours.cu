@@ -2,11 +2,10 @@
 // of cells. The sort is a counting sort over the dense grid of C cells, in one int32 array `table` of C + 1
 // entries, and made deterministic:
 //
-//  -2. bounding_box:    (SPH_FLUID_GRID) the box of the particles' positions, as ordered int keys (atomics)
-//  -1. fit_grid:        (SPH_FLUID_GRID) the fluid's grid over that box: cells of R / subdivision, larger
-//                       when that many would not fit the table; written to `grid_box` in device memory,
-//                       which every later kernel of the step reads (without it, grid_box holds the
-//                       domain's grid of cells R, written once by the host)
+//  -2. bounding_box:    the box of the particles' positions, as ordered int keys (atomics)
+//  -1. fit_grid:        the fluid's grid over that box: cells of R / 2, larger when that many would not fit
+//                       the table; written to `grid_box` in device memory, which every later kernel of the
+//                       step reads
 //   0. clear_table:     table = 0 over the entries in use (nx ny nz + 1; fit_grid writes the number)
 //   1. hash_count:      table[hash(x_i) + 1] += 1 (atomic): table[c + 1] = particles in cell c
 //   2. exclusive scan:  in place (scan.cu), so table[c + 1] = first slot of cell c, table[0] = 0
@@ -15,9 +14,8 @@
 //                       start[c] = table[c], start[C] = N
 //   4. reorder_by_cell: the slot order inside a cell is whatever the atomics gave; each particle's final
 //                       slot is start[c] + (number of particles of its cell with a smaller row), the stable
-//                       sort by (cell, previous row), the same on every run (with SPH_X_WINDOW: by
-//                       (cell, x, previous row)). It then gathers position,
-//                       velocity and id into that order (or writes only `order`, slot -> row).
+//                       sort by (cell, previous row), the same on every run. It then gathers position,
+//                       velocity and id into that order, so that slot k is row k afterwards.
 //
 // No sum over neighbours uses atomics: those are gathers in a fixed order (cells.cuh). Hashes are computed
 // again where needed rather than stored (4 bytes per particle less).
@@ -35,32 +33,16 @@ SPH_INLINE float key_float(int key) { return sph_int_as_float(key >= 0 ? key : k
 // bounds[0..2] = min over particles of x, y, z, bounds[3..5] = max, as float keys (rounded to float: the box
 // need not be exact, cell_coordinate clamps whatever lies outside the grid into its edge cells). NaN
 // coordinates are skipped. Grid-stride loop over any number of threads, in blocks of at most 1024; the
-// block's box first (cells.cuh reduce_box_over_block), then one atomic per block and bound: the atomics on
-// six addresses were the kernel's cost when each warp made its own (docs/performance.md, round 5). fit_grid
-// resets `bounds` after use. With box_in_move, when box_tag names `pos`, forces_move has left the box of
-// these very positions in `partial_count` per-block boxes (box_partials, 6 values each: lower x y z, upper
-// x y z): those are reduced instead of the N positions (the same minima and maxima, so the same box).
+// block's box first (cells.cuh reduce_box_over_block), then one atomic per block and bound: atomics on six
+// addresses from every warp would queue. fit_grid resets `bounds` after use.
 template <typename T>
-__global__ void bounding_box(const T* SPH_RESTRICT pos, int n, int* SPH_RESTRICT bounds,
-                             const T* SPH_RESTRICT box_partials, int partial_count, const int* SPH_RESTRICT box_tag) {
+__global__ void bounding_box(const T* SPH_RESTRICT pos, int n, int* SPH_RESTRICT bounds) {
     float lower[3] = {SPH_FLOAT_MAX, SPH_FLOAT_MAX, SPH_FLOAT_MAX};
     float upper[3] = {-SPH_FLOAT_MAX, -SPH_FLOAT_MAX, -SPH_FLOAT_MAX};
     const long long stride = static_cast<long long>(gridDim.x) * blockDim.x;
-    if (SPH_BOX_IN_MOVE && box_tag_is(box_tag, pos)) {
-        for (long long b = SPH_THREAD_INDEX; b < partial_count; b += stride) {
+    for (long long i = SPH_THREAD_INDEX; i < n; i += stride) {
 #pragma unroll
-            for (int a = 0; a < 3; ++a) {
-                const float low = static_cast<float>(box_partials[6 * b + a]);
-                const float high = static_cast<float>(box_partials[6 * b + 3 + a]);
-                if (low < lower[a]) lower[a] = low;    // an empty block's box is (+max, -max): no change
-                if (high > upper[a]) upper[a] = high;
-            }
-        }
-    } else {
-        for (long long i = SPH_THREAD_INDEX; i < n; i += stride) {
-#pragma unroll
-            for (int a = 0; a < 3; ++a) widen_box(lower, upper, a, static_cast<float>(pos[SPH_STRIDE * i + a]));
-        }
+        for (int a = 0; a < 3; ++a) widen_box(lower, upper, a, static_cast<float>(pos[3 * i + a]));
     }
 #ifdef __CUDACC__
     if (!reduce_box_over_block(lower, upper)) return;
@@ -84,7 +66,7 @@ __global__ void clear_bounds(int* SPH_RESTRICT bounds) {
 }
 
 // One thread: the fluid's grid over the particles' box (clipped to the domain box [lower, upper]) with cells
-// of `cell_size` (R / subdivision), enlarged by steps of at least 1 % until nx ny nz <= capacity cells and
+// of `cell_size` (R / 2), enlarged by steps of at least 1 % until nx ny nz <= capacity cells and
 // each axis has at most 2^24 (the table has capacity + 1 entries). Writes grid_box (load_grid's layout) and
 // table_used[0] = nx ny nz + 1, the table's entries that this step's grid uses (clear_table and the scan
 // touch only those), and resets `bounds` for the next step. No particle with a finite position: one cell at
@@ -154,7 +136,7 @@ __global__ void hash_count(const T* SPH_RESTRICT pos, int n, const T* SPH_RESTRI
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);
-    atomicAdd(table + cell_hash(pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], grid) + 1, 1);
+    atomicAdd(table + cell_hash(pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], grid) + 1, 1);
 }
 
 template <typename T>
@@ -163,80 +145,53 @@ __global__ void scatter_to_cells(const T* SPH_RESTRICT pos, int n, const T* SPH_
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);
-    const int c = cell_hash(pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1], pos[SPH_STRIDE * i + 2], grid);
+    const int c = cell_hash(pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], grid);
     slots[atomicAdd(table + c + 1, 1)] = static_cast<int>(i);
 }
 
-// gather = 1: pos/vel/id -> pos_out/vel_out/id_out in sorted order (order untouched);
-// gather = 0: order[slot] = row only.
+// Each particle's final slot d = start[c] + (particles of its cell with a smaller row): pos/vel/id gathered
+// into pos_out/vel_out/id_out in that order.
 template <typename T>
 __global__ void reorder_by_cell(const int* SPH_RESTRICT slots, const int* SPH_RESTRICT start, int n,
-                                const T* SPH_RESTRICT grid_box, int gather, const T* SPH_RESTRICT pos,
+                                const T* SPH_RESTRICT grid_box, const T* SPH_RESTRICT pos,
                                 const T* SPH_RESTRICT vel, const int* SPH_RESTRICT id, T* SPH_RESTRICT pos_out,
-                                T* SPH_RESTRICT vel_out, int* SPH_RESTRICT id_out, int* SPH_RESTRICT order) {
+                                T* SPH_RESTRICT vel_out, int* SPH_RESTRICT id_out) {
     const long long s = SPH_THREAD_INDEX;
     if (s >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);
     const int i = slots[s];
-    const T x = pos[SPH_STRIDE * i], y = pos[SPH_STRIDE * i + 1], z = pos[SPH_STRIDE * i + 2];
+    const T x = pos[3 * i], y = pos[3 * i + 1], z = pos[3 * i + 2];
     const int c = cell_hash(x, y, z, grid);
     const int begin = start[c];
     const int end = start[c + 1];
     int rank = 0;
-#if SPH_X_WINDOW
-    // Sorted by (x, previous row) inside the cell: the order the x-window loop of cells.cuh relies on.
-    // A NaN x sorts as 3e38 (ties broken by row), so the ranks stay a permutation whatever the data.
-    const T key = x == x ? x : T(3.0e38);
-    for (int k = begin; k < end; ++k) {
-        const int other = slots[k];
-        const T x_other = pos[SPH_STRIDE * other];
-        const T key_other = x_other == x_other ? x_other : T(3.0e38);
-        rank += key_other < key || (key_other == key && other < i);
-    }
-#else
     for (int k = begin; k < end; ++k) rank += slots[k] < i;
-#endif
     const int d = begin + rank;
-    if (gather) {
-#if SPH_PACKED
-        // Whole rows, one vector load and store each: density and pressure move with their particle (stale
-        // until density_pressure rewrites them).
-        T a, b, e, f;
-        sph_load4(pos + 4 * i, a, b, e, f);
-        sph_store4(pos_out + 4 * d, a, b, e, f);
-        sph_load4(vel + 4 * i, a, b, e, f);
-        sph_store4(vel_out + 4 * d, a, b, e, f);
-#else
-        pos_out[3 * d] = x;
-        pos_out[3 * d + 1] = y;
-        pos_out[3 * d + 2] = z;
-        vel_out[3 * d] = vel[3 * i];
-        vel_out[3 * d + 1] = vel[3 * i + 1];
-        vel_out[3 * d + 2] = vel[3 * i + 2];
-#endif
-        id_out[d] = id[i];
-    } else {
-        order[d] = i;
-    }
+    pos_out[3 * d] = x;
+    pos_out[3 * d + 1] = y;
+    pos_out[3 * d + 2] = z;
+    vel_out[3 * d] = vel[3 * i];
+    vel_out[3 * d + 1] = vel[3 * i + 1];
+    vel_out[3 * d + 2] = vel[3 * i + 2];
+    id_out[d] = id[i];
 }
+
 // Neighbours of each particle (itself included) within `radius2`: their count, and up to `capacity` of
 // their row indices in visiting order (for the tests against brute force and for `sph bench`), from a table
 // built drift_groups steps ago (cells.cuh table_drift; cap: the largest margin, the support radius).
 template <typename T>
-__global__ void neighbour_list(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect,
-                               const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box, T radius2,
-                               int capacity, int* SPH_RESTRICT counts, int* SPH_RESTRICT rows,
-                               int* SPH_RESTRICT drift, int drift_groups, T cap) {
+__global__ void neighbour_list(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT start, int n,
+                               const T* SPH_RESTRICT grid_box, T radius2, int capacity, int* SPH_RESTRICT counts,
+                               int* SPH_RESTRICT rows, int* SPH_RESTRICT drift, int drift_groups, T cap) {
     const long long i = SPH_THREAD_INDEX;
     const T margin = table_drift<1, T>(drift, drift_groups, cap);
     if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);
     int found = 0;
-    auto add = [&](int j, T, T, T, T, T) {
+    auto add = [&](int j, T, T, T, T) {
         if (found < capacity) rows[i * capacity + found] = j;
         ++found;
     };
-    SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, pos[SPH_STRIDE * i], pos[SPH_STRIDE * i + 1],
-                                 pos[SPH_STRIDE * i + 2], radius2, margin, add);
+    for_each_neighbour_pruned(pos, start, grid, pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], radius2, margin, add);
     counts[i] = found;
 }

@@ -10,30 +10,34 @@
 //                     Pi_ij = P_i / rho_i^2 + P_j / rho_j^2   (Monaghan 1992, monaghan = 1)
 //   boundary          with fixed boundary particles b (Akinci et al. 2012, sph/boundary.py; boundary = 1):
 //                     rho_i += sum_b Psi_b W(r_ib),  a_i += -(P_i / rho_i^2) sum_b Psi_b F(r_ib) (x_i - x_b),
-//                     b over the boundary's own static cell table (bstart) in the same 27 cells
+//                     b over the boundary's own static cell table (bstart), the 27 cells of R
 //   integrate         v += dt a; x += dt v                                                      (7)-(8)
 //   collide_terrain   sph/terrain.py collide_with_terrain, rule 1-2 of its docstring
 //   collide_box       clamp into the domain box, reverse and scale the outward normal velocity
-//   collide_terrain_box  the two above in one pass (fused_collide)
-//   integrate_collide    integrate and both collisions in one pass (fused_move)
-//   forces_move          forces, integrate and both collisions in one pass (fused_forces)
+//   forces_move       forces, integrate and both collisions in one pass: the step's last stage
 //
 // Each sum runs over the neighbours in the fixed order of cells.cuh, in registers: no atomics, so a run is
 // repeatable bit for bit. T is float or double, K the smoothing kernel (smoothing.cuh).
 #include "cells.cuh"
 #include "smoothing.cuh"
 
-// SPH_DENSITY_MIN_BLOCKS > 0: launch bounds on density_pressure, as SPH_FORCES_MIN_BLOCKS on forces (below).
-#if SPH_DENSITY_MIN_BLOCKS > 0 && defined(__CUDACC__)
-#define SPH_DENSITY_BOUNDS __launch_bounds__(SPH_BLOCK, SPH_DENSITY_MIN_BLOCKS)
+// Threads per block of every launch (backends/cupy/launch.py THREADS_PER_BLOCK). With SPH_LAUNCH_BOUNDS
+// (float32) the force kernels ask for registers that let 5 blocks share an SM, density_pressure for 6: the
+// figures measured fastest (docs/performance.md). In float64 the same bounds would spill hundreds of bytes per
+// thread, so there the compiler chooses.
+#define SPH_BLOCK 256
+#if SPH_LAUNCH_BOUNDS && defined(__CUDACC__)
+#define SPH_DENSITY_BOUNDS __launch_bounds__(SPH_BLOCK, 6)
+#define SPH_FORCES_BOUNDS __launch_bounds__(SPH_BLOCK, 5)
 #else
 #define SPH_DENSITY_BOUNDS
+#define SPH_FORCES_BOUNDS
 #endif
 
 template <typename T, int K>
 __global__ void SPH_DENSITY_BOUNDS density_pressure(
-        const T* SPH_RESTRICT pos, const int* SPH_RESTRICT order, int indirect, const int* SPH_RESTRICT start, int n,
-        const T* SPH_RESTRICT grid_box, GRID_PARAMS(T), T support_radius, T radius2, T mass, T stiffness,
+        const T* SPH_RESTRICT pos, const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box,
+        GRID_PARAMS(T), T support_radius, T radius2, T mass, T stiffness,
         T rest_density, int clamp, const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi,
         const int* SPH_RESTRICT bstart, int boundary, T* SPH_RESTRICT density, T* SPH_RESTRICT pressure,
         int* SPH_RESTRICT pairs, int* SPH_RESTRICT pair_count, int* SPH_RESTRICT drift, int drift_groups) {
@@ -44,57 +48,48 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
     const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
     const GridSpec<T> domain_grid = GRID_SPEC;     // the boundary's static table
     T sum = T(0);
-    const T xi = pos[SPH_STRIDE * i], yi = pos[SPH_STRIDE * i + 1], zi = pos[SPH_STRIDE * i + 2];
+    const T xi = pos[3 * i], yi = pos[3 * i + 1], zi = pos[3 * i + 2];
 #if SPH_PAIR_CAPACITY > 0
     // The neighbours as they are found, noted for the forces pass (cells.cuh PairWriter).
     PairWriter noted = pair_writer(pairs, n, i);
-    auto add = [&](int j, T, T, T, T r2, T) {
+    auto add = [&](int j, T, T, T, T r2) {
         sum += kernel_w<K>(sph_distance(r2), support_radius);
         write_pair(noted, j);
     };
 #else
-    auto add = [&](int, T, T, T, T r2, T) { sum += kernel_w<K>(sph_distance(r2), support_radius); };
+    auto add = [&](int, T, T, T, T r2) { sum += kernel_w<K>(sph_distance(r2), support_radius); };
 #endif
-    SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, margin, add);
+    for_each_neighbour_pruned(pos, start, grid, xi, yi, zi, radius2, margin, add);
 #if SPH_PAIR_CAPACITY > 0
     pair_count[i] = finish_pairs(noted);
 #endif
     T rho = mass * sum;
     if (boundary) {
-        // The boundary's particles are sorted by cell once (slot = row): the direct loop over its table.
+        // The boundary's particles are sorted by cell once, with their own table over the domain's grid.
         T boundary_sum = T(0);
-        // Packed, a boundary row is (x, y, z, Psi): Psi comes with the candidate's load.
-        auto add_boundary = [&](int b, T, T, T, T r2, T w) {
-            boundary_sum += (SPH_PACKED ? w : bpsi[b]) * kernel_w<K>(sph_sqrt(r2), support_radius);
+        auto add_boundary = [&](int b, T, T, T, T r2) {
+            boundary_sum += bpsi[b] * kernel_w<K>(sph_sqrt(r2), support_radius);
         };
-        for_each_neighbour<1>(bpos, bstart, 0, bstart, domain_grid, xi, yi, zi, radius2, add_boundary);
+        for_each_neighbour(bpos, bstart, domain_grid, xi, yi, zi, radius2, add_boundary);
         rho += boundary_sum;
     }
-    density[SPH_FIELD(i)] = rho;
+    density[i] = rho;
     const T p = stiffness * (rho - rest_density);
-    pressure[SPH_FIELD(i)] = clamp && p < T(0) ? T(0) : p;
+    pressure[i] = clamp && p < T(0) ? T(0) : p;
 }
 
-// SPH_FORCES_MIN_BLOCKS > 0: ask the compiler for registers that let that many blocks of SPH_BLOCK threads
-// share an SM (forces holds 56 registers, which caps it at half occupancy; docs/performance.md).
-#if SPH_FORCES_MIN_BLOCKS > 0 && defined(__CUDACC__)
-#define SPH_FORCES_BOUNDS __launch_bounds__(SPH_BLOCK, SPH_FORCES_MIN_BLOCKS)
-#else
-#define SPH_FORCES_BOUNDS
-#endif
-
 // The inputs of the force sum, as forces and forces_move take them: the fluid's positions, velocities,
-// densities and pressures (rows in cell order, or reached through `order`), its cell table and grid, the
+// densities and pressures (rows in cell order), its cell table and grid, the
 // boundary particles', and this step's pair list (use_pairs: the host knows that density_pressure ran on
 // these rows and positions and no stage has moved them since), and the drift of the table's positions since it
 // was built (drift_groups steps ago; cells.cuh table_drift), which walks without the list need.
 #define FORCE_PARAMS(T) const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, const T* SPH_RESTRICT density, \
-    const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT order, int indirect, const int* SPH_RESTRICT start, \
-    int n, const T* SPH_RESTRICT grid_box, GRID_PARAMS(T), T support_radius, T radius2, T mass, T viscosity_mass, \
+    const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box, \
+    GRID_PARAMS(T), T support_radius, T radius2, T mass, T viscosity_mass, \
     T gravity_x, T gravity_y, T gravity_z, int monaghan, const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi, \
     const int* SPH_RESTRICT bstart, int boundary, const int* SPH_RESTRICT pairs, const int* SPH_RESTRICT pair_count, \
     int use_pairs, int* SPH_RESTRICT drift, int drift_groups
-#define FORCE_ARGS pos, vel, density, pressure, order, indirect, start, n, grid_box, grid_origin_x, grid_origin_y, \
+#define FORCE_ARGS pos, vel, density, pressure, start, n, grid_box, grid_origin_x, grid_origin_y, \
     grid_origin_z, grid_cell_size, grid_nx, grid_ny, grid_nz, support_radius, radius2, mass, viscosity_mass, \
     gravity_x, gravity_y, gravity_z, monaghan, bpos, bpsi, bstart, boundary, pairs, pair_count, use_pairs, drift, \
     drift_groups
@@ -104,10 +99,10 @@ template <typename T, int K>
 SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), long long i, T a[3]) {
     const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
     const GridSpec<T> domain_grid = GRID_SPEC;     // the boundary's static table
-    const T vxi = vel[SPH_STRIDE * i], vyi = vel[SPH_STRIDE * i + 1], vzi = vel[SPH_STRIDE * i + 2];
-    const T rho_i = density[SPH_FIELD(i)];
-    const T p_i = pressure[SPH_FIELD(i)];
-    const T xi = pos[SPH_STRIDE * i], yi = pos[SPH_STRIDE * i + 1], zi = pos[SPH_STRIDE * i + 2];
+    const T vxi = vel[3 * i], vyi = vel[3 * i + 1], vzi = vel[3 * i + 2];
+    const T rho_i = density[i];
+    const T p_i = pressure[i];
+    const T xi = pos[3 * i], yi = pos[3 * i + 1], zi = pos[3 * i + 2];
     const T minus_mass = -mass;
 #if SPH_FAST_MATH
     const T inverse_rho_i = sph_div(T(1), rho_i);
@@ -117,18 +112,11 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), long long i, T a[3]) {
 #endif
     T ax = T(0), ay = T(0), az = T(0);
     // The branch on `monaghan` is the same for every thread of the launch: no divergence.
-    auto add = [&](int j, T dx, T dy, T dz, T r2, T w) {
+    auto add = [&](int j, T dx, T dy, T dz, T r2) {
                            const T r = sph_distance(r2);
-#if SPH_PACKED
-                           // rho_j came with the candidate's position; velocity and pressure in one load.
-                           const T rho_j = w;
-                           T vxj, vyj, vzj, p_j;
-                           sph_load4(vel + 4 * j, vxj, vyj, vzj, p_j);
-#else
                            const T rho_j = density[j];
                            const T p_j = pressure[j];
                            const T vxj = vel[3 * j], vyj = vel[3 * j + 1], vzj = vel[3 * j + 2];
-#endif
                            const T grad_factor = kernel_grad_factor<K>(r, support_radius);
                            const T laplacian = kernel_laplacian_given<K>(r, support_radius, grad_factor);
 #if SPH_FAST_MATH
@@ -165,22 +153,22 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), long long i, T a[3]) {
     } else {
         // The walk, over a table built drift_groups steps ago: the margin of how far its particles moved.
         const T margin = table_drift<0, T>(drift, drift_groups, support_radius);
-        SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, margin, add);
+        for_each_neighbour_pruned(pos, start, grid, xi, yi, zi, radius2, margin, add);
     }
 #else
     const T margin = table_drift<0, T>(drift, drift_groups, support_radius);
-    SPH_FOR_EACH_FLUID_NEIGHBOUR(pos, order, indirect, start, grid, xi, yi, zi, radius2, margin, add);
+    for_each_neighbour_pruned(pos, start, grid, xi, yi, zi, radius2, margin, add);
 #endif
     if (boundary) {
         // Akinci's boundary pressure force at the fluid particle's own P_i / rho_i^2; no viscosity.
         T bx = T(0), by = T(0), bz = T(0);
-        auto add_boundary = [&](int b, T dx, T dy, T dz, T r2, T w) {
-            const T weight = (SPH_PACKED ? w : bpsi[b]) * kernel_grad_factor<K>(sph_sqrt(r2), support_radius);
+        auto add_boundary = [&](int b, T dx, T dy, T dz, T r2) {
+            const T weight = bpsi[b] * kernel_grad_factor<K>(sph_sqrt(r2), support_radius);
             bx += weight * dx;
             by += weight * dy;
             bz += weight * dz;
         };
-        for_each_neighbour<1>(bpos, bstart, 0, bstart, domain_grid, xi, yi, zi, radius2, add_boundary);
+        for_each_neighbour(bpos, bstart, domain_grid, xi, yi, zi, radius2, add_boundary);
         ax -= p_over_rho2_i * bx;
         ay -= p_over_rho2_i * by;
         az -= p_over_rho2_i * bz;
@@ -204,25 +192,12 @@ __global__ void SPH_FORCES_BOUNDS forces(FORCE_PARAMS(T), T* SPH_RESTRICT accele
 template <typename T>
 __global__ void integrate(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH_RESTRICT acceleration, int n,
                           T dt) {
-    const long long k = SPH_THREAD_INDEX;
-#if SPH_PACKED
-    // One thread per particle (n threads): its two rows as vector loads and stores, columns 3 kept.
-    if (k >= n) return;
-    T vx, vy, vz, p, x, y, z, rho;
-    sph_load4(vel + 4 * k, vx, vy, vz, p);
-    sph_load4(pos + 4 * k, x, y, z, rho);
-    vx = vx + dt * acceleration[3 * k];
-    vy = vy + dt * acceleration[3 * k + 1];
-    vz = vz + dt * acceleration[3 * k + 2];
-    sph_store4(vel + 4 * k, vx, vy, vz, p);
-    sph_store4(pos + 4 * k, x + dt * vx, y + dt * vy, z + dt * vz, rho);
-#else
     // One thread per component (3 n threads).
+    const long long k = SPH_THREAD_INDEX;
     if (k >= 3LL * n) return;
     const T v = vel[k] + dt * acceleration[k];
     vel[k] = v;
     pos[k] = pos[k] + dt * v;
-#endif
 }
 
 // The terrain's and the walls' scalars as the collision kernels take them (as GRID_PARAMS in cells.cuh):
@@ -244,13 +219,13 @@ SPH_INLINE void box_walls(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long i,
     const T upper[3] = {upper_x, upper_y, upper_z};
 #pragma unroll
     for (int a = 0; a < 3; ++a) {
-        const T x = pos[SPH_STRIDE * i + a];
-        const T v = vel[SPH_STRIDE * i + a];
+        const T x = pos[3 * i + a];
+        const T v = vel[3 * i + a];
         const bool low = x < lower[a];
         const bool high = x > upper[a];
-        if ((low && v < T(0)) || (high && v > T(0))) vel[SPH_STRIDE * i + a] = minus_e_walls * v;
-        if (low) pos[SPH_STRIDE * i + a] = lower[a];
-        else if (high) pos[SPH_STRIDE * i + a] = upper[a];
+        if ((low && v < T(0)) || (high && v > T(0))) vel[3 * i + a] = minus_e_walls * v;
+        if (low) pos[3 * i + a] = lower[a];
+        else if (high) pos[3 * i + a] = upper[a];
     }
 }
 
@@ -280,13 +255,13 @@ SPH_INLINE int terrain_cell(T x, T origin, T spacing, int count, T* fraction) {
 template <typename T>
 SPH_INLINE void terrain_contact(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long p, TERRAIN_PARAMS(T)) {
     T t, s;
-    const int i = terrain_cell(pos[SPH_STRIDE * p + axis_a], origin_a, spacing_a, nx, &t);
-    const int j = terrain_cell(pos[SPH_STRIDE * p + axis_b], origin_b, spacing_b, ny, &s);
+    const int i = terrain_cell(pos[3 * p + axis_a], origin_a, spacing_a, nx, &t);
+    const int j = terrain_cell(pos[3 * p + axis_b], origin_b, spacing_b, ny, &s);
     const long long k00 = static_cast<long long>(j) * nx + i;
     const long long k10 = k00 + 1, k01 = k00 + nx, k11 = k00 + nx + 1;
     const T w00 = (T(1) - t) * (T(1) - s), w10 = t * (T(1) - s), w01 = (T(1) - t) * s, w11 = t * s;
     const T height = w00 * heights[k00] + w10 * heights[k10] + w01 * heights[k01] + w11 * heights[k11];
-    if (!(pos[SPH_STRIDE * p + axis_up] < height)) return;
+    if (!(pos[3 * p + axis_up] < height)) return;
     T normal[3];
 #pragma unroll
     for (int c = 0; c < 3; ++c) {
@@ -296,15 +271,15 @@ SPH_INLINE void terrain_contact(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long l
     const T length = sph_sqrt(normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2]);
 #pragma unroll
     for (int c = 0; c < 3; ++c) normal[c] = normal[c] / length;
-    pos[SPH_STRIDE * p + axis_up] = height;
-    const T v[3] = {vel[SPH_STRIDE * p], vel[SPH_STRIDE * p + 1], vel[SPH_STRIDE * p + 2]};
+    pos[3 * p + axis_up] = height;
+    const T v[3] = {vel[3 * p], vel[3 * p + 1], vel[3 * p + 2]};
     T v_n = v[0] * normal[0] + v[1] * normal[1] + v[2] * normal[2];
     T tangential[3];
 #pragma unroll
     for (int c = 0; c < 3; ++c) tangential[c] = v[c] - v_n * normal[c];
     if (v_n < T(0)) v_n = minus_e * v_n;
 #pragma unroll
-    for (int c = 0; c < 3; ++c) vel[SPH_STRIDE * p + c] = keep * tangential[c] + v_n * normal[c];
+    for (int c = 0; c < 3; ++c) vel[3 * p + c] = keep * tangential[c] + v_n * normal[c];
 }
 
 template <typename T>
@@ -314,124 +289,42 @@ __global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n,
     terrain_contact(pos, vel, p, TERRAIN_ARGS);
 }
 
-// collide_terrain then collide_box in one pass (the fused_collide option): each thread's particle meets the
-// terrain, then the walls, with the same arithmetic as the two kernels; one launch and one pass over the
-// particles instead of two.
-template <typename T>
-__global__ void collide_terrain_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, TERRAIN_PARAMS(T),
-                                    WALL_PARAMS(T)) {
-    const long long p = SPH_THREAD_INDEX;
-    if (p >= n) return;
-    terrain_contact(pos, vel, p, TERRAIN_ARGS);
-    box_walls(pos, vel, p, WALL_ARGS);
-}
-
-// integrate, then collide_terrain (terrain = 1) and collide_box, in one pass (the fused_move option): each
-// thread moves its particle by semi-implicit Euler with integrate's arithmetic, then meets the terrain and the
-// walls as the collide kernels do; one launch and one pass over the particles instead of three.
-template <typename T>
-__global__ void integrate_collide(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH_RESTRICT acceleration,
-                                  int n, T dt, int terrain, TERRAIN_PARAMS(T), WALL_PARAMS(T)) {
-    const long long p = SPH_THREAD_INDEX;
-    if (p >= n) return;
-#pragma unroll
-    for (int a = 0; a < 3; ++a) {
-        const T v = vel[SPH_STRIDE * p + a] + dt * acceleration[3 * p + a];
-        vel[SPH_STRIDE * p + a] = v;
-        pos[SPH_STRIDE * p + a] = pos[SPH_STRIDE * p + a] + dt * v;
-    }
-    if (terrain) {
-        terrain_contact(pos, vel, p, TERRAIN_ARGS);
-    }
-    box_walls(pos, vel, p, WALL_ARGS);
-}
-
-// forces, integrate, collide_terrain (terrain = 1) and collide_box in one pass (the fused_forces option): each
+// forces, integrate, collide_terrain (terrain = 1) and collide_box in one pass, the step's last stage: each
 // thread sums its particle's acceleration as forces does (and stores it, for the output), moves the particle
-// by semi-implicit Euler with integrate's arithmetic and meets the terrain and the walls as the collide kernels
-// do. The neighbours' positions and velocities are still being read by other threads, so the moved particle
-// goes to the second set of buffers (pos_out, vel_out; with SPH_PACKED the rows keep density and pressure),
-// which the host then makes the state's. One launch and one pass over the particles instead of four.
-// take_box (the box_in_move option, compiled in by SPH_BOX_IN_MOVE): each block also writes the box of the positions it has just written to
-// box_partials[6 b .. 6 b + 5] (lower x y z, upper x y z; (+max, -max) for none), and box_tag names pos_out,
-// so that the next step's bounding_box reduces these gridDim.x boxes instead of reading every position again;
-// without it box_tag is cleared.
+// by semi-implicit Euler with integrate's arithmetic and meets the terrain and the walls as the collide
+// kernels do. The neighbours' positions and velocities are still being read by other threads, so the moved
+// particle goes to the second set of buffers (pos_out, vel_out), which the host then makes the state's. One
+// launch and one pass over the particles instead of four.
 // note_group >= 0 (rebuild_every): the step is the note_group-th since the fluid's cell table was built, and a
 // later walk may use that table: the largest distance a particle moved goes to that group of `drift`
 // (cells.cuh note_drift). -1: no table kept, nothing is noted.
 template <typename T, int K>
 __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT acceleration, T dt, int terrain,
                                               TERRAIN_PARAMS(T), WALL_PARAMS(T), T* SPH_RESTRICT pos_out,
-                                              T* SPH_RESTRICT vel_out, int take_box, T* SPH_RESTRICT box_partials,
-                                              int* SPH_RESTRICT box_tag, int note_group) {
+                                              T* SPH_RESTRICT vel_out, int note_group) {
     const long long i = SPH_THREAD_INDEX;
     float moved = 0.0f;  // m, |x_new - x_old| of this thread's particle when note_group >= 0
-#if SPH_BOX_IN_MOVE
-    float lower[3] = {SPH_FLOAT_MAX, SPH_FLOAT_MAX, SPH_FLOAT_MAX};
-    float upper[3] = {-SPH_FLOAT_MAX, -SPH_FLOAT_MAX, -SPH_FLOAT_MAX};
-#endif
-    // Every thread of a warp takes part in the drift's (and a block in the box's) reduction: none returns early.
+    // Every thread of a warp takes part in the drift's reduction: none returns early.
     if (i < n) {
         T a[3];
         particle_acceleration<T, K>(FORCE_ARGS, i, a);
 #pragma unroll
         for (int c = 0; c < 3; ++c) {
             acceleration[3 * i + c] = a[c];
-            const T v = vel[SPH_STRIDE * i + c] + dt * a[c];
-            vel_out[SPH_STRIDE * i + c] = v;
-            pos_out[SPH_STRIDE * i + c] = pos[SPH_STRIDE * i + c] + dt * v;
+            const T v = vel[3 * i + c] + dt * a[c];
+            vel_out[3 * i + c] = v;
+            pos_out[3 * i + c] = pos[3 * i + c] + dt * v;
         }
-#if SPH_PACKED
-        pos_out[4 * i + 3] = pos[4 * i + 3];
-        vel_out[4 * i + 3] = vel[4 * i + 3];
-#endif
         if (terrain) {
             terrain_contact(pos_out, vel_out, i, TERRAIN_ARGS);
         }
         box_walls(pos_out, vel_out, i, WALL_ARGS);
         if (SPH_KEEP_TABLE && note_group >= 0) {
-            const T dx = pos_out[SPH_STRIDE * i] - pos[SPH_STRIDE * i];
-            const T dy = pos_out[SPH_STRIDE * i + 1] - pos[SPH_STRIDE * i + 1];
-            const T dz = pos_out[SPH_STRIDE * i + 2] - pos[SPH_STRIDE * i + 2];
+            const T dx = pos_out[3 * i] - pos[3 * i];
+            const T dy = pos_out[3 * i + 1] - pos[3 * i + 1];
+            const T dz = pos_out[3 * i + 2] - pos[3 * i + 2];
             moved = static_cast<float>(sph_sqrt(dx * dx + dy * dy + dz * dz));
         }
-#if SPH_BOX_IN_MOVE
-        if (take_box) {
-#pragma unroll
-            for (int c = 0; c < 3; ++c) widen_box(lower, upper, c, static_cast<float>(pos_out[SPH_STRIDE * i + c]));
-        }
-#endif
     }
     if (note_group >= 0) note_drift(drift, note_group, moved);  // the same for every thread of the launch
-#if SPH_BOX_IN_MOVE
-    if (i == 0) {
-        if (take_box) set_box_tag(box_tag, pos_out);
-        else box_tag[0] = box_tag[1] = 0;
-    }
-    if (!take_box) return;  // the same for every thread of the launch
-    T* const box = box_partials + 6 * static_cast<long long>(blockIdx.x);
-#ifdef __CUDACC__
-    if (!reduce_box_over_block(lower, upper)) return;
-    for (int c = 0; c < 3; ++c) {
-        box[c] = T(lower[c]);
-        box[3 + c] = T(upper[c]);
-    }
-#else
-    // The emulation runs a block's threads one after another: thread 0 opens the block's box, each widens it.
-    if (threadIdx.x == 0) {
-        for (int c = 0; c < 3; ++c) {
-            box[c] = T(SPH_FLOAT_MAX);
-            box[3 + c] = T(-SPH_FLOAT_MAX);
-        }
-    }
-    for (int c = 0; c < 3; ++c) {
-        if (T(lower[c]) < box[c]) box[c] = T(lower[c]);
-        if (T(upper[c]) > box[3 + c]) box[3 + c] = T(upper[c]);
-    }
-#endif
-#else
-    (void)take_box;  // the host passes 0 and never sets box_tag
-    (void)box_partials;
-    (void)box_tag;
-#endif  // SPH_BOX_IN_MOVE
 }
