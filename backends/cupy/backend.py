@@ -659,7 +659,8 @@ class CupyBackend(Backend):
         """Run ``stages`` ``steps`` times: by replaying a captured CUDA graph of one or more steps."""
         if steps <= 0:
             return
-        self._steps_by_schedule[self._table_schedule] = self._steps_by_schedule.get(self._table_schedule, 0) + steps
+        schedule = self._table_schedule
+        self._steps_by_schedule[schedule] = self._steps_by_schedule.get(schedule, 0) + steps
         if not self.graphs:
             with self.device.context():
                 for _ in range(steps):
