@@ -509,8 +509,8 @@ def _start_interval(solver: Solver, resume: Checkpoint | None, plan: RunPlan) ->
     """The start of a frame interval: a resume point, where the backend may fit its neighbour search to the
     flow (``Solver.start_interval``). A run resumed between two frames (after a stop, or at the end of a run
     it extends) instead takes up the choice its checkpoint records, which the uninterrupted run made at the
-    frame before; so both step the same way."""
-    if resume is not None and solver.state.step % plan.steps_per_frame != 0:
+    frame before; so both step the same way. (A checkpoint that records none chooses from its state.)"""
+    if resume is not None and resume.search_settings and solver.state.step % plan.steps_per_frame != 0:
         try:
             solver.backend.restore_search_settings(solver.workspace, resume.search_settings)
         except ValueError as error:

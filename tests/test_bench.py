@@ -50,19 +50,18 @@ def test_measure_on_numpy_has_the_issue_fields(cases_dir):
     assert set(record["stage_ms"]) == {"build_grid", "density_pressure", "forces_and_move"}
 
 
-@pytest.mark.parametrize("fused", [False, True], ids=["stage-by-stage", "fused-forces"])
-def test_measure_times_the_gpu_backends_kernels_one_by_one(cases_dir, fused):
+def test_measure_times_the_gpu_backends_kernels_one_by_one(cases_dir):
     """On the GPU backend (here its CPU emulation) the record also times each kernel of the directly launched
     stages: every kernel of the step appears, and their times add up to the stages'."""
     from backends.cupy.emulate import compiler, emulated_backend
 
     if compiler() is None:
         pytest.skip("no C++ compiler to emulate the kernels")
-    backend = emulated_backend("float32", fused_forces=fused)
+    backend = emulated_backend("float32")
     record = measure(load_case(cases_dir / "sphere_on_terrain.toml"), backend, 2_000, seconds=0.05,
                      stage_seconds=0.05)
     kernels = record["kernel_ms"]
-    moving = {"forces_move"} if fused else {"forces", "integrate", "collide_terrain", "collide_box"}
+    moving = {"forces_move"}  # forces, integrate and collisions in one kernel
     assert {"bounding_box", "fit_grid", "clear_table", "hash_count", "scan_tiles", "scatter_to_cells",
             "reorder_by_cell", "density_pressure"} | moving == set(kernels) - {"scan_tile_sums", "scan_tile_offsets"}
     assert all(ms >= 0 for ms in kernels.values())
@@ -74,7 +73,7 @@ def test_measure_times_the_gpu_backends_kernels_one_by_one(cases_dir, fused):
 
 def test_measure_fits_the_gpu_backends_table_schedule_to_the_flow(cases_dir):
     """The windows run with the cell-table schedule that the flow at their start chooses, as sph run's frames
-    do (CupyBackend.adapt_table_schedule), and the record says which: kept for rebuild_every steps below
+    do (Backend.start_interval), and the record says which: kept for rebuild_every steps below
     keep_table_below R per step, built every step above."""
     from backends.cupy.emulate import compiler, emulated_backend
 
@@ -86,7 +85,7 @@ def test_measure_fits_the_gpu_backends_table_schedule_to_the_flow(cases_dir):
         backend = emulated_backend("float32", keep_table_below=below)
         record = measure(case, backend, 2_000, seconds=0.02, stage_seconds=0.01)
         assert 1e-6 < record["max_step_over_radius"] < 1.0
-        schedules[below] = record["table_schedule"]
+        schedules[below] = record["search_settings"]["table_schedule"]
         assert record["window_steps"] % backend.step_period == 0
     assert schedules == {1e-6: 1, 1.0: 2}
     # The drop up to the windows runs on the backend's own schedule, whatever an earlier record chose: two
@@ -189,7 +188,7 @@ def test_bench_on_the_gpu(gpu, cases_dir):
                      seconds=0.2, stage_seconds=0.05)
     assert record["timing"].startswith("CUDA events")
     assert 15 < record["mean_neighbours"] < 30
-    assert record["bytes_per_particle"] < 200 + backend.extra_bytes_per_particle()
+    assert record["bytes_per_particle"] < 200 + backend._extra_bytes_per_particle()
 
 
 def test_candidate_count_tool_on_a_lattice():
@@ -249,9 +248,9 @@ def test_every_gpu_backend_option_can_be_given_to_the_bench():
     keywords = {name for name, p in inspect.signature(CupyBackend.__init__).parameters.items()
                 if p.kind is inspect.Parameter.KEYWORD_ONLY and name != "device"}
     assert keywords == set(SWITCHES) | set(NUMBERS)
-    assert {"fused_move", "pair_vector", "fused_collide"} <= set(SWITCHES)
-    assert _options(["fused_move=1", "pair_list=0", "table_cells=3.5", "graphs=0"]) == {
-        "fused_move": True, "pair_list": 0, "table_cells": 3.5, "graphs": False}
-    for bad in ("fused_move=2", "no_such_option=1", "pair_list=many", "block"):
-        with pytest.raises(SphError, match="expected NAME=0 or NAME=1 .* fused_move.* NAME=NUMBER .* pair_list"):
+    assert {"graphs", "fast_math"} <= set(SWITCHES) and {"pair_list", "rebuild_every", "keep_table_below"} <= set(NUMBERS)
+    assert _options(["fast_math=1", "pair_list=0", "table_cells=3.5", "graphs=0"]) == {
+        "fast_math": True, "pair_list": 0, "table_cells": 3.5, "graphs": False}
+    for bad in ("fast_math=2", "no_such_option=1", "pair_list=many", "fused_move=1", "block"):
+        with pytest.raises(SphError, match="expected NAME=0 or NAME=1 .* fast_math.* NAME=NUMBER .* pair_list"):
             _options([bad])

@@ -17,7 +17,6 @@ from sph.boundary import (
     BoundaryParticles, box_boundary_points, build_boundary, layer_count, make_boundary, terrain_boundary_points,
 )
 from sph.config import case_from_dict
-from sph.errors import SphError
 from sph.kernels import get_kernel
 from sph.solver import Solver
 
@@ -249,26 +248,6 @@ def test_terrain_layers_lie_under_the_surface():
     case = tank_case(upper=(0.04, 0.03, 0.05))
     both = build_boundary(case, terrain)
     assert both.count > build_boundary(case).count
-
-
-def test_a_backend_without_boundary_support_fails_with_one_message():
-    """A backend whose allocate takes no ``boundary`` keyword (the GPU backend before it supports boundary
-    particles) is refused with a SphError naming the option; with the reflect walls it is never asked."""
-    class OldBackend:
-        name = "old"
-
-        def __init__(self):
-            self.inner = get_backend("numpy")
-
-        def __getattr__(self, name):
-            return getattr(self.inner, name)
-
-        def allocate(self, count, grid, params):
-            return self.inner.allocate(count, grid, params)
-
-    with pytest.raises(SphError, match=r'old backend does not support boundary particles.*domain\.boundary'):
-        Solver(tank_case(boundary="particles"), OldBackend())
-    Solver(tank_case(boundary="reflect"), OldBackend()).refresh_fields()
 
 
 def test_reflect_mode_builds_no_boundary():

@@ -626,9 +626,9 @@ def test_run_drops_the_pair_list_when_only_that_fits(tmp_path):
             return self.free
 
     probe = CupyBackend("float64", device=EmulatedDevice())
-    cells = probe.cell_table_size(count, grid)
+    cells = probe._cell_table_size(count, grid)
     without = estimate_device_bytes(count, grid, "float64", cells)
-    assert estimate_device_bytes(count, grid, "float64", cells, probe.extra_bytes_per_particle()) > without
+    assert estimate_device_bytes(count, grid, "float64", cells, probe._extra_bytes_per_particle()) > without
     summaries = []
     for name, free in (("roomy", 2**40), ("tight", without)):
         backend = CupyBackend("float64", device=Device(free))

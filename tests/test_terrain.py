@@ -15,7 +15,7 @@ import pytest
 from PIL import Image
 
 from backends import get_backend
-from sph.config import SphereBody, TimeConfig, TerrainConfig, case_from_dict, load_case, with_changes
+from sph.config import TerrainConfig, case_from_dict, load_case
 from sph.errors import CaseError
 from sph.solver import Solver
 from sph.terrain import (
@@ -417,8 +417,8 @@ def test_short_run_of_the_shipped_case_stays_above_the_surface(tmp_path):
     terrain = load_terrain(case.terrain)
     centre = (0.45, 0.62)
     ground = float(sample(np, terrain, np.array([centre[0]]), np.array([centre[1]]))[0][0])
-    ball = SphereBody(shape="sphere", center=(*centre, ground + 0.05), radius=0.04, velocity=(0.0, 0.0, -1.0))
-    small = with_changes(case, bodies=(ball,), time=TimeConfig(dt=case.time.dt, end=0.075))
+    ball = {"shape": "sphere", "center": [*centre, ground + 0.05], "radius": 0.04, "velocity": [0.0, 0.0, -1.0]}
+    small = load_case(SHIPPED, overrides={"body[0]": ball, "time.end": 0.075})
     summary = run_case(small, get_backend("numpy", "float64"), tmp_path, progress=False)
     assert summary["status"] == "completed" and summary["diagnostics"]["non_finite"] == 0
     frame = read_frame(tmp_path / f"particles_{summary['frames'] - 1:05d}.vtu")
