@@ -122,8 +122,12 @@ def _cuda_parameter_tokens(text: str, kernel: str) -> list[str]:
     tokens = []
     for parameter in parameters.split(","):
         words = parameter.replace("SPH_RESTRICT", "").replace("const", "").split()
-        base, pointer = words[0], "*" in parameter
-        tokens.append(("T" if base.startswith("T") else "i") + ("*" if pointer else ""))
+        base, pointer = words[0].rstrip("*"), "*" in parameter
+        if base == "StepParams<T>":
+            tokens.append("P")
+            continue
+        assert base in ("T", "int"), parameter
+        tokens.append(("T" if base == "T" else "i") + ("*" if pointer else ""))
     return tokens
 
 
@@ -131,6 +135,58 @@ def test_signature_table_matches_the_cuda_sources():
     """CuPy checks no kernel argument: the launch helper's table must say what the .cu files declare."""
     for kernel, (source, _, tokens) in loader.SIGNATURES.items():
         assert _cuda_parameter_tokens(loader.read_source(source), kernel) == list(tokens), kernel
+
+
+def test_step_params_type_follows_the_struct_and_c_alignment():
+    """The host's StepParams type is the struct of sph.cu laid out by C's rules: every field in order, the
+    float64 struct's doubles on 8-byte boundaries (padding after the leading int), the size a multiple of the
+    alignment."""
+    text = re.search(r"struct StepParams \{(.*?)\};", loader.read_source("sph.cu"), re.DOTALL).group(1)
+    declared = re.findall(r"(\w+)(?:\[\d+\])?\s*[,;]", re.sub(r"//[^\n]*", "", text))
+    for dtype, size in ((np.float32, 4), (np.float64, 8)):
+        layout = loader.step_params_dtype(dtype)
+        assert list(layout.names) == declared
+        assert layout.alignment == size and layout.itemsize % size == 0
+        assert layout.fields["support_radius"][0] == np.dtype(dtype) and layout.fields["n"][0] == np.int32
+        assert layout.fields["gravity"][0].shape == (3,)
+        assert all(layout.fields[name][1] % layout.fields[name][0].alignment == 0 for name in layout.names)
+    assert loader.step_params_dtype(np.float64).fields["domain_grid"][1] == 8
+
+
+def test_launch_checks_the_step_params_argument():
+    """The struct argument must be a structured scalar of exactly this float type's StepParams; the other
+    arguments stay checked as before."""
+    from backends.cupy.launch import KernelSet, LaunchError
+
+    kernels = KernelSet(SimpleNamespace(xp=np), np.float32, 0)
+    x = np.zeros((4, 3), np.float32)
+    step = np.zeros((), loader.step_params_dtype(np.float32))[()]
+    assert kernels.pack("integrate", (x, x, x, step))[3] is step
+    wrong_type = np.zeros((), loader.step_params_dtype(np.float64))[()]
+    for bad in (wrong_type, 4, (0,) * 31, np.zeros(1, loader.step_params_dtype(np.float32))):
+        with pytest.raises(LaunchError, match="argument 3: expected StepParams of float32"):
+            kernels.pack("integrate", (x, x, x, bad))
+    with pytest.raises(LaunchError, match="argument 0: expected float32"):
+        kernels.pack("integrate", (x.astype(np.float64), x, x, step))
+    with pytest.raises(LaunchError, match="takes 4 arguments"):
+        kernels.pack("integrate", (x, x, x, step, 3))
+
+
+def test_the_emulation_refuses_a_host_layout_unlike_the_struct(monkeypatch):
+    """g++ checks the same layout assertions as NVRTC (tests/test_nvrtc.py): a host type without C's padding
+    does not compile."""
+    import subprocess
+
+    from backends.cupy.emulate import EmulatedDevice, compiler
+
+    if compiler() is None:
+        pytest.skip("no C++ compiler to emulate the kernels")
+    aligned = loader.step_params_dtype
+    monkeypatch.setattr(loader, "step_params_dtype",
+                        lambda dtype: np.dtype([(f, aligned(dtype).fields[f][0]) for f in aligned(dtype).names]))
+    with pytest.raises(subprocess.CalledProcessError) as refused:
+        EmulatedDevice().compile("", loader.all_name_expressions(np.float64, 0))
+    assert "StepParams<double>::domain_grid" in refused.value.stderr
 
 
 def test_pair_overflow_marker_matches_the_cuda_sources():

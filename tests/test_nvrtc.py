@@ -98,13 +98,28 @@ def test_a_broken_program_is_refused(monkeypatch):
 
     def broken(name: str) -> str:
         text = original(name)
-        return text.replace("const T p = stiffness * (rho - rest_density);",
-                            "const T p = stiffness * no_such_function(rho - rest_density);")
+        return text.replace("const T p = step.stiffness * (rho - step.rest_density);",
+                            "const T p = step.stiffness * no_such_function(rho - step.rest_density);")
 
     monkeypatch.setattr(loader, "read_source", broken)
     assert "no_such_function" in loader.program_text(defines=defines_of("float32"))
     result, log = compile_with_nvrtc(defines_of("float32"), np.float32, 0)
     assert result != 0 and "no_such_function" in log
+
+
+def test_a_host_layout_unlike_the_struct_is_refused(monkeypatch):
+    """The StepParams layout checks can fail: a host type that packs the fields without C's padding (float64's
+    int before a double) differs from the struct NVRTC lays out, and the program (which checks both float
+    types) no longer compiles."""
+    aligned = loader.step_params_dtype
+
+    def packed(dtype):
+        layout = aligned(dtype)
+        return np.dtype([(name, layout.fields[name][0]) for name in layout.names])  # no padding
+
+    monkeypatch.setattr(loader, "step_params_dtype", packed)
+    result, log = compile_with_nvrtc(defines_of("float64"), np.float64, 0)
+    assert result != 0 and "StepParams<double>::domain_grid" in log
 
 
 def test_launch_bounds_hold_the_register_counts():

@@ -125,9 +125,10 @@ class Workspace:
     table_state: int | None = None
 
     @property
-    def boundary_args(self) -> tuple:
-        """The BOUNDARY arguments of the SPH kernels (loader.BOUNDARY)."""
-        return (self.boundary_position, self.boundary_psi, self.boundary_start, int(self.boundary_count > 0))
+    def boundary_arrays(self) -> tuple:
+        """The boundary particles' arrays of the SPH kernels: positions, Psi, cell table (placeholders of one
+        element when there are none: StepParams.boundary says which)."""
+        return (self.boundary_position, self.boundary_psi, self.boundary_start)
 
     @property
     def cells(self) -> int:
@@ -177,6 +178,11 @@ DRIFT_INTS = DRIFT_GROUPS * 32 * 32 + 1
 # Cells of the fluid's grid per support radius: cells of R / 2 (the pruned loop then examines about twice
 # the neighbours; tools/count_candidates.py).
 SUBDIVISION = 2
+
+# StepParams' terrain fields when there is no terrain (StepParams.terrain 0: never read; a valid 2 x 2 map).
+_NO_TERRAIN = {"terrain_nx": 2, "terrain_ny": 2, "origin_a": 0.0, "origin_b": 0.0, "spacing_a": 1.0,
+               "spacing_b": 1.0, "axis_a": 0, "axis_b": 1, "axis_up": 2, "terrain_minus_e": 0.0,
+               "terrain_keep": 1.0}
 
 # int32 indexing: 3 N components of a (N, 3) array and C + 1 table entries must stay below 2^31.
 MAX_PARTICLES = (2**31 - 1) // 3
@@ -268,7 +274,7 @@ class CupyBackend(Backend):
         self._kernel_sets: dict[int, KernelSet] = {}
         self._graph_cache: dict[tuple, list[_GraphEntry]] = {}
         self._recording: _CaptureRecord | None = None
-        self._terrains: dict[int, tuple[Any, tuple]] = {}
+        self._terrains: dict[int, tuple[Any, dict]] = {}
         self._kernel_id = 0
         # (workspace, position buffer) of the last density pass, until a stage moves the rows or positions:
         # then forces may read that pass's pair list.
@@ -433,9 +439,10 @@ class CupyBackend(Backend):
             device_terrain = host.with_arrays(lambda a: xp.array(np.ascontiguousarray(a), copy=True))
         ny, nx = host.heights.shape
         axis_a, axis_b = host.horizontal_axes
-        scalars = (nx, ny, float(host.origin[0]), float(host.origin[1]), float(host.spacing[0]),
-                   float(host.spacing[1]), axis_a, axis_b, host.up, -float(host.restitution),
-                   float(1.0 - host.friction))
+        scalars = {"terrain_nx": nx, "terrain_ny": ny, "origin_a": float(host.origin[0]),
+                   "origin_b": float(host.origin[1]), "spacing_a": float(host.spacing[0]),
+                   "spacing_b": float(host.spacing[1]), "axis_a": axis_a, "axis_b": axis_b, "axis_up": host.up,
+                   "terrain_minus_e": -float(host.restitution), "terrain_keep": float(1.0 - host.friction)}
         self._terrains[id(device_terrain)] = (device_terrain, scalars)
         return device_terrain
 
@@ -480,9 +487,45 @@ class CupyBackend(Backend):
         if workspace is not None and workspace.count != state.count:
             raise ValueError(f"workspace for {workspace.count} particles used with {state.count}")
 
-    @staticmethod
-    def _grid_args(grid: Grid):
-        return (*grid.origin, grid.cell_size, *grid.dims)
+    def _step_params(self, state: ParticleState, params: Parameters, w: Workspace | None = None, terrain=None,
+                     note_group: int = -1) -> np.void:
+        """The StepParams<T> argument of the SPH kernels (sph.cu): every field by name, in the state's float
+        type (``loader.step_params_dtype``). ``w`` the workspace (None for the stages that move particles in
+        place, which read no grid), ``terrain`` one that upload_terrain returned (None: none; its fields then
+        hold placeholders the kernels never read), ``note_group`` forces_move's drift group (-1: none)."""
+        grid = w.grid if w is not None else None
+        terrain_scalars = self._terrain_scalars(terrain) if terrain is not None else _NO_TERRAIN
+        values = {
+            "n": state.count,
+            "domain_grid": (*grid.origin, grid.cell_size, *grid.dims) if grid is not None else (0, 0, 0, 1, 1, 1, 1),
+            "support_radius": params.support_radius,
+            "radius2": grid.cell_size ** 2 if grid is not None else params.support_radius ** 2,
+            "mass": params.particle_mass,
+            "stiffness": params.stiffness,
+            "rest_density": params.rest_density,
+            "viscosity_mass": params.viscosity * params.particle_mass,
+            "gravity": tuple(params.gravity),
+            "dt": params.dt,
+            "clamp": int(params.clamp_negative_pressure),
+            "monaghan": _pressure_form(params),
+            "boundary": int(w is not None and w.boundary_count > 0),
+            "use_pairs": int(w is not None and self.pair_list_current(state, w)),
+            "drift_groups": self._drift_groups(w) if w is not None else 0,
+            "note_group": note_group,
+            "terrain": int(terrain is not None),
+            **terrain_scalars,
+            "lower": tuple(params.domain_min),
+            "upper": tuple(params.domain_max),
+            "minus_e_walls": -params.wall_restitution,
+        }
+        layout = loader.step_params_dtype(self.dtype)
+        if set(values) != set(layout.names):
+            raise RuntimeError(f"StepParams fields {sorted(set(layout.names) ^ set(values))} are not filled "
+                               "by _step_params or not declared in sph.cu")
+        packed = np.zeros((), layout)
+        for name, value in values.items():
+            packed[name] = value
+        return packed[()]
 
     def _table_kept(self, state: ParticleState, workspace: Workspace) -> bool:
         """True when build_grid may keep the fluid's cell table (rebuild_every): it lists this state's rows,
@@ -539,29 +582,25 @@ class CupyBackend(Backend):
     def density_pressure(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         self._note(state, workspace)
         k = self._kernels(params)
-        n, w, R = state.count, workspace, params.support_radius
+        n, w = state.count, workspace
         x = state.position
         with self.device.context():
-            k("density_pressure", n, x, w.cell_start, n, w.grid_box, *self._grid_args(w.grid), R,
-              w.grid.cell_size ** 2, params.particle_mass, params.stiffness, params.rest_density,
-              int(params.clamp_negative_pressure), *w.boundary_args, state.density, state.pressure,
-              w.pairs, w.pair_count, w.drift, self._drift_groups(w))
+            k("density_pressure", n, x, w.cell_start, w.grid_box, *w.boundary_arrays, state.density, state.pressure,
+              w.pairs, w.pair_count, w.drift, self._step_params(state, params, w))
         self._pairs_owner = (id(w), self.device.pointer(x)) if self.pair_list else None
 
-    def _force_inputs(self, state: ParticleState, params: Parameters, w: Workspace) -> tuple:
-        """The arguments of forces and forces_move up to the acceleration (loader.FORCE_INPUTS)."""
-        R, g = params.support_radius, params.gravity
-        return (state.position, state.velocity, state.density, state.pressure, w.cell_start, state.count,
-                w.grid_box, *self._grid_args(w.grid), R, w.grid.cell_size ** 2, params.particle_mass,
-                params.viscosity * params.particle_mass, g[0], g[1], g[2], _pressure_form(params),
-                *w.boundary_args, w.pairs, w.pair_count, int(self.pair_list_current(state, w)), w.drift,
-                self._drift_groups(w))
+    @staticmethod
+    def _force_arrays(state: ParticleState, w: Workspace) -> tuple:
+        """The arrays of forces and forces_move up to the acceleration (sph.cu FORCE_PARAMS)."""
+        return (state.position, state.velocity, state.density, state.pressure, w.cell_start, w.grid_box,
+                *w.boundary_arrays, w.pairs, w.pair_count, w.drift)
 
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         self._note(state, workspace)
         k = self._kernels(params)
         with self.device.context():
-            k("forces", state.count, *self._force_inputs(state, params, workspace), state.acceleration)
+            k("forces", state.count, *self._force_arrays(state, workspace), state.acceleration,
+              self._step_params(state, params, workspace))
 
     def forces_and_move(self, state: ParticleState, params: Parameters, workspace: Workspace, terrain) -> None:
         """forces, then move_particles, in one kernel (forces_move), particle by particle, writing the moved
@@ -577,10 +616,9 @@ class CupyBackend(Backend):
         age = w.table_age if self.rebuild_every > 1 and w.table_state == id(state) else None
         note_group = age if age is not None and age < DRIFT_GROUPS else -1
         with self.device.context():
-            k("forces_move", state.count, *self._force_inputs(state, params, w), state.acceleration, params.dt,
-              int(terrain is not None), *self._terrain_args_or_placeholders(terrain, state),
-              *params.domain_min, *params.domain_max, -params.wall_restitution, w.spare_position, w.spare_velocity,
-              note_group)
+            k("forces_move", state.count, *self._force_arrays(state, w), state.acceleration,
+              *self._terrain_maps_or_placeholders(terrain, state), w.spare_position, w.spare_velocity,
+              self._step_params(state, params, w, terrain, note_group))
         self._pairs_owner = None  # the particles moved
         if age is not None:
             w.table_age = age + 1
@@ -609,28 +647,30 @@ class CupyBackend(Backend):
     def integrate(self, state: ParticleState, params: Parameters) -> None:
         k, n, x, v = self._moving(state)
         with self.device.context():
-            k("integrate", 3 * n, x, v, state.acceleration, n, params.dt)
+            k("integrate", 3 * n, x, v, state.acceleration, self._step_params(state, params))
 
-    def _terrain_args(self, terrain) -> tuple:
-        """The terrain arguments of the collision kernels (maps, sizes, origin, spacing, axes, -e, 1 - f)."""
+    def _terrain_scalars(self, terrain) -> dict:
+        """The terrain's StepParams fields (map size, origin, spacing, axes, -e, 1 - f), read at upload."""
         entry = self._terrains.get(id(terrain))
         if entry is None or entry[0] is not terrain:
             raise ValueError("collide() was given a terrain that upload_terrain() did not return")
-        return (terrain.heights, terrain.normals, *entry[1])
+        return entry[1]
 
-    def _terrain_args_or_placeholders(self, terrain, state: ParticleState) -> tuple:
-        """The terrain arguments, or without terrain placeholders that the kernels never read (terrain flag 0)."""
+    def _terrain_maps_or_placeholders(self, terrain, state: ParticleState) -> tuple:
+        """The terrain's height and normal maps, or without terrain placeholders that the kernels never read
+        (StepParams.terrain 0)."""
         if terrain is not None:
-            return self._terrain_args(terrain)
-        a = state.acceleration
-        return (a, a, 2, 2, 0.0, 0.0, 1.0, 1.0, 0, 1, 2, 0.0, 1.0)
+            self._terrain_scalars(terrain)  # refuses a terrain that upload_terrain did not return
+            return terrain.heights, terrain.normals
+        return state.acceleration, state.acceleration
 
     def collide(self, state: ParticleState, params: Parameters, terrain) -> None:
         k, n, x, v = self._moving(state)
         with self.device.context():
             if terrain is not None:
-                k("collide_terrain", n, x, v, n, *self._terrain_args(terrain))
-            k("collide_box", n, x, v, n, *params.domain_min, *params.domain_max, -params.wall_restitution)
+                step = self._step_params(state, params, terrain=terrain)  # refuses an unknown terrain first
+                k("collide_terrain", n, x, v, terrain.heights, terrain.normals, step)
+            k("collide_box", n, x, v, self._step_params(state, params))
 
     # --- protocol: many steps -----------------------------------------------------------------------------
 

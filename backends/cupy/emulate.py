@@ -46,7 +46,7 @@ static inline int atomicMax(int* address, int value) { int old = *address; if (v
 static inline float __fdividef(float a, float b) { return a / b; }
 """
 
-C_TYPES = {"T*": "{T}*", "i*": "int*", "T": "{T}", "i": "int"}
+C_TYPES = {"T*": "{T}*", "i*": "int*", "T": "{T}", "i": "int", "P": "StepParams<{T}>"}
 EMULATED_SOURCES = ("neighbours.cu", "sph.cu")  # scan.cu is replaced by NumPy below
 
 
@@ -139,17 +139,26 @@ class EmulatedDevice:
         if callable(function) and not isinstance(function, ctypes._CFuncPtr):
             function(*args)
             return
-        holders = []
+        # args[k] of the wrapper points at the k-th argument's value, as CUDA's kernelParams do.
+        holders, addresses = [], []
         for value in args:
+            if isinstance(value, np.void):
+                # The StepParams struct, by value: its bytes in a copy aligned for its dtype (NumPy aligns).
+                struct = np.array(value)
+                holders.append(struct)
+                addresses.append(struct.ctypes.data)
+                continue
             if isinstance(value, np.ndarray):
-                holders.append(ctypes.c_void_p(value.ctypes.data))
+                holder = ctypes.c_void_p(value.ctypes.data)
             elif isinstance(value, np.int32):
-                holders.append(ctypes.c_int32(int(value)))
+                holder = ctypes.c_int32(int(value))
             elif isinstance(value, np.float32):
-                holders.append(ctypes.c_float(float(value)))
+                holder = ctypes.c_float(float(value))
             else:
-                holders.append(ctypes.c_double(float(value)))
-        pointers = (ctypes.c_void_p * len(holders))(*[ctypes.addressof(h) for h in holders])
+                holder = ctypes.c_double(float(value))
+            holders.append(holder)
+            addresses.append(ctypes.addressof(holder))
+        pointers = (ctypes.c_void_p * len(addresses))(*addresses)
         function(blocks, block, pointers)
 
     def pointer(self, array) -> int:

@@ -3,7 +3,9 @@
 CuPy passes a Python float to a kernel as a double and an int as a 64-bit integer, and checks no dtype or
 size, so a float32 kernel handed a Python float reads garbage. :class:`KernelSet` launches by name against
 ``loader.SIGNATURES``: scalars are cast to the kernel's type (``T`` the state's float type, ``i`` int32,
-range-checked), and arrays must be C-contiguous and of the declared type.
+range-checked), arrays must be C-contiguous and of the declared type, and the step's scalars (``P``) must be
+one NumPy structured scalar of exactly ``loader.step_params_dtype`` (CuPy passes its bytes by value, as the
+kernel's ``StepParams<T>`` argument).
 
 The device itself is behind a small interface (:class:`CupyDevice` here, ``emulate.EmulatedDevice`` for CPU
 tests): array namespace, stream, compile, launch, graph capture, timing marks, memory.
@@ -75,6 +77,13 @@ class KernelSet:
                     raise LaunchError(f"{where}: expected {expected}, got {value.dtype}")
                 if not value.flags.c_contiguous:
                     raise LaunchError(f"{where}: array is not C-contiguous")
+                packed.append(value)
+            elif token == "P":
+                expected = loader.step_params_dtype(self.dtype)
+                if not isinstance(value, np.void) or value.dtype != expected:
+                    got = value.dtype if isinstance(value, np.void) else type(value).__name__
+                    raise LaunchError(f"{where}: expected StepParams of {self.dtype} ({expected.itemsize} bytes), "
+                                      f"got {got}")
                 packed.append(value)
             elif token == "i":
                 integer = int(value)

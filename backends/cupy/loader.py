@@ -7,39 +7,30 @@ that header's text (once per program), and compiled by NVRTC on first use, once 
 smoothing kernel, with the templated names given as ``name_expressions``.
 
 :data:`SIGNATURES` states the parameter list of every kernel in the tokens of :mod:`.launch`
-("T*" an array of the float type, "i*" an int32 array, "T" a float scalar, "i" an int32 scalar). CuPy checks
-no kernel argument, so every launch goes through :class:`.launch.KernelSet`, which casts and checks against
-this table; a CPU test (tests/test_gpu_parity.py) parses the ``.cu`` files and checks that the table matches
-them.
+("T*" an array of the float type, "i*" an int32 array, "T" a float scalar, "i" an int32 scalar, "P" the
+step's scalars as one ``StepParams<T>`` struct passed by value). CuPy checks no kernel argument, so every
+launch goes through :class:`.launch.KernelSet`, which casts and checks against this table; a CPU test
+(tests/test_gpu_parity.py) parses the ``.cu`` files and checks that the table matches them.
+
+:func:`step_params_dtype` is the one host-side description of ``StepParams`` (sph.cu): it is parsed from the
+struct's definition into a NumPy structured type laid out by C's rules (``align=True``), and
+:func:`layout_checks` adds ``static_assert`` checks on its size, alignment and every field's offset to the
+compiled program, so NVRTC and the emulation's g++ both refuse a program whose layout differs from the
+host's.
 """
 
 from __future__ import annotations
 
+import functools
 import re
 from importlib import resources
 
 import numpy as np
 
-# The seven scalars of GRID_PARAMS(T) in cells.cuh: origin x, y, z (m), cell size (m), nx, ny, nz (the
-# domain's grid, which the boundary's static table uses). The fluid's grid is a "T*" array of the same seven
-# values in device memory (cells.cuh load_grid), written by fit_grid every step.
-GRID = ("T", "T", "T", "T", "i", "i", "i")
-
-# The boundary particles' arguments of the SPH kernels: positions (B, 3) and Psi (B,) sorted by cell, their
-# cell table (C + 1,), and the flag that they exist (else the arrays are one-element placeholders).
-BOUNDARY = ("T*", "T*", "i*", "i")
-
-# sph.cu FORCE_PARAMS: the inputs of the force sum (positions, velocities, densities, pressures, the cell
-# table, N, the fluid's grid, the domain's grid, R, R^2, m, mu m, gravity, the
-# pressure form, the boundary, the pair list, its count per particle and the flag that it is current, the
-# table's drift and how many steps ago it was built: cells.cuh table_drift).
-FORCE_INPUTS = ("T*", "T*", "T*", "T*", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "T", "T", "i",
-                *BOUNDARY, "i*", "i*", "i", "i*", "i")
-
-# sph.cu TERRAIN_PARAMS (height and normal maps, their size, origin and spacing along the two horizontal axes,
-# the three axes, -e and 1 - f) and WALL_PARAMS (the domain box and -e of its walls).
-TERRAIN = ("T*", "T*", "i", "i", "T", "T", "T", "T", "i", "i", "i", "T", "T")
-WALLS = ("T", "T", "T", "T", "T", "T", "T")
+# sph.cu FORCE_PARAMS: the arrays of the force sum (positions, velocities, densities, pressures, the cell
+# table, the fluid's grid, the boundary particles' positions, Psi and cell table, the pair list, its count
+# per particle, the table's drift: cells.cuh table_drift).
+FORCE_ARRAYS = ("T*", "T*", "T*", "T*", "i*", "T*", "T*", "T*", "i*", "i*", "i*", "i*")
 
 # Kernel name -> (source file, template parameters, parameter tokens).
 SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
@@ -54,14 +45,13 @@ SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "scan_tile_sums": ("scan.cu", (), ("i*", "i", "i*", "i*")),
     "scan_tile_offsets": ("scan.cu", (), ("i*", "i", "i*")),
     "scan_tiles": ("scan.cu", (), ("i*", "i", "i*", "i*", "i*")),
-    "density_pressure": ("sph.cu", ("T", "K"),
-                         ("T*", "i*", "i", "T*", *GRID, "T", "T", "T", "T", "T", "i", *BOUNDARY, "T*", "T*",
-                          "i*", "i*", "i*", "i")),
-    "forces": ("sph.cu", ("T", "K"), (*FORCE_INPUTS, "T*")),
-    "forces_move": ("sph.cu", ("T", "K"), (*FORCE_INPUTS, "T*", "T", "i", *TERRAIN, *WALLS, "T*", "T*", "i")),
-    "integrate": ("sph.cu", ("T",), ("T*", "T*", "T*", "i", "T")),
-    "collide_box": ("sph.cu", ("T",), ("T*", "T*", "i", *WALLS)),
-    "collide_terrain": ("sph.cu", ("T",), ("T*", "T*", "i", *TERRAIN)),
+    "density_pressure": ("sph.cu", ("T", "K"), ("T*", "i*", "T*", "T*", "T*", "i*", "T*", "T*", "i*", "i*", "i*",
+                                                "P")),
+    "forces": ("sph.cu", ("T", "K"), (*FORCE_ARRAYS, "T*", "P")),
+    "forces_move": ("sph.cu", ("T", "K"), (*FORCE_ARRAYS, "T*", "T*", "T*", "T*", "T*", "P")),
+    "integrate": ("sph.cu", ("T",), ("T*", "T*", "T*", "P")),
+    "collide_box": ("sph.cu", ("T",), ("T*", "T*", "P")),
+    "collide_terrain": ("sph.cu", ("T",), ("T*", "T*", "T*", "T*", "P")),
 }
 
 SOURCES = ("neighbours.cu", "sph.cu", "scan.cu")
@@ -103,7 +93,8 @@ def program_text(sources=SOURCES, defines: dict | None = None) -> str:
 
         return _INCLUDE.sub(replace, text.replace("#pragma once", ""))
 
-    return defines_text(defines) + "\n".join(f"// ---- {name}\n" + expand(read_source(name)) for name in sources)
+    text = "\n".join(f"// ---- {name}\n" + expand(read_source(name)) for name in sources)
+    return defines_text(defines) + text + (layout_checks() if "sph.cu" in sources else "")
 
 
 def name_expression(kernel: str, dtype, kernel_id: int) -> str:
@@ -115,3 +106,64 @@ def name_expression(kernel: str, dtype, kernel_id: int) -> str:
 
 def all_name_expressions(dtype, kernel_id: int, kernels=None) -> list[str]:
     return [name_expression(k, dtype, kernel_id) for k in (kernels or SIGNATURES)]
+
+
+# --- StepParams: the step's scalars, one struct ---------------------------------------------------------------
+
+STEP_PARAMS = "StepParams"
+_FIELD_TYPES = {"int": lambda dtype: np.dtype(np.int32), "T": np.dtype}
+
+
+def _struct_fields(name: str) -> list[tuple[str, str, int]]:
+    """(C type, field name, element count or 0 for a scalar) of ``template <typename T> struct name`` in
+    sph.cu or cells.cuh, in order; comments are ignored."""
+    for source in ("sph.cu", "cells.cuh"):
+        match = re.search(r"template <typename T>\s*struct " + name + r"\s*\{(.*?)\};", read_source(source), re.DOTALL)
+        if match:
+            break
+    else:
+        raise KeyError(f"struct {name} not found in the kernel sources")
+    fields = []
+    for declaration in re.sub(r"//[^\n]*", "", match.group(1)).split(";"):
+        declaration = declaration.strip()
+        if not declaration:
+            continue
+        ctype, names = re.match(r"([\w<>]+)\s+(.*)", declaration, re.DOTALL).groups()
+        for field in names.split(","):
+            field_name, count = re.fullmatch(r"\s*(\w+)\s*(?:\[(\d+)\])?\s*", field).groups()
+            fields.append((ctype, field_name, int(count or 0)))
+    return fields
+
+
+def _struct_dtype(name: str, dtype) -> np.dtype:
+    names, formats = [], []
+    for ctype, field, count in _struct_fields(name):
+        if ctype in _FIELD_TYPES:
+            base = _FIELD_TYPES[ctype](dtype)
+        else:
+            base = _struct_dtype(re.fullmatch(r"(\w+)<T>", ctype).group(1), dtype)  # a nested struct
+        names.append(field)
+        formats.append((base, (count,)) if count else base)
+    return np.dtype({"names": names, "formats": formats}, align=True)
+
+
+@functools.cache
+def step_params_dtype(dtype) -> np.dtype:
+    """The NumPy structured type of ``StepParams<T>`` for float type ``dtype``, laid out as C lays out the
+    struct (``align=True``: each field at a multiple of its alignment, the size a multiple of the largest)."""
+    return _struct_dtype(STEP_PARAMS, np.dtype(dtype))
+
+
+def layout_checks() -> str:
+    """``static_assert`` checks that ``StepParams<float>`` and ``StepParams<double>`` have the size, alignment and
+    field offsets of :func:`step_params_dtype`: the compiler refuses a host and device layout that differ."""
+    lines = ["\n// ---- StepParams layout as the host packs it (loader.layout_checks)\n"]
+    for dtype, ctype in CTYPES.items():
+        layout = step_params_dtype(dtype)
+        struct = f"{STEP_PARAMS}<{ctype}>"
+        lines.append(f'static_assert(sizeof({struct}) == {layout.itemsize}, "{struct} size");\n')
+        lines.append(f'static_assert(alignof({struct}) == {layout.alignment}, "{struct} alignment");\n')
+        for field in layout.names:
+            offset = layout.fields[field][1]
+            lines.append(f'static_assert(SPH_OFFSETOF({struct}, {field}) == {offset}, "{struct}::{field}");\n')
+    return "".join(lines)

@@ -18,12 +18,6 @@ struct GridSpec {
     int nx, ny, nz;                  // cells along each axis
 };
 
-// Kernels take a grid fixed for the whole run (the domain's, which the boundary particles' static table
-// uses) as seven scalars and rebuild it.
-#define GRID_PARAMS(T) T grid_origin_x, T grid_origin_y, T grid_origin_z, T grid_cell_size, int grid_nx, \
-    int grid_ny, int grid_nz
-#define GRID_SPEC {grid_origin_x, grid_origin_y, grid_origin_z, grid_cell_size, grid_nx, grid_ny, grid_nz}
-
 // The fluid's grid is read from device memory, where fit_grid (neighbours.cu) writes it every step: 7 values
 // of the state's float type, origin x, y, z (m), cell size (m),
 // nx, ny, nz (whole numbers, at most 2^24 each, so exact in float32).

@@ -98,3 +98,12 @@ SPH_INLINE T sph_min(T a, T b) { return a < b ? a : b; }
 
 // Index of the thread over a 1-D launch.
 #define SPH_THREAD_INDEX (static_cast<long long>(blockIdx.x) * blockDim.x + threadIdx.x)
+
+// A field's byte offset in a struct as a constant expression, for the host-layout checks that
+// backends/cupy/loader.py layout_checks appends: NVRTC has no <cstddef> and no __builtin_offsetof, but its
+// front end's __INTADDR__ folds the classic null-pointer form to a constant.
+#if defined(__CUDACC_RTC__)
+#define SPH_OFFSETOF(type, field) __INTADDR__(&((type*)0)->field)
+#else
+#define SPH_OFFSETOF(type, field) __builtin_offsetof(type, field)
+#endif

@@ -34,19 +34,51 @@
 #define SPH_FORCES_BOUNDS
 #endif
 
+// The step's scalars, one block passed by value to every SPH kernel (it lives in the kernel's parameter space,
+// as separate scalar arguments would). backends/cupy/loader.py reads this definition to build the matching
+// NumPy structured type (the host fills each field by name, backend.py _step_params) and asserts its layout
+// in the compiled program; a new scalar is one field here, its value there and its use.
+template <typename T>
+struct StepParams {
+    int n;                      // fluid particles
+    GridSpec<T> domain_grid;    // the domain's grid, over which the boundary's static table is built
+    T support_radius, radius2;  // R (m), R^2 (m^2): the neighbour search's reach
+    T mass;                     // m (kg)
+    T stiffness, rest_density;  // k (Pa m^3 / kg), rho0 (kg / m^3) of P = k (rho - rho0)
+    T viscosity_mass;           // mu m
+    T gravity[3];               // g (m / s^2)
+    T dt;                       // s
+    int clamp;                  // 1: P = max(0, k (rho - rho0))
+    int monaghan;               // the pressure form: 1 Monaghan's, 0 Mueller's
+    int boundary;               // 1: boundary particles exist (else their arrays are placeholders)
+    int use_pairs;              // 1: this step's density pass listed the pairs of these rows and positions
+    int drift_groups;           // the fluid's table was built that many steps ago (cells.cuh table_drift)
+    int note_group;             // forces_move: the drift group this step's displacement goes to, -1 none
+    int terrain;                // forces_move: 1 to meet the terrain
+    // The terrain's height map (ny, nx) and normal map: their size, origin and pixel spacing along the two
+    // horizontal axes (axis_a, axis_b; axis_up vertical), -e and 1 - f.
+    int terrain_nx, terrain_ny;
+    T origin_a, origin_b, spacing_a, spacing_b;
+    int axis_a, axis_b, axis_up;
+    T terrain_minus_e, terrain_keep;
+    T lower[3], upper[3];       // the domain box (m)
+    T minus_e_walls;            // -e of its walls
+};
+
 template <typename T, int K>
 __global__ void SPH_DENSITY_BOUNDS density_pressure(
-        const T* SPH_RESTRICT pos, const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box,
-        GRID_PARAMS(T), T support_radius, T radius2, T mass, T stiffness,
-        T rest_density, int clamp, const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi,
-        const int* SPH_RESTRICT bstart, int boundary, T* SPH_RESTRICT density, T* SPH_RESTRICT pressure,
-        int* SPH_RESTRICT pairs, int* SPH_RESTRICT pair_count, int* SPH_RESTRICT drift, int drift_groups) {
+        const T* SPH_RESTRICT pos, const int* SPH_RESTRICT start, const T* SPH_RESTRICT grid_box,
+        const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi, const int* SPH_RESTRICT bstart,
+        T* SPH_RESTRICT density, T* SPH_RESTRICT pressure, int* SPH_RESTRICT pairs, int* SPH_RESTRICT pair_count,
+        int* SPH_RESTRICT drift, StepParams<T> step) {
     const long long i = SPH_THREAD_INDEX;
+    const int n = step.n;
+    const T support_radius = step.support_radius, radius2 = step.radius2;
     // The table was built drift_groups steps ago (0: this step): the walk reaches that much farther.
-    const T margin = table_drift<1, T>(drift, drift_groups, support_radius);
+    const T margin = table_drift<1, T>(drift, step.drift_groups, support_radius);
     if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
-    const GridSpec<T> domain_grid = GRID_SPEC;     // the boundary's static table
+    const GridSpec<T> domain_grid = step.domain_grid;  // the boundary's static table
     T sum = T(0);
     const T xi = pos[3 * i], yi = pos[3 * i + 1], zi = pos[3 * i + 2];
 #if SPH_PAIR_CAPACITY > 0
@@ -63,8 +95,8 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
 #if SPH_PAIR_CAPACITY > 0
     pair_count[i] = finish_pairs(noted);
 #endif
-    T rho = mass * sum;
-    if (boundary) {
+    T rho = step.mass * sum;
+    if (step.boundary) {
         // The boundary's particles are sorted by cell once, with their own table over the domain's grid.
         T boundary_sum = T(0);
         auto add_boundary = [&](int b, T, T, T, T r2) {
@@ -74,36 +106,33 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
         rho += boundary_sum;
     }
     density[i] = rho;
-    const T p = stiffness * (rho - rest_density);
-    pressure[i] = clamp && p < T(0) ? T(0) : p;
+    const T p = step.stiffness * (rho - step.rest_density);
+    pressure[i] = step.clamp && p < T(0) ? T(0) : p;
 }
 
-// The inputs of the force sum, as forces and forces_move take them: the fluid's positions, velocities,
-// densities and pressures (rows in cell order), its cell table and grid, the
-// boundary particles', and this step's pair list (use_pairs: the host knows that density_pressure ran on
-// these rows and positions and no stage has moved them since), and the drift of the table's positions since it
-// was built (drift_groups steps ago; cells.cuh table_drift), which walks without the list need.
+// The arrays of the force sum, as forces and forces_move take them: the fluid's positions, velocities,
+// densities and pressures (rows in cell order), its cell table and grid, the boundary particles', and this
+// step's pair list (step.use_pairs: the host knows that density_pressure ran on these rows and positions and
+// no stage has moved them since), and the drift of the table's positions since it was built
+// (step.drift_groups steps ago; cells.cuh table_drift), which walks without the list need.
 #define FORCE_PARAMS(T) const T* SPH_RESTRICT pos, const T* SPH_RESTRICT vel, const T* SPH_RESTRICT density, \
-    const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT start, int n, const T* SPH_RESTRICT grid_box, \
-    GRID_PARAMS(T), T support_radius, T radius2, T mass, T viscosity_mass, \
-    T gravity_x, T gravity_y, T gravity_z, int monaghan, const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi, \
-    const int* SPH_RESTRICT bstart, int boundary, const int* SPH_RESTRICT pairs, const int* SPH_RESTRICT pair_count, \
-    int use_pairs, int* SPH_RESTRICT drift, int drift_groups
-#define FORCE_ARGS pos, vel, density, pressure, start, n, grid_box, grid_origin_x, grid_origin_y, \
-    grid_origin_z, grid_cell_size, grid_nx, grid_ny, grid_nz, support_radius, radius2, mass, viscosity_mass, \
-    gravity_x, gravity_y, gravity_z, monaghan, bpos, bpsi, bstart, boundary, pairs, pair_count, use_pairs, drift, \
-    drift_groups
+    const T* SPH_RESTRICT pressure, const int* SPH_RESTRICT start, const T* SPH_RESTRICT grid_box, \
+    const T* SPH_RESTRICT bpos, const T* SPH_RESTRICT bpsi, const int* SPH_RESTRICT bstart, \
+    const int* SPH_RESTRICT pairs, const int* SPH_RESTRICT pair_count, int* SPH_RESTRICT drift
+#define FORCE_ARGS pos, vel, density, pressure, start, grid_box, bpos, bpsi, bstart, pairs, pair_count, drift
 
 // a = the acceleration (6) of particle row i, gravity included.
 template <typename T, int K>
-SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), long long i, T a[3]) {
+SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step, long long i, T a[3]) {
     const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
-    const GridSpec<T> domain_grid = GRID_SPEC;     // the boundary's static table
+    const GridSpec<T> domain_grid = step.domain_grid;  // the boundary's static table
+    const int monaghan = step.monaghan;
+    const T support_radius = step.support_radius, radius2 = step.radius2, viscosity_mass = step.viscosity_mass;
     const T vxi = vel[3 * i], vyi = vel[3 * i + 1], vzi = vel[3 * i + 2];
     const T rho_i = density[i];
     const T p_i = pressure[i];
     const T xi = pos[3 * i], yi = pos[3 * i + 1], zi = pos[3 * i + 2];
-    const T minus_mass = -mass;
+    const T minus_mass = -step.mass;
 #if SPH_FAST_MATH
     const T inverse_rho_i = sph_div(T(1), rho_i);
     const T p_over_rho2_i = p_i * inverse_rho_i * inverse_rho_i;  // Monaghan's P_i / rho_i^2
@@ -147,19 +176,19 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), long long i, T a[3]) {
 #if SPH_PAIR_CAPACITY > 0
     // The list of this step's density pass (use_pairs), unless it overflowed: then the walk, as without a
     // list.
-    const int listed = use_pairs ? pair_count[i] : SPH_PAIR_OVERFLOW;
+    const int listed = step.use_pairs ? pair_count[i] : SPH_PAIR_OVERFLOW;
     if (listed != SPH_PAIR_OVERFLOW) {
-        for_each_listed_neighbour(pos, pairs, listed, n, i, xi, yi, zi, add);
+        for_each_listed_neighbour(pos, pairs, listed, step.n, i, xi, yi, zi, add);
     } else {
         // The walk, over a table built drift_groups steps ago: the margin of how far its particles moved.
-        const T margin = table_drift<0, T>(drift, drift_groups, support_radius);
+        const T margin = table_drift<0, T>(drift, step.drift_groups, support_radius);
         for_each_neighbour_pruned(pos, start, grid, xi, yi, zi, radius2, margin, add);
     }
 #else
-    const T margin = table_drift<0, T>(drift, drift_groups, support_radius);
+    const T margin = table_drift<0, T>(drift, step.drift_groups, support_radius);
     for_each_neighbour_pruned(pos, start, grid, xi, yi, zi, radius2, margin, add);
 #endif
-    if (boundary) {
+    if (step.boundary) {
         // Akinci's boundary pressure force at the fluid particle's own P_i / rho_i^2; no viscosity.
         T bx = T(0), by = T(0), bz = T(0);
         auto add_boundary = [&](int b, T dx, T dy, T dz, T r2) {
@@ -173,50 +202,42 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), long long i, T a[3]) {
         ay -= p_over_rho2_i * by;
         az -= p_over_rho2_i * bz;
     }
-    a[0] = ax + gravity_x;
-    a[1] = ay + gravity_y;
-    a[2] = az + gravity_z;
+    a[0] = ax + step.gravity[0];
+    a[1] = ay + step.gravity[1];
+    a[2] = az + step.gravity[2];
 }
 
 template <typename T, int K>
-__global__ void SPH_FORCES_BOUNDS forces(FORCE_PARAMS(T), T* SPH_RESTRICT acceleration) {
+__global__ void SPH_FORCES_BOUNDS forces(FORCE_PARAMS(T), T* SPH_RESTRICT acceleration,
+                                         StepParams<T> step) {
     const long long i = SPH_THREAD_INDEX;
-    if (i >= n) return;
+    if (i >= step.n) return;
     T a[3];
-    particle_acceleration<T, K>(FORCE_ARGS, i, a);
+    particle_acceleration<T, K>(FORCE_ARGS, step, i, a);
 #pragma unroll
     for (int c = 0; c < 3; ++c) acceleration[3 * i + c] = a[c];
 }
 
 // Semi-implicit Euler: the new velocity moves the particle.
 template <typename T>
-__global__ void integrate(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH_RESTRICT acceleration, int n,
-                          T dt) {
+__global__ void integrate(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH_RESTRICT acceleration,
+                          StepParams<T> step) {
     // One thread per component (3 n threads).
     const long long k = SPH_THREAD_INDEX;
-    if (k >= 3LL * n) return;
+    const T dt = step.dt;
+    if (k >= 3LL * step.n) return;
     const T v = vel[k] + dt * acceleration[k];
     vel[k] = v;
     pos[k] = pos[k] + dt * v;
 }
 
-// The terrain's and the walls' scalars as the collision kernels take them (as GRID_PARAMS in cells.cuh):
-// the height map (ny, nx) and the normal map (ny, nx, 3) in world axes, their size, the map's origin and pixel
-// spacing along its two horizontal axes (axis_a, axis_b; axis_up vertical), -e and 1 - f of the terrain; the
-// domain box and -e of its walls.
-#define TERRAIN_PARAMS(T) const T* SPH_RESTRICT heights, const T* SPH_RESTRICT normals, int nx, int ny, \
-    T origin_a, T origin_b, T spacing_a, T spacing_b, int axis_a, int axis_b, int axis_up, T minus_e, T keep
-#define TERRAIN_ARGS heights, normals, nx, ny, origin_a, origin_b, spacing_a, spacing_b, axis_a, axis_b, axis_up, \
-    minus_e, keep
-#define WALL_PARAMS(T) T lower_x, T lower_y, T lower_z, T upper_x, T upper_y, T upper_z, T minus_e_walls
-#define WALL_ARGS lower_x, lower_y, lower_z, upper_x, upper_y, upper_z, minus_e_walls
-
-// Walls of the domain box, axis by axis, for particle i: a particle past a wall moving outwards has
-// v <- -e v; then x is clamped into [lower, upper]. minus_e_walls = -e.
+// Walls of the domain box (step.lower, step.upper), axis by axis, for particle i: a particle past a wall
+// moving outwards has v <- -e v; then x is clamped into [lower, upper]. step.minus_e_walls = -e.
 template <typename T>
-SPH_INLINE void box_walls(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long i, WALL_PARAMS(T)) {
-    const T lower[3] = {lower_x, lower_y, lower_z};
-    const T upper[3] = {upper_x, upper_y, upper_z};
+SPH_INLINE void box_walls(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long i, const StepParams<T>& step) {
+    const T* lower = step.lower;
+    const T* upper = step.upper;
+    const T minus_e_walls = step.minus_e_walls;
 #pragma unroll
     for (int a = 0; a < 3; ++a) {
         const T x = pos[3 * i + a];
@@ -230,10 +251,10 @@ SPH_INLINE void box_walls(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long i,
 }
 
 template <typename T>
-__global__ void collide_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, WALL_PARAMS(T)) {
+__global__ void collide_box(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, StepParams<T> step) {
     const long long i = SPH_THREAD_INDEX;
-    if (i >= n) return;
-    box_walls(pos, vel, i, WALL_ARGS);
+    if (i >= step.n) return;
+    box_walls(pos, vel, i, step);
 }
 
 // Lower pixel index and fraction along one map axis, as sph.terrain._cell: f = clip((x - o) / s, 0, n - 1),
@@ -250,13 +271,17 @@ SPH_INLINE int terrain_cell(T x, T origin, T spacing, int count, T* fraction) {
 // sph/terrain.py collide_with_terrain, particle by particle: sample the height h and the unit normal n
 // bilinearly at the particle's horizontal position; if it is below (x_up < h): x_up = h, v_n = v.n,
 // v_t = v - v_n n, v_n = -e v_n if v_n < 0, v = (1 - f) v_t + v_n n. heights (ny, nx), normals (ny, nx, 3)
-// in world axes; axis_a, axis_b the horizontal axes (increasing), axis_up the vertical one.
+// in world axes; axis_a, axis_b the horizontal axes (increasing), axis_up the vertical one; the map's other
+// scalars are step's terrain_* fields.
 // A NaN coordinate is clamped like any other (NaN compares false); the health check reports it.
 template <typename T>
-SPH_INLINE void terrain_contact(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long long p, TERRAIN_PARAMS(T)) {
+SPH_INLINE void terrain_contact(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH_RESTRICT heights,
+                                const T* SPH_RESTRICT normals, long long p, const StepParams<T>& step) {
+    const int nx = step.terrain_nx, ny = step.terrain_ny;
+    const int axis_a = step.axis_a, axis_b = step.axis_b, axis_up = step.axis_up;
     T t, s;
-    const int i = terrain_cell(pos[3 * p + axis_a], origin_a, spacing_a, nx, &t);
-    const int j = terrain_cell(pos[3 * p + axis_b], origin_b, spacing_b, ny, &s);
+    const int i = terrain_cell(pos[3 * p + axis_a], step.origin_a, step.spacing_a, nx, &t);
+    const int j = terrain_cell(pos[3 * p + axis_b], step.origin_b, step.spacing_b, ny, &s);
     const long long k00 = static_cast<long long>(j) * nx + i;
     const long long k10 = k00 + 1, k01 = k00 + nx, k11 = k00 + nx + 1;
     const T w00 = (T(1) - t) * (T(1) - s), w10 = t * (T(1) - s), w01 = (T(1) - t) * s, w11 = t * s;
@@ -277,37 +302,40 @@ SPH_INLINE void terrain_contact(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, long l
     T tangential[3];
 #pragma unroll
     for (int c = 0; c < 3; ++c) tangential[c] = v[c] - v_n * normal[c];
-    if (v_n < T(0)) v_n = minus_e * v_n;
+    if (v_n < T(0)) v_n = step.terrain_minus_e * v_n;
 #pragma unroll
-    for (int c = 0; c < 3; ++c) vel[3 * p + c] = keep * tangential[c] + v_n * normal[c];
+    for (int c = 0; c < 3; ++c) vel[3 * p + c] = step.terrain_keep * tangential[c] + v_n * normal[c];
 }
 
 template <typename T>
-__global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, int n, TERRAIN_PARAMS(T)) {
+__global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH_RESTRICT heights,
+                                const T* SPH_RESTRICT normals, StepParams<T> step) {
     const long long p = SPH_THREAD_INDEX;
-    if (p >= n) return;
-    terrain_contact(pos, vel, p, TERRAIN_ARGS);
+    if (p >= step.n) return;
+    terrain_contact(pos, vel, heights, normals, p, step);
 }
 
-// forces, integrate, collide_terrain (terrain = 1) and collide_box in one pass, the step's last stage: each
+// forces, integrate, collide_terrain (step.terrain = 1) and collide_box in one pass, the step's last stage: each
 // thread sums its particle's acceleration as forces does (and stores it, for the output), moves the particle
 // by semi-implicit Euler with integrate's arithmetic and meets the terrain and the walls as the collide
 // kernels do. The neighbours' positions and velocities are still being read by other threads, so the moved
 // particle goes to the second set of buffers (pos_out, vel_out), which the host then makes the state's. One
 // launch and one pass over the particles instead of four.
-// note_group >= 0 (rebuild_every): the step is the note_group-th since the fluid's cell table was built, and a
+// step.note_group >= 0 (rebuild_every): the step is the note_group-th since the fluid's cell table was built, and a
 // later walk may use that table: the largest distance a particle moved goes to that group of `drift`
 // (cells.cuh note_drift). -1: no table kept, nothing is noted.
 template <typename T, int K>
-__global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT acceleration, T dt, int terrain,
-                                              TERRAIN_PARAMS(T), WALL_PARAMS(T), T* SPH_RESTRICT pos_out,
-                                              T* SPH_RESTRICT vel_out, int note_group) {
+__global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT acceleration,
+                                              const T* SPH_RESTRICT heights, const T* SPH_RESTRICT normals,
+                                              T* SPH_RESTRICT pos_out, T* SPH_RESTRICT vel_out, StepParams<T> step) {
     const long long i = SPH_THREAD_INDEX;
+    const T dt = step.dt;
+    const int note_group = step.note_group;
     float moved = 0.0f;  // m, |x_new - x_old| of this thread's particle when note_group >= 0
     // Every thread of a warp takes part in the drift's reduction: none returns early.
-    if (i < n) {
+    if (i < step.n) {
         T a[3];
-        particle_acceleration<T, K>(FORCE_ARGS, i, a);
+        particle_acceleration<T, K>(FORCE_ARGS, step, i, a);
 #pragma unroll
         for (int c = 0; c < 3; ++c) {
             acceleration[3 * i + c] = a[c];
@@ -315,10 +343,10 @@ __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT a
             vel_out[3 * i + c] = v;
             pos_out[3 * i + c] = pos[3 * i + c] + dt * v;
         }
-        if (terrain) {
-            terrain_contact(pos_out, vel_out, i, TERRAIN_ARGS);
+        if (step.terrain) {
+            terrain_contact(pos_out, vel_out, heights, normals, i, step);
         }
-        box_walls(pos_out, vel_out, i, WALL_ARGS);
+        box_walls(pos_out, vel_out, i, step);
         if (SPH_KEEP_TABLE && note_group >= 0) {
             const T dx = pos_out[3 * i] - pos[3 * i];
             const T dy = pos_out[3 * i + 1] - pos[3 * i + 1];
