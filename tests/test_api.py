@@ -95,3 +95,23 @@ def test_compare_backends_sets_two_backends_side_by_side(small_case):
     report = sph.compare_backends(small_case, reference="numpy", test="numpy", steps=2, dtype="float64")
     assert report.passed
     assert report.rows and all(row.rel_l2 == 0.0 and row.rel_max == 0.0 for row in report.rows)
+
+
+@pytest.mark.gpu
+def test_on_the_gpu_the_arrays_are_cupy_arrays_and_travel_by_dlpack(gpu, small_case):
+    """On the CuPy backend the state's arrays are device arrays: written from another array through DLPack,
+    exported without a copy, and stepped like the NumPy run within the bounds of sph compare."""
+    import cupy
+
+    sim = sph.Simulation(small_case, backend="cupy")
+    velocity = sim.array("velocity")
+    assert isinstance(velocity, cupy.ndarray)
+    shared = cupy.from_dlpack(velocity)                       # the same memory, another owner
+    assert shared.data.ptr == velocity.data.ptr
+    sim.set_array("velocity", cupy.from_dlpack(cupy.full(velocity.shape, 0.25, dtype=velocity.dtype)))
+    assert float(velocity[:, 0].min()) == 0.25
+    sim.advance(4)
+    reference = sph.Simulation(small_case, backend="numpy", dtype="float32")
+    reference.set_array("velocity", np.full((reference.count, 3), 0.25))
+    reference.advance(4)
+    np.testing.assert_allclose(sim.host_state().position, reference.host_state().position, rtol=0, atol=1e-5)
