@@ -16,7 +16,8 @@ from pathlib import Path
 
 from backends import get_backend
 
-from ..compare import compare_case, format_report
+from .. import api
+from ..compare import format_report
 from ..config import load_case
 from ..errors import SphError
 
@@ -57,7 +58,7 @@ def main(args) -> int:
     case = load_case(args.case)
     test = _backend(args.test, args)
     reference = _backend(args.reference, args)
-    report = compare_case(case, test, reference, steps=args.steps)
+    report = api.compare_backends(case, reference=reference, test=test, steps=args.steps)
     print(format_report(report))
     if args.json is not None:
         args.json.write_text(json.dumps(report.as_dict(), indent=2) + "\n")
