@@ -68,7 +68,8 @@ class Simulation:
 
     @property
     def xp(self):
-        """The array namespace of the state (numpy or cupy)."""
+        """The array namespace of the state: NumPy or CuPy (the reference backends: array_api_compat's wrapper of
+        them, which takes the same calls)."""
         return self.backend.xp
 
     @property

@@ -95,7 +95,7 @@ class Parameters:
     domain_min: tuple[float, float, float]  # m
     domain_max: tuple[float, float, float]  # m
     wall_restitution: float     # fraction of normal speed kept at the walls
-    pressure_force: str = "monaghan"        # "monaghan" or "muller" (see backends/numpy_ref.py forces)
+    pressure_force: str = "monaghan"        # "monaghan" or "muller" (sph/physics.py pressure_term)
     clamp_negative_pressure: bool = True    # P = max(0, k (rho - rho0)) when True
 
     @classmethod

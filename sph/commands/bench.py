@@ -11,14 +11,14 @@ import json
 import sys
 from pathlib import Path
 
-from backends import get_backend
+from backends import NAMES, get_backend
 
 from ..bench import DEFAULT_COUNTS, format_table, parse_counts, plot, run_bench
 from ..errors import SphError
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--backend", choices=("auto", "cupy", "numpy"), default="auto",
+    parser.add_argument("--backend", choices=NAMES, default="auto",
                         help="backend to measure (default: auto, the GPU where one works)")
     parser.add_argument("--dtype", choices=("float32", "float64"), default=None,
                         help="floating type (default: float32 on the GPU, float64 on NumPy)")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from backends import get_backend
+from backends import NAMES, get_backend
 
 from .. import api
 from ..errors import SphError
@@ -18,7 +18,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR",
                         help="continue the run in RUN_DIR from its last checkpoint, to the end it was given "
                              "(or to --steps/--t-end, counted from the start of the run)")
-    parser.add_argument("--backend", choices=("auto", "numpy", "cupy"), default=None,
+    parser.add_argument("--backend", choices=NAMES, default=None,
                         help="where to run (default: auto, the GPU where CuPy and a GPU work, else NumPy; "
                              "with --resume, the backend the run was started on)")
     parser.add_argument("--dtype", choices=("float32", "float64"), default=None,

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from backends import NAMES
+
 from ..errors import SphError
 
 
@@ -57,7 +59,7 @@ def add_arguments(parser) -> None:
     variant.add_argument("case", type=Path, help="the case file (TOML)")
     variant.add_argument("--set", dest="settings", required=True, action="append", metavar="SECTION.KEY=VALUE",
                          help="a key of the case set to a TOML value (a bare word is a string); may repeat")
-    variant.add_argument("--backend", choices=("auto", "numpy", "cupy"), default="auto")
+    variant.add_argument("--backend", choices=NAMES, default="auto")
     variant.add_argument("--dtype", choices=("float32", "float64"), default=None)
     variant.add_argument("--out", type=Path, required=True, help="output folder")
     variant.add_argument("--t-end", type=float, default=None, help="simulated end time in s")
