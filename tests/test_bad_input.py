@@ -8,6 +8,7 @@ nothing should be. A few go through a real ``python -m sph`` process, and ``--de
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -248,3 +249,41 @@ def test_real_command_prints_one_line_and_debug_shows_the_traceback(tmp_path):
     assert debug.returncode == 1 and "Traceback" in debug.stderr and "CaseError" in debug.stderr
     with pytest.raises(CaseError):
         cli.main(["run", str(case), "--debug"])
+
+
+def test_sph_run_set_overrides_keys_and_records_them_for_resume(tmp_path, capsys):
+    """`sph run CASE --set KEY=VALUE` changes the case as run, and the run folder's case.toml says so: the
+    resumed run continues the changed case."""
+    import tomllib
+
+    from sph import cli
+    from sph.run import load_resume
+
+    case = Path(__file__).resolve().parents[1] / "cases" / "sphere_in_box.toml"
+    run = tmp_path / "run"
+    code = cli.main(["run", str(case), "--backend", "numpy", "--out", str(run), "--no-progress",
+                     "--set", "time.end=0.004", "--set", "fluid.viscosity=0.5", "--set", "case.name=tweaked",
+                     "--set", "fluid.gravity=[0.0, 0.0, -5.0]"])
+    assert code == 0, capsys.readouterr().err
+    recorded = tomllib.loads((run / "case.toml").read_text())
+    assert recorded["fluid"]["viscosity"] == 0.5 and recorded["fluid"]["gravity"] == [0.0, 0.0, -5.0]
+    assert recorded["case"]["name"] == "tweaked" and recorded["time"]["end"] == 0.004
+    resumed, checkpoint = load_resume(run)
+    assert (resumed.fluid.viscosity, resumed.fluid.gravity, checkpoint.step) == (0.5, (0.0, 0.0, -5.0), 8)
+
+
+@pytest.mark.parametrize("item, message", [
+    ("time.end", r"--set time\.end: expected KEY=VALUE"),
+    ("=3", r"expected KEY=VALUE"),
+    ("time.ned=0.1", r"time\.ned"),
+    ("fluid.viscosity=thick", r"fluid\.viscosity"),
+])
+def test_sph_run_set_with_a_bad_key_or_value_gets_one_message(tmp_path, capsys, item, message):
+    from sph import cli
+
+    case = Path(__file__).resolve().parents[1] / "cases" / "sphere_in_box.toml"
+    code = cli.main(["run", str(case), "--backend", "numpy", "--out", str(tmp_path / "run"), "--no-progress",
+                     "--set", item])
+    err = capsys.readouterr().err
+    assert code != 0 and "Traceback" not in err
+    assert re.search(message, err), err

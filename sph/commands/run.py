@@ -28,6 +28,10 @@ def add_arguments(parser) -> None:
     length = parser.add_mutually_exclusive_group()
     length.add_argument("--steps", type=int, default=None, help="number of steps (instead of the case's end time)")
     length.add_argument("--t-end", type=float, default=None, help="simulated end time in s")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                        help="set a key of the case (docs/case-format.md), e.g. --set time.end=0.5 --set "
+                             "body[0].radius=0.05; VALUE is read as TOML (numbers, true/false, [lists], "
+                             "'text'), else as text; repeatable; the run folder's case.toml records it")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -36,7 +40,7 @@ def main(args) -> int:
         return _resume(args)
     if args.case is None:
         raise SphError("give a case file (sph run CASE.toml) or a run folder to continue (sph run --resume RUN_DIR)")
-    case = api.load_case(args.case)
+    case = api.load_case(args.case, parse_overrides(args.overrides))
     out_dir = args.out if args.out is not None else default_out_dir(case)
     summary = api.simulate(case, out_dir, backend=get_backend(args.backend or "auto", args.dtype), steps=args.steps,
                            t_end=args.t_end, progress=_progress(args))
@@ -44,7 +48,27 @@ def main(args) -> int:
     return 0
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """``KEY=VALUE`` strings as a dict of case keys to values: VALUE as a TOML value (``0.5``, ``true``,
+    ``[0, 0, -9.81]``, ``"text"``), or, where it is none, as plain text (``--set fluid.kernel=gaussian``)."""
+    import tomllib
+
+    overrides = {}
+    for item in items:
+        key, equals, text = item.partition("=")
+        if not equals or not key.strip():
+            raise SphError(f"--set {item}: expected KEY=VALUE, e.g. --set time.end=0.5")
+        try:
+            value = tomllib.loads(f"value = {text.strip()}")["value"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        overrides[key.strip()] = value
+    return overrides
+
+
 def _resume(args) -> int:
+    if args.overrides:
+        raise SphError("--resume continues the case recorded in the run folder: give no --set with it")
     if args.case is not None:
         raise SphError("--resume continues the case copied into the run folder: give no case file with it")
     if args.out is not None:
