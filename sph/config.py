@@ -26,7 +26,7 @@ from .errors import CaseError
 Vector3 = tuple[float, float, float]
 Vector2 = tuple[float, float]
 
-KERNELS = ("cubic_spline", "gaussian", "muller")
+KERNELS = ("cubic_spline", "gaussian", "muller", "wendland")
 PRESSURE_FORCES = ("monaghan", "muller")
 NEGATIVE_PRESSURE = ("clamp", "keep")
 BOUNDARIES = ("particles", "reflect")
@@ -92,8 +92,17 @@ class FluidConfig:
     stiffness: float = spec(unit="m^2/s^2", doc="k in P = k (rho - rho0); speed of sound c = sqrt(k)", check=positive)
     viscosity: float = spec(unit="Pa s", doc="dynamic viscosity mu of the viscosity force (6)", check=non_negative)
     kernel: str = spec("cubic_spline", doc="smoothing kernel", check=one_of(*KERNELS))
-    support_radius: float = spec(
-        unit="m", doc="radius beyond which the kernel is zero; also the neighbour-grid cell size", check=positive
+    support_radius: float | None = spec(
+        None, unit="m", check=positive,
+        doc="radius R beyond which the kernel is zero; also the neighbour-grid cell size. Give this, "
+            "`smoothing_length` or `smoothing_ratio`; after loading it holds R in every case",
+    )
+    smoothing_length: float | None = spec(
+        None, unit="m", check=positive,
+        doc="smoothing length h; R = 2 h for 'cubic_spline', 'wendland' and 'muller', 3 h for 'gaussian'",
+    )
+    smoothing_ratio: float | None = spec(
+        None, check=positive, doc="smoothing length as a multiple of the particle spacing, h / dp (h = 2 dp: 2.0)",
     )
     gravity: Vector3 = spec((0.0, 0.0, -9.81), unit="m/s^2", doc="body acceleration", check=finite_vector)
     pressure_force: str = spec(
@@ -106,6 +115,34 @@ class FluidConfig:
         doc="'clamp': P = max(0, k (rho - rho0)); 'keep': the paper's EOS (5), whose tension at free "
             "surfaces and walls can tear the fluid apart (docs/validation.md)",
     )
+
+    SUPPORT_KEYS = ("support_radius", "smoothing_length", "smoothing_ratio")
+
+    def __post_init__(self):
+        """Resolve the kernel's reach: with `smoothing_length` or `smoothing_ratio` given, `support_radius`
+        becomes R = support_ratio h (sph.kernels.Kernel.support_ratio) and the smoothing key is cleared, so a
+        loaded FluidConfig carries R alone (the case text keeps what was written)."""
+        from .kernels import get_kernel
+
+        given = [key for key in self.SUPPORT_KEYS if getattr(self, key) is not None]
+        if len(given) != 1:
+            keys = ", ".join(f"'fluid.{key}'" for key in self.SUPPORT_KEYS)
+            found = " (the case gives " + " and ".join(f"'fluid.{key}'" for key in given) + ")" if given else ""
+            raise CaseError(f"give exactly one of {keys}: the kernel's support radius R (m), the smoothing "
+                            f"length h (m) or h / dp{found}")
+        if self.support_radius is not None:
+            return
+        if self.smoothing_ratio is not None:
+            if (self.particle_mass is None) == (self.spacing is None):
+                raise CaseError("give exactly one of 'fluid.particle_mass' and 'fluid.spacing'")
+            spacing = (self.spacing if self.spacing is not None
+                       else (self.particle_mass / self.rest_density) ** (1.0 / 3.0))
+            h = self.smoothing_ratio * spacing
+        else:
+            h = self.smoothing_length
+        object.__setattr__(self, "support_radius", get_kernel(self.kernel).support_ratio * h)
+        object.__setattr__(self, "smoothing_length", None)
+        object.__setattr__(self, "smoothing_ratio", None)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -11,9 +11,11 @@ Three quantities per kernel:
   finite at r = 0 where a formula in dW/dr alone would divide by zero;
 - ``laplacian``: the kernel used in the viscosity force (6) in place of the Laplacian of W.
 
-Support radius versus smoothing length (see docs/method.md): the paper's cubic spline (3) is written in
-q = r / h_s with support 2 h_s. Cases give the support radius R; the cubic spline uses h_s = R / 2, the
-truncated Gaussian h_s = R / 3, and Mueller's kernels are written in R directly.
+Support radius versus smoothing length (see docs/method.md): the paper's cubic spline (3) and the quintic
+Wendland kernel are written in q = r / h_s with support 2 h_s. Cases give the support radius R, or the
+smoothing length h_s from which R = support_ratio h_s (Kernel.support_ratio); the cubic spline and the
+Wendland kernel use h_s = R / 2, the truncated Gaussian h_s = R / 3, and Mueller's kernels are written in R
+directly.
 """
 
 from __future__ import annotations
@@ -55,6 +57,35 @@ def cubic_spline_grad_factor(r, R, dim=3):
     outer = -0.75 * (2.0 - q) ** 2 / xp.maximum(q, 1.0)
     value = xp.where(q < 1.0, inner, xp.where(q < 2.0, outer, 0.0))
     return CUBIC_SIGMA[dim] / h ** (dim + 2) * value
+
+
+# --- quintic Wendland (C2), Wendland (1995), as used in weakly compressible SPH ----------------------------
+
+# sigma_dim of W = sigma_dim / h^dim (1 - q/2)^4 (2 q + 1): 3/4, 7/(4 pi), 21/(16 pi) make it integrate to 1.
+WENDLAND_SIGMA = {1: 3.0 / 4.0, 2: 7.0 / (4.0 * math.pi), 3: 21.0 / (16.0 * math.pi)}
+
+
+def wendland_w(r, R, dim=3):
+    """W = sigma/h^dim (1 - q/2)^4 (2 q + 1) for q = r/h < 2, h = R/2 (Wendland 1995, the C2 function of
+    polynomial degree 5 that is positive definite in up to 3 dimensions); 0 beyond."""
+    xp = _xp(r)
+    h = 0.5 * R
+    q = r / h
+    d = xp.maximum(1.0 - 0.5 * q, 0.0)
+    d2 = d * d
+    value = d2 * d2 * (2.0 * q + 1.0)
+    return WENDLAND_SIGMA[dim] / h**dim * value
+
+
+def wendland_grad_factor(r, R, dim=3):
+    """(dW/dr)/r = -5 sigma/h^(dim+2) (1 - q/2)^3 of the Wendland kernel: dW/dq = -5 q sigma/h^dim
+    (1 - q/2)^3, so F is finite (and largest) at r = 0."""
+    xp = _xp(r)
+    h = 0.5 * R
+    q = r / h
+    d = xp.maximum(1.0 - 0.5 * q, 0.0)
+    value = -5.0 * (d * d * d)
+    return WENDLAND_SIGMA[dim] / h ** (dim + 2) * value
 
 
 # --- Gaussian, eq. (4), truncated at 3 h and renormalised --------------------------------------------------
@@ -161,11 +192,12 @@ KERNEL_TABLE = {
                            morris_laplacian(cubic_spline_grad_factor), 2.0),
     "gaussian": Kernel("gaussian", gaussian_w, gaussian_grad_factor, morris_laplacian(gaussian_grad_factor),
                        GAUSSIAN_CUTOFF),
+    "wendland": Kernel("wendland", wendland_w, wendland_grad_factor, morris_laplacian(wendland_grad_factor), 2.0),
     # Mueller's kernels are written in R; R/2 is the comparable smoothing length for the time-step limits.
     "muller": Kernel("muller", poly6_w, spiky_grad_factor, viscosity_laplacian, 2.0),
 }
 
 
 def get_kernel(name: str) -> Kernel:
-    """The kernel called ``name`` (one of ``cubic_spline``, ``gaussian``, ``muller``)."""
+    """The kernel called ``name`` (one of ``cubic_spline``, ``gaussian``, ``muller``, ``wendland``)."""
     return KERNEL_TABLE[name]

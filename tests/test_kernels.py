@@ -16,11 +16,13 @@ DENSITY_KERNELS = {
     "gaussian": kernels.gaussian_w,
     "poly6": kernels.poly6_w,
     "spiky": kernels.spiky_w,
+    "wendland": kernels.wendland_w,
 }
 GRADIENTS = {
     "cubic_spline": (kernels.cubic_spline_w, kernels.cubic_spline_grad_factor),
     "gaussian": (kernels.gaussian_w, kernels.gaussian_grad_factor),
     "spiky": (kernels.spiky_w, kernels.spiky_grad_factor),
+    "wendland": (kernels.wendland_w, kernels.wendland_grad_factor),
 }
 
 
@@ -64,7 +66,7 @@ def test_kernels_vanish_outside_support():
         assert np.all(grad(r, R, 3) == 0.0)
 
 
-@pytest.mark.parametrize("name", ["cubic_spline", "gaussian", "muller"])
+@pytest.mark.parametrize("name", ["cubic_spline", "gaussian", "muller", "wendland"])
 def test_viscosity_kernel_is_positive_inside_support(name):
     kernel = kernels.get_kernel(name)
     r = np.linspace(0.0, 0.999, 200) * R
@@ -79,6 +81,14 @@ def test_cubic_spline_matches_paper_formula_at_knots():
     np.testing.assert_allclose(values, sigma * np.array([1.0, 0.25, 0.25 * 0.125]), rtol=1e-14)
 
 
+def test_wendland_matches_its_formula_at_knots():
+    """W = 21/(16 pi h^3) (1 - q/2)^4 (2q + 1) in 3-D at q = 0, 1 and 1.5, h = R/2 (Wendland 1995)."""
+    h = R / 2
+    alpha = 21.0 / (16.0 * math.pi * h**3)
+    values = kernels.wendland_w(np.array([0.0, h, 1.5 * h]), R, 3)
+    np.testing.assert_allclose(values, alpha * np.array([1.0, 0.5**4 * 3.0, 0.25**4 * 4.0]), rtol=1e-14)
+
+
 def test_morris_laplacian_second_moment_matches_laplacian():
     """For a smooth field f = |x|^2 (Laplacian 6 in 3-D), sum over the kernel of L(r) (f(x)-f(0)) -> 6.
 
@@ -86,13 +96,13 @@ def test_morris_laplacian_second_moment_matches_laplacian():
     the Laplacian (Morris et al. 1997).
     """
     # The Gaussian's cut-off drops the boundary term 8 pi W(R) R^3 of the integration by parts: 0.25 %.
-    for name, tolerance in (("cubic_spline", 1e-9), ("gaussian", 3e-3)):
+    for name, tolerance in (("cubic_spline", 1e-9), ("gaussian", 3e-3), ("wendland", 1e-9)):
         lap = kernels.get_kernel(name).laplacian
         value, _ = integrate.quad(lambda r: float(lap(np.array(r), R, 3)) * r**2 * r**2, 0, R, limit=200)
         assert 4 * math.pi * value == pytest.approx(6.0, rel=tolerance)
 
 
-@pytest.mark.parametrize("name", ["cubic_spline", "gaussian", "muller"])
+@pytest.mark.parametrize("name", ["cubic_spline", "gaussian", "muller", "wendland"])
 def test_kernels_run_on_a_namespace_that_holds_to_the_standard(name):
     """The namespace comes from the array: on array_api_strict arrays each kernel gives its NumPy values."""
     strict = pytest.importorskip("array_api_strict")

@@ -57,7 +57,7 @@ SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
 SOURCES = ("neighbours.cu", "sph.cu", "scan.cu")
 
 # Template argument K of the SPH kernels (smoothing.cuh SPH_CUBIC_SPLINE, ...), by sph.kernels name.
-KERNEL_IDS = {"cubic_spline": 0, "gaussian": 1, "muller": 2}
+KERNEL_IDS = {"cubic_spline": 0, "gaussian": 1, "muller": 2, "wendland": 3}
 
 # Threads per block of the scan kernels and entries per tile (scan.cu SCAN_THREADS, SCAN_TILE).
 SCAN_THREADS = 512

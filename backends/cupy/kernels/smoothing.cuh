@@ -8,7 +8,9 @@
 //   truncated Gaussian (eq. 4), h = R/3: W = C/h^3 exp(-q^2) (q<3), F = -2/h^2 W
 //   Mueller 2003: poly6 W = 315/(64 pi R^9) (R^2-r^2)^3, spiky F = -3 (15/pi) (R-r)^2 / (R^6 r),
 //                 viscosity L = 45/(pi R^6) (R-r)
-//   Morris viscosity kernel for the cubic spline and the Gaussian: L = -2 F.
+//   quintic Wendland C2 (Wendland 1995), h = R/2, q = r/h, sigma = 21/(16 pi):
+//     W = sigma/h^3 (1 - q/2)^4 (2q + 1) (q<2),  F = -5 sigma/h^5 (1 - q/2)^3 (q<2); 0 beyond
+//   Morris viscosity kernel for the cubic spline, the Gaussian and the Wendland kernel: L = -2 F.
 #pragma once
 
 #include "device_math.cuh"
@@ -22,11 +24,14 @@
 #define SPH_POLY6_NORM_3D 1.5666814710608448
 #define SPH_SPIKY_NORM_3D 4.7746482927568605
 #define SPH_PI 3.141592653589793
+// 21 / (16 pi): WENDLAND_SIGMA[3] of sph/kernels.py.
+#define SPH_WENDLAND_SIGMA_3D 0.4177817256162253
 
 // Kernel identifiers, the template argument K of the SPH kernels (backends/cupy/loader.py KERNEL_IDS).
 #define SPH_CUBIC_SPLINE 0
 #define SPH_GAUSSIAN 1
 #define SPH_MULLER 2
+#define SPH_WENDLAND 3
 
 template <typename T>
 SPH_INLINE T cubic_spline_w(T r, T R) {
@@ -58,6 +63,25 @@ SPH_INLINE T cubic_spline_grad_factor(T r, T R) {
         value = T(0);
     }
     return T(SPH_CUBIC_SIGMA_3D) / (h * h * h * h * h) * value;
+}
+
+template <typename T>
+SPH_INLINE T wendland_w(T r, T R) {
+    const T h = T(0.5) * R;
+    const T q = sph_scale(r, h);
+    const T d = sph_max(T(1) - T(0.5) * q, T(0));
+    const T d2 = d * d;
+    const T value = d2 * d2 * (T(2) * q + T(1));
+    return T(SPH_WENDLAND_SIGMA_3D) / (h * h * h) * value;
+}
+
+template <typename T>
+SPH_INLINE T wendland_grad_factor(T r, T R) {
+    const T h = T(0.5) * R;
+    const T q = sph_scale(r, h);
+    const T d = sph_max(T(1) - T(0.5) * q, T(0));
+    const T value = T(-5) * (d * d * d);
+    return T(SPH_WENDLAND_SIGMA_3D) / (h * h * h * h * h) * value;
 }
 
 template <typename T>
@@ -112,6 +136,7 @@ template <int K, typename T>
 SPH_INLINE T kernel_w(T r, T R) {
     if (K == SPH_CUBIC_SPLINE) return cubic_spline_w(r, R);
     if (K == SPH_GAUSSIAN) return gaussian_w(r, R);
+    if (K == SPH_WENDLAND) return wendland_w(r, R);
     return poly6_w(r, R);
 }
 
@@ -119,6 +144,7 @@ template <int K, typename T>
 SPH_INLINE T kernel_grad_factor(T r, T R) {
     if (K == SPH_CUBIC_SPLINE) return cubic_spline_grad_factor(r, R);
     if (K == SPH_GAUSSIAN) return gaussian_grad_factor(r, R);
+    if (K == SPH_WENDLAND) return wendland_grad_factor(r, R);
     return spiky_grad_factor(r, R);
 }
 
@@ -126,6 +152,7 @@ template <int K, typename T>
 SPH_INLINE T kernel_laplacian(T r, T R) {
     if (K == SPH_CUBIC_SPLINE) return morris_laplacian(cubic_spline_grad_factor(r, R));
     if (K == SPH_GAUSSIAN) return morris_laplacian(gaussian_grad_factor(r, R));
+    if (K == SPH_WENDLAND) return morris_laplacian(wendland_grad_factor(r, R));
     return viscosity_laplacian(r, R);
 }
 
