@@ -303,7 +303,7 @@ class ReferenceBackend(Backend):
             state.density += physics.boundary_density(kernel, workspace.wall_i, workspace.wall_r,
                                                       xp.take(workspace.boundary_psi, workspace.wall_b), n, R)
         state.pressure[:] = physics.equation_of_state(state.density, params.rest_density, params.stiffness,
-                                                      params.clamp_negative_pressure)
+                                                      params.clamp_negative_pressure, params.eos, params.gamma)
 
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         """a_i = sum_j [ -m Pi_ij F(r_ij) (x_i - x_j) + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g

@@ -20,9 +20,12 @@ them):
 * pressure P = k (rho - rho0) inherits the absolute error of rho, so its relative error is that of rho times
   ||rho|| / ||rho - rho0|| (max|rho| / max|rho - rho0| for rel_max): the cancellation of rho - rho0. With
   the clamp P = max(0, k (rho - rho0)) the absolute error is no larger, over the smaller ||P||: the factor
-  is ||rho|| / ||P / k||.
+  is ||rho|| / ||P / k||. In general (physics.eos_slope) k is the EOS's slope dP/drho at each particle's
+  density, c0^2 (rho/rho0)^(gamma-1) for the Tait EOS, and the factor is ||k rho|| / ||P||; Tait's power
+  adds its own roundings, at most TAIT_ROUNDINGS u relative to k rho / gamma, counted as that much more
+  density error.
 * acceleration: a_i = sum_j t_ij + g. Its error has two parts, computed per particle from the pairs:
-  the density error carried in, |d t_ij| <= eps_rho (2 k rho_max m |F_ij| |x_ij| / (2 rho_i rho_j) + 2 |t_ij|)
+  the density error carried in, |d t_ij| <= eps_rho (2 max(k rho) m |F_ij| |x_ij| / (2 rho_i rho_j) + 2 |t_ij|)
   for Mueller's pressure term (for Monaghan's, m |F_ij| |x_ij| sum over i, j of (k rho + 2|P|) / rho^2),
   and the rounding of the terms and their sum, (n + 8) u sum_j |t_ij|. Divided by ||a|| (max |a|), this
   is the cancellation factor sum_j |t_ij| / |a_i| at work: forces are small differences of large terms.
@@ -55,6 +58,7 @@ from .solver import Solver
 QUANTITIES = ("density", "pressure", "acceleration", "position", "velocity")
 DENSITY_TERM_ROUNDINGS = 4.0   # C_W: roundings per W evaluation and product, in units of u
 FORCE_TERM_ROUNDINGS = 8.0     # roundings per pair term of the force
+TAIT_ROUNDINGS = 8.0           # roundings of (rho/rho0)^gamma (a few products, or pow) and B (x - 1)
 
 
 def unit_roundoff(dtype) -> float:
@@ -137,17 +141,18 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
 
     l2["density"] = DENSITY_TERM_ROUNDINGS * u * math.sqrt(neighbours)
     mx["density"] = DENSITY_TERM_ROUNDINGS * u * neighbours
-    # P / k: rho - rho0, or max(0, rho - rho0) under the clamp (1-Lipschitz, so |dP| <= k |d rho| still).
-    excess = physics.equation_of_state(rho, params.rest_density, 1.0, params.clamp_negative_pressure)
+    # |dP| <= k |d rho| with k = dP/drho at the particle's density (the clamp only lowers the slope), so the
+    # relative error is that of rho times ||k rho|| / ||P||. Tait's power rounds on its own: more density error.
+    slope = physics.eos_slope(rho, params.rest_density, params.stiffness, params.eos, params.gamma)
+    eos_error = TAIT_ROUNDINGS * u if params.eos == "tait" else 0.0
     tiny = np.finfo(np.float64).tiny
-    excess_l2, excess_max = float(np.linalg.norm(excess)), float(np.max(np.abs(excess), initial=0.0))
+    p_l2, p_max = float(np.linalg.norm(p)), float(np.max(np.abs(p), initial=0.0))
     # Every pressure zero (all clamped): relative_errors then measures in Pa (scale 1), so the bound is the
     # absolute k |d rho| <= k eps rho.
-    amp_l2 = float(np.linalg.norm(rho)) / excess_l2 if excess_l2 > 0 else params.stiffness * float(np.linalg.norm(rho))
-    amp_max = (float(np.max(np.abs(rho))) / excess_max if excess_max > 0
-               else params.stiffness * float(np.max(np.abs(rho))))
-    l2["pressure"] = l2["density"] * amp_l2 + 2 * u
-    mx["pressure"] = mx["density"] * amp_max + 2 * u
+    amp_l2 = float(np.linalg.norm(slope * rho)) / (p_l2 if p_l2 > 0 else 1.0)
+    amp_max = float(np.max(np.abs(slope * rho), initial=0.0)) / (p_max if p_max > 0 else 1.0)
+    l2["pressure"] = (l2["density"] + eos_error) * amp_l2 + 2 * u
+    mx["pressure"] = (mx["density"] + eos_error) * amp_max + 2 * u
 
     # |t_ij| of the force of step 1, with the velocities the step started from: |pressure coefficient| |x_ij|
     # + |viscosity coefficient| |v_j - v_i| (physics.pressure_coefficient, physics.viscosity_coefficient).
@@ -164,11 +169,11 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
     # The density error eps carried into each term (module docstring). d(P/rho^2)/d rho = k/rho^2 - 2P/rho^3,
     # so P/rho^2 moves by at most eps (k rho + 2|P|)/rho^2: Monaghan's Pi_ij (a sum of two such) and the
     # boundary's term carry that; Mueller's carries 2 k rho_max m |F| |x| / (2 rho_i rho_j).
-    sensitivity = (params.stiffness * rho + 2.0 * np.abs(p)) / rho ** 2
+    sensitivity = (slope * rho + 2.0 * np.abs(p)) / rho ** 2
     if params.pressure_force == "monaghan":
         carried = m * np.abs(grad) * distance * (sensitivity[i] + sensitivity[j])
     else:
-        carried = params.stiffness * float(np.max(rho)) * m * np.abs(grad) / (rho[i] * rho[j]) * distance
+        carried = float(np.max(slope * rho)) * m * np.abs(grad) / (rho[i] * rho[j]) * distance
     term_sum = physics.scatter_sum(i, term, n)
     carried_sum = physics.scatter_sum(i, carried, n)
     if len(wi):
@@ -178,7 +183,7 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
         term_sum += physics.scatter_sum(
             wi, np.abs(physics.boundary_pressure_coefficient(psi, p[wi], rho[wi], wall_grad)) * wall_distance, n)
         carried_sum += physics.scatter_sum(wi, psi * np.abs(wall_grad) * wall_distance * sensitivity[wi], n)
-    eps_rho = mx["density"]
+    eps_rho = mx["density"] + eos_error
     bound_a = eps_rho * (carried_sum + 2 * term_sum) + (neighbours + FORCE_TERM_ROUNDINGS) * u * term_sum
     a_norm = np.linalg.norm(a, axis=1)
     l2["acceleration"] = float(np.linalg.norm(bound_a)) / max(float(np.linalg.norm(a_norm)), tiny)

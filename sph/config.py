@@ -29,6 +29,7 @@ Vector2 = tuple[float, float]
 KERNELS = ("cubic_spline", "gaussian", "muller", "wendland")
 PRESSURE_FORCES = ("monaghan", "muller")
 NEGATIVE_PRESSURE = ("clamp", "keep")
+EQUATIONS_OF_STATE = ("linear", "tait")
 BOUNDARIES = ("particles", "reflect")
 OUTPUT_FIELDS = ("velocity", "density", "pressure", "id", "acceleration", "speed")
 
@@ -89,7 +90,22 @@ class FluidConfig:
         None, unit="m", doc="lattice spacing of the initial bodies; m = rho0 * spacing^3 if mass is not given",
         check=positive,
     )
-    stiffness: float = spec(unit="m^2/s^2", doc="k in P = k (rho - rho0); speed of sound c = sqrt(k)", check=positive)
+    stiffness: float | None = spec(
+        None, unit="m^2/s^2", check=positive,
+        doc="k in P = k (rho - rho0); speed of sound c = sqrt(k). Required by eos = 'linear', refused by 'tait'",
+    )
+    eos: str = spec(
+        "linear", check=one_of(*EQUATIONS_OF_STATE),
+        doc="'linear': the paper's P = k (rho - rho0) (5); 'tait': P = B ((rho/rho0)^gamma - 1), "
+            "B = c0^2 rho0 / gamma (Monaghan 1994), with c0 from `sound_speed` or `sound_speed_coefficient`",
+    )
+    gamma: float = spec(7.0, doc="exponent gamma of the Tait EOS", check=positive)
+    sound_speed: float | None = spec(None, unit="m/s", doc="c0 of the Tait EOS", check=positive)
+    sound_speed_coefficient: float | None = spec(
+        None, check=positive,
+        doc="c0 of the Tait EOS as this times sqrt(|g| H), H the height of the highest water above the "
+            "domain's floor (docs/method.md)",
+    )
     viscosity: float = spec(unit="Pa s", doc="dynamic viscosity mu of the viscosity force (6)", check=non_negative)
     kernel: str = spec("cubic_spline", doc="smoothing kernel", check=one_of(*KERNELS))
     support_radius: float | None = spec(
@@ -124,6 +140,7 @@ class FluidConfig:
         loaded FluidConfig carries R alone (the case text keeps what was written)."""
         from .kernels import get_kernel
 
+        self._check_equation_of_state()
         given = [key for key in self.SUPPORT_KEYS if getattr(self, key) is not None]
         if len(given) != 1:
             keys = ", ".join(f"'fluid.{key}'" for key in self.SUPPORT_KEYS)
@@ -143,6 +160,25 @@ class FluidConfig:
         object.__setattr__(self, "support_radius", get_kernel(self.kernel).support_ratio * h)
         object.__setattr__(self, "smoothing_length", None)
         object.__setattr__(self, "smoothing_ratio", None)
+
+    def _check_equation_of_state(self) -> None:
+        """The keys each EOS takes: 'linear' k alone; 'tait' exactly one of c0 and its coefficient, no k."""
+        speeds = [key for key in ("sound_speed", "sound_speed_coefficient") if getattr(self, key) is not None]
+        if self.eos == "linear":
+            if self.stiffness is None:
+                raise CaseError("missing key 'fluid.stiffness': k in P = k (rho - rho0) [m^2/s^2], needed by "
+                                "the linear EOS (or set fluid.eos = 'tait' with fluid.sound_speed)")
+            if speeds:
+                raise CaseError(f"'fluid.{speeds[0]}' is a key of the Tait EOS: set fluid.eos = 'tait' (and drop "
+                                "'fluid.stiffness'), or remove it")
+            return
+        if self.stiffness is not None:
+            raise CaseError("'fluid.stiffness' is a key of the linear EOS; the Tait EOS (fluid.eos = 'tait') "
+                            "takes 'fluid.sound_speed' or 'fluid.sound_speed_coefficient' instead")
+        if len(speeds) != 1:
+            raise CaseError("the Tait EOS needs exactly one of 'fluid.sound_speed' (c0, m/s) and "
+                            "'fluid.sound_speed_coefficient' (c0 / sqrt(g H))"
+                            + (", the case gives both" if speeds else ""))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -551,13 +587,13 @@ def _check_consistency(case: Case) -> None:
 def stability_limits(case: Case, kernel) -> dict[str, float]:
     """Largest stable time steps in s, after Monaghan (1992) and Morris et al. (1997).
 
-    With the smoothing length h_s = support_radius / kernel.support_ratio, sound speed c = sqrt(k) and
-    kinematic viscosity nu = mu / rho0:
+    With the smoothing length h_s = support_radius / kernel.support_ratio, sound speed c (:func:`sound_speed`)
+    and kinematic viscosity nu = mu / rho0:
     Courant dt <= 0.25 h_s / c;  viscous dt <= 0.125 h_s^2 / nu;  body force dt <= 0.25 sqrt(h_s / |g|).
     """
     f = case.fluid
     h = f.support_radius / kernel.support_ratio
-    limits = {"Courant": 0.25 * h / math.sqrt(f.stiffness)}
+    limits = {"Courant": 0.25 * h / sound_speed(case)}
     nu = f.viscosity / f.rest_density
     if nu > 0:
         limits["viscous"] = 0.125 * h * h / nu
@@ -565,6 +601,46 @@ def stability_limits(case: Case, kernel) -> dict[str, float]:
     if g > 0:
         limits["body-force"] = 0.25 * math.sqrt(h / g)
     return limits
+
+
+def water_column_height(case: Case) -> float:
+    """H in m: how far the highest fluid body reaches above the domain's floor, along -g.
+
+    With u = -g / |g| (up), the floor is the domain box's lowest corner along u and each body's top its highest
+    point along u (a box's highest corner, a sphere's centre plus its radius); H = max top - floor. This is
+    the fluid's largest potential drop, so sqrt(|g| H) bounds the speed it can reach by falling.
+    """
+    g = case.fluid.gravity
+    norm = math.sqrt(sum(c * c for c in g))
+    if norm == 0:
+        raise CaseError("'fluid.sound_speed_coefficient' scales sqrt(g H), but the case has no gravity: give "
+                        "'fluid.sound_speed' instead")
+    up = tuple(-c / norm for c in g)
+
+    def height(point):
+        return sum(u * x for u, x in zip(up, point))
+
+    lo, hi = case.domain.min, case.domain.max
+    floor = sum(u * (lo[a] if u > 0 else hi[a]) for a, u in enumerate(up))
+    tops = []
+    for body in case.bodies:
+        if isinstance(body, BoxBody):
+            tops.append(sum(u * (body.max[a] if u > 0 else body.min[a]) for a, u in enumerate(up)))
+        else:
+            tops.append(height(body.center) + body.radius)
+    return max(tops) - floor
+
+
+def sound_speed(case: Case) -> float:
+    """c in m/s, the speed of sound at rho0 (dP/drho = c^2 there): sqrt(k) for the linear EOS; c0 for the Tait
+    EOS, given or as sound_speed_coefficient * sqrt(|g| H) (:func:`water_column_height`)."""
+    f = case.fluid
+    if f.eos == "linear":
+        return math.sqrt(f.stiffness)
+    if f.sound_speed is not None:
+        return f.sound_speed
+    g = math.sqrt(sum(c * c for c in f.gravity))
+    return f.sound_speed_coefficient * math.sqrt(g * water_column_height(case))
 
 
 def with_changes(case: Case, **sections) -> Case:

@@ -86,7 +86,7 @@ class Parameters:
 
     particle_mass: float        # m, kg
     rest_density: float         # rho0, kg/m^3
-    stiffness: float            # k, m^2/s^2
+    stiffness: float            # m^2/s^2, dP/drho at rho0 = c^2: k of the linear EOS, c0^2 of the Tait EOS
     viscosity: float            # mu, Pa s
     support_radius: float       # R, m
     kernel: str                 # name in sph.kernels.KERNEL_TABLE
@@ -96,17 +96,22 @@ class Parameters:
     domain_max: tuple[float, float, float]  # m
     wall_restitution: float     # fraction of normal speed kept at the walls
     pressure_force: str = "monaghan"        # "monaghan" or "muller" (sph/physics.py pressure_term)
-    clamp_negative_pressure: bool = True    # P = max(0, k (rho - rho0)) when True
+    clamp_negative_pressure: bool = True    # P = max(0, P(rho)) when True
+    eos: str = "linear"         # "linear" or "tait" (sph/physics.py equation_of_state)
+    gamma: float = 7.0          # the Tait EOS's exponent
 
     @classmethod
     def from_case(cls, case: Case) -> "Parameters":
+        from .config import sound_speed
+
         f = case.fluid
         return cls(
-            particle_mass=case.particle_mass, rest_density=f.rest_density, stiffness=f.stiffness,
+            particle_mass=case.particle_mass, rest_density=f.rest_density,
+            stiffness=f.stiffness if f.eos == "linear" else sound_speed(case) ** 2,
             viscosity=f.viscosity, support_radius=f.support_radius, kernel=f.kernel, gravity=f.gravity,
             dt=case.time.dt, domain_min=case.domain.min, domain_max=case.domain.max,
             wall_restitution=case.domain.restitution, pressure_force=f.pressure_force,
-            clamp_negative_pressure=f.negative_pressure == "clamp",
+            clamp_negative_pressure=f.negative_pressure == "clamp", eos=f.eos, gamma=f.gamma,
         )
 
 

@@ -62,11 +62,53 @@ def boundary_density(kernel, wall_i, wall_r, wall_psi, count: int, support_radiu
     return scatter_sum(wall_i, wall_psi * kernel.w(wall_r, support_radius), count)
 
 
-def equation_of_state(density, rest_density: float, stiffness: float, clamp_negative: bool):
-    """P = k (rho - rho0) (5) in Pa; with ``clamp_negative``, max(P, 0) (no suction at a free surface)."""
+EQUATIONS_OF_STATE = ("linear", "tait")
+
+
+def whole_power(x, exponent: int):
+    """x^n for a whole n >= 1 by repeated squaring, in the order of sph.cu's tait_power: the CUDA kernels
+    multiply in the same sequence, so both backends round alike."""
+    result, base = None, x
+    while True:
+        if exponent & 1:
+            result = base if result is None else result * base
+        exponent >>= 1
+        if not exponent:
+            return result
+        base = base * base
+
+
+def tait_power(ratio, gamma: float):
+    """(rho/rho0)^gamma: by repeated multiplication when gamma is whole, else the library's pow."""
+    if float(gamma).is_integer() and gamma >= 1:
+        return whole_power(ratio, int(gamma))
+    return namespace(ratio).pow(ratio, gamma)
+
+
+def equation_of_state(density, rest_density: float, stiffness: float, clamp_negative: bool,
+                      eos: str = "linear", gamma: float = 7.0):
+    """P(rho) in Pa; with ``clamp_negative``, max(P, 0) (no suction at a free surface). ``stiffness`` is the
+    slope dP/drho at rho0, c^2 (m^2/s^2).
+    ``"linear"``: P = k (rho - rho0), the paper's (5);
+    ``"tait"``:   P = B ((rho/rho0)^gamma - 1), B = c0^2 rho0 / gamma (Monaghan 1994; Batchelor 1967)."""
     xp = namespace(density)
-    pressure = stiffness * (density - rest_density)
+    if eos == "linear":
+        pressure = stiffness * (density - rest_density)
+    elif eos == "tait":
+        tait_b = stiffness * rest_density / gamma
+        pressure = tait_b * (tait_power(density / rest_density, gamma) - 1.0)
+    else:
+        raise ValueError(f"unknown eos '{eos}'; expected one of: " + ", ".join(EQUATIONS_OF_STATE))
     return xp.maximum(pressure, 0.0) if clamp_negative else pressure
+
+
+def eos_slope(density, rest_density: float, stiffness: float, eos: str = "linear", gamma: float = 7.0):
+    """dP/drho (m^2/s^2) of :func:`equation_of_state` at ``density``: k for the linear EOS, c0^2
+    (rho/rho0)^(gamma-1) for Tait's (the clamp only lowers it, to 0)."""
+    xp = namespace(density)
+    if eos == "linear":
+        return xp.full_like(density, stiffness)
+    return stiffness * xp.pow(density / rest_density, gamma - 1.0)
 
 
 # --- forces, eq. (6) and the symmetric pressure force ------------------------------------------------------

@@ -6,6 +6,7 @@ sph compare's bounds)."""
 from __future__ import annotations
 
 import ctypes
+import re
 import math
 import subprocess
 import tomllib
@@ -37,7 +38,7 @@ max = [0.1, 0.1, 0.05]
 min = [0.0, 0.0, -0.05]
 max = [0.1, 0.1, 0.25]
 [time]
-dt = 0.0002
+dt = 0.00002
 end = 0.01
 [output]
 interval = 0.005
@@ -107,7 +108,6 @@ def test_wendland_cuda_twin_equals_the_python_kernel(smoothing_library, dtype):
 
 def test_wendland_constant_matches_sph_kernels():
     text = loader.read_source("smoothing.cuh")
-    import re
 
     constant = float(re.search(r"#define SPH_WENDLAND_SIGMA_3D ([0-9.e+-]+)", text).group(1))
     assert constant == pytest.approx(kernels.WENDLAND_SIGMA[3], rel=1e-15)
@@ -148,3 +148,121 @@ def test_support_keys_both_or_none_get_one_message(keys):
              if keys.get(key, 0.02 if key == "support_radius" else None) is not None]
     for key in given:
         assert f"'fluid.{key}'" in message.split("(the case gives")[-1]
+
+
+# --------------------------------------------------------------------------------------------------------
+# The Tait equation of state.
+
+
+def test_tait_pressure_by_hand():
+    """c0 = 10 m/s, rho0 = 1000, gamma = 7: B = 100 * 1000 / 7 Pa; at rho = 1010, P = B (1.01^7 - 1)."""
+    from sph import physics
+
+    rho = np.array([1010.0, 1000.0, 990.0])
+    p = physics.equation_of_state(rho, 1000.0, 100.0, clamp_negative=False, eos="tait", gamma=7.0)
+    b = 100.0 * 1000.0 / 7.0
+    np.testing.assert_allclose(p, b * (np.array([1.01, 1.0, 0.99]) ** 7 - 1.0), rtol=1e-13, atol=1e-9)
+    assert p[0] == pytest.approx(1030.50503, rel=1e-8)   # 14285.714 * (1.0721353521 - 1)
+    clamped = physics.equation_of_state(rho, 1000.0, 100.0, clamp_negative=True, eos="tait", gamma=7.0)
+    assert clamped[2] == 0.0 and clamped[0] == p[0]
+    # A gamma that is not whole goes through pow; its slope at rho0 is c0^2 whatever gamma.
+    other = physics.equation_of_state(rho, 1000.0, 100.0, clamp_negative=False, eos="tait", gamma=1.5)
+    np.testing.assert_allclose(other, 100.0 * 1000.0 / 1.5 * (np.array([1.01, 1.0, 0.99]) ** 1.5 - 1.0), rtol=1e-13)
+    slope = physics.eos_slope(np.array([1000.0, 1010.0]), 1000.0, 100.0, "tait", 7.0)
+    np.testing.assert_allclose(slope, [100.0, 100.0 * 1.01**6], rtol=1e-14)
+
+
+def test_whole_power_multiplies_like_the_kernel():
+    from sph import physics
+
+    x = np.array([0.97, 1.0, 1.013])
+    for n in (1, 2, 3, 7, 8):
+        np.testing.assert_allclose(physics.whole_power(x, n), x ** n, rtol=4e-16 * n)
+
+
+def tait(**fluid):
+    return document(stiffness=None, eos="tait", **fluid)
+
+
+def test_sound_speed_and_b_from_the_coefficient():
+    """The BASE case: water up to z = 0.05 m over a floor at z = -0.05 m, so H = 0.1 m; c0 = 20 sqrt(g H)
+    = 19.81 m/s and B = c0^2 rho0 / 7. A sphere's top is its centre plus its radius."""
+    from sph.config import sound_speed, water_column_height
+    from sph.model import Parameters
+
+    case = case_from_dict(tait(sound_speed_coefficient=20.0), )
+    assert water_column_height(case) == pytest.approx(0.1, rel=1e-12)
+    c0 = 20.0 * math.sqrt(9.81 * 0.1)
+    assert sound_speed(case) == pytest.approx(c0, rel=1e-12)
+    params = Parameters.from_case(case)
+    assert params.eos == "tait" and params.gamma == 7.0
+    assert params.stiffness == pytest.approx(c0**2, rel=1e-12)
+    assert params.stiffness * params.rest_density / params.gamma == pytest.approx(c0**2 * 1000.0 / 7.0, rel=1e-12)
+    sphere = tait(sound_speed=15.0)
+    sphere["body"] = [{"shape": "sphere", "center": [0.05, 0.05, 0.1], "radius": 0.03}]
+    assert water_column_height(case_from_dict(sphere)) == pytest.approx(0.18, rel=1e-12)
+    assert sound_speed(case_from_dict(sphere)) == 15.0
+    # Gravity along -x: the floor is the domain's x = 0 face, the water reaches x = 0.1.
+    sideways = tait(sound_speed_coefficient=10.0, gravity=[-9.81, 0.0, 0.0])
+    assert water_column_height(case_from_dict(sideways)) == pytest.approx(0.1, rel=1e-12)
+
+
+@pytest.mark.parametrize("fluid, message", [
+    ({"eos": "tait"}, "'fluid.stiffness' is a key of the linear EOS"),
+    ({"eos": "tait", "stiffness": None}, "the Tait EOS needs exactly one of 'fluid.sound_speed'"),
+    ({"eos": "tait", "stiffness": None, "sound_speed": 20.0, "sound_speed_coefficient": 10.0},
+     "the Tait EOS needs exactly one of 'fluid.sound_speed'"),
+    ({"stiffness": None}, "missing key 'fluid.stiffness'"),
+    ({"sound_speed": 20.0}, "'fluid.sound_speed' is a key of the Tait EOS"),
+    ({"eos": "tait", "stiffness": None, "sound_speed_coefficient": 10.0, "gravity": [0.0, 0.0, 0.0]},
+     "'fluid.sound_speed_coefficient' scales sqrt(g H), but the case has no gravity"),
+    ({"eos": "stiffened"}, "'fluid.eos' must be one of 'linear', 'tait'"),
+], ids=["tait-with-k", "tait-without-c0", "tait-with-both", "linear-without-k", "linear-with-c0",
+        "coefficient-without-gravity", "unknown-eos"])
+def test_eos_keys_get_one_message(fluid, message):
+    with pytest.raises(CaseError, match="^" + re.escape(message)):
+        case_from_dict(document(**fluid))
+
+
+def test_compile_defines_select_the_eos_only_for_tait():
+    """The linear EOS compiles the program it always did; Tait adds its flag and a whole gamma."""
+    import dataclasses
+
+    from backends.cupy import CupyBackend
+    from sph.model import Parameters
+
+    class NoDevice:
+        xp = np
+
+    linear = Parameters.from_case(case_from_dict(document()))
+    backend = CupyBackend("float32", device=NoDevice())
+    assert backend.compile_defines(linear) == backend.compile_defines()
+    tait_params = Parameters.from_case(case_from_dict(tait(sound_speed=20.0)))
+    assert backend.compile_defines(tait_params) == {**backend.compile_defines(), "SPH_EOS_TAIT": 1,
+                                                    "SPH_TAIT_WHOLE_GAMMA": 7}
+    general = dataclasses.replace(tait_params, gamma=7.5)
+    assert backend.compile_defines(general)["SPH_TAIT_WHOLE_GAMMA"] == 0
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("gamma", [7.0, 6.5], ids=["whole-gamma", "pow"])
+def test_emulated_kernels_match_the_reference_on_wendland_and_tait(dtype, gamma):
+    """sph compare's check, on a small drop with the Wendland kernel (h = 1.3 dp) and the Tait EOS: the CUDA
+    kernels in the CPU emulation against the NumPy reference within the rounding bounds, after 1 and 5 steps."""
+    if compiler() is None:
+        pytest.skip("no C++ compiler to emulate the kernels")
+    from backends.cupy.emulate import emulated_backend
+    from backends.numpy_ref import NumpyBackend
+    from sph.compare import compare_case
+
+    drop = tait(support_radius=None, kernel="wendland", smoothing_ratio=1.3, sound_speed=4.0, gamma=gamma,
+                viscosity=0.5, negative_pressure="keep")
+    drop["body"] = [{"shape": "sphere", "center": [0.05, 0.05, 0.1], "radius": 0.035, "velocity": [0.2, 0.0, -0.8]},
+                    {"shape": "box", "min": [0.0, 0.0, -0.05], "max": [0.1, 0.1, 0.0]}]
+    drop["fluid"]["spacing"] = 0.008
+    case = case_from_dict(drop)
+    report = compare_case(case, emulated_backend(dtype), NumpyBackend(dtype), steps=5)
+    failed = [row for row in report.rows if not row.passed]
+    assert not failed, failed
+    # The drop lands within the 5 steps: the pressures are Tait's, not zero.
+    assert report.bounds.pressure_amplification[0] > 1.0

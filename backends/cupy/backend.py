@@ -271,11 +271,11 @@ class CupyBackend(Backend):
         # Workspaces whose table_age a write of the positions must reset, by id (a Workspace compares by
         # value, so it cannot be hashed).
         self._workspaces: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
-        self._kernel_sets: dict[int, KernelSet] = {}
+        self._kernel_sets: dict[tuple, KernelSet] = {}
         self._graph_cache: dict[tuple, list[_GraphEntry]] = {}
         self._recording: _CaptureRecord | None = None
         self._terrains: dict[int, tuple[Any, dict]] = {}
-        self._kernel_id = 0
+        self._kernel_key = (0, "linear", None)  # _variant of the last allocate's parameters
         # (workspace, position buffer) of the last density pass, until a stage moves the rows or positions:
         # then forces may read that pass's pair list.
         self._pairs_owner: tuple | None = None
@@ -375,7 +375,7 @@ class CupyBackend(Backend):
         capacity = self._fluid_capacity(count)
         check_index_range(count, grid.cell_count if has_boundary else capacity)
         tiles = -(-(capacity + 1) // loader.SCAN_TILE)
-        self._kernel_id = loader.KERNEL_IDS[params.kernel]
+        self._kernel_key = self._variant(params)
         self._kernels(params).load()  # compile now, not inside a graph capture
         with self.device.context():
             workspace = Workspace(
@@ -448,25 +448,36 @@ class CupyBackend(Backend):
 
     # --- protocol: the step ---------------------------------------------------------------------------------
 
-    def compile_defines(self) -> dict:
+    def compile_defines(self, params: Parameters | None = None) -> dict:
         """The compile-time choices of this backend's options, as the CUDA sources read them (device_math.cuh
-        lists them): what ``KernelSet`` compiles with."""
-        return {"SPH_FAST_MATH": self.fast_math, "SPH_PAIR_CAPACITY": self.pair_list,
-                "SPH_KEEP_TABLE": self.rebuild_every > 1,
-                # Launch bounds were measured in float32; in float64 they spill hundreds of bytes per thread
-                # (density 196, forces 464, NVRTC 12.9), so there the compiler chooses.
-                "SPH_LAUNCH_BOUNDS": self.dtype == np.float32}
+        lists them), and of the equation of state of ``params`` (sph.cu SPH_EOS_TAIT, SPH_TAIT_WHOLE_GAMMA;
+        none for the linear EOS, whose program is then the same as without them): what ``KernelSet``
+        compiles with."""
+        defines = {"SPH_FAST_MATH": self.fast_math, "SPH_PAIR_CAPACITY": self.pair_list,
+                   "SPH_KEEP_TABLE": self.rebuild_every > 1,
+                   # Launch bounds were measured in float32; in float64 they spill hundreds of bytes per thread
+                   # (density 196, forces 464, NVRTC 12.9), so there the compiler chooses.
+                   "SPH_LAUNCH_BOUNDS": self.dtype == np.float32}
+        if params is not None and params.eos == "tait":
+            whole = float(params.gamma).is_integer() and params.gamma >= 1
+            defines.update({"SPH_EOS_TAIT": 1, "SPH_TAIT_WHOLE_GAMMA": int(params.gamma) if whole else 0})
+        return defines
 
     def _kernels(self, params: Parameters | None = None) -> KernelSet:
-        """The kernels compiled for the smoothing kernel of ``params`` (or of the last ``allocate``: the stages
-        that use no smoothing kernel take whichever set is compiled already)."""
-        kernel_id = loader.KERNEL_IDS[params.kernel] if params is not None else self._kernel_id
-        kernels = self._kernel_sets.get(kernel_id)
+        """The kernels compiled for the smoothing kernel and equation of state of ``params`` (or of the last
+        ``allocate``: the stages that use neither take whichever set is compiled already)."""
+        key = self._variant(params) if params is not None else self._kernel_key
+        kernels = self._kernel_sets.get(key)
         if kernels is None:
-            kernels = self._kernel_sets[kernel_id] = KernelSet(self.device, self.dtype, kernel_id,
-                                                               self.compile_defines())
+            kernels = self._kernel_sets[key] = KernelSet(self.device, self.dtype, key[0],
+                                                         self.compile_defines(params))
             kernels.observer = self._launch_observer
         return kernels
+
+    @staticmethod
+    def _variant(params: Parameters) -> tuple:
+        """(kernel id, eos, gamma): what a compiled program depends on among the parameters."""
+        return (loader.KERNEL_IDS[params.kernel], params.eos, params.gamma if params.eos == "tait" else None)
 
     def observe_launches(self, observer) -> None:
         """Call ``observer(kernel_name)`` right after every kernel launch (None: stop). sph bench uses it to
@@ -503,6 +514,8 @@ class CupyBackend(Backend):
             "mass": params.particle_mass,
             "stiffness": params.stiffness,
             "rest_density": params.rest_density,
+            "tait_b": params.stiffness * params.rest_density / params.gamma,
+            "gamma": params.gamma,
             "viscosity_mass": params.viscosity * params.particle_mass,
             "gravity": tuple(params.gravity),
             "dt": params.dt,

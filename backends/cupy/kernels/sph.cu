@@ -3,6 +3,7 @@
 //
 //   density_pressure  rho_i = m sum_j W(r_ij), j over the cells within R with r_ij < R, i included (2)
 //                     P_i = k (rho_i - rho0), or max(0, k (rho_i - rho0)) when clamp            (5)
+//                     SPH_EOS_TAIT: P_i = B ((rho_i/rho0)^gamma - 1) (Tait; tait_pressure below)
 //                     (SPH_PAIR_CAPACITY: and the list of the j found, which forces then reuses)
 //   forces            a_i = sum_j [ -m Pi_ij F(r_ij) (x_i - x_j)
 //                                   + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g          (6)
@@ -45,6 +46,7 @@ struct StepParams {
     T support_radius, radius2;  // R (m), R^2 (m^2): the neighbour search's reach
     T mass;                     // m (kg)
     T stiffness, rest_density;  // k (Pa m^3 / kg), rho0 (kg / m^3) of P = k (rho - rho0)
+    T tait_b, gamma;            // B (Pa), gamma of the Tait EOS (SPH_EOS_TAIT; unread otherwise)
     T viscosity_mass;           // mu m
     T gravity[3];               // g (m / s^2)
     T dt;                       // s
@@ -64,6 +66,60 @@ struct StepParams {
     T lower[3], upper[3];       // the domain box (m)
     T minus_e_walls;            // -e of its walls
 };
+
+// The equation of state is a compile-time choice (backend.py compile_defines), so the paper's linear EOS
+// pays nothing for Tait's: SPH_EOS_TAIT 1 selects Tait's, and SPH_TAIT_WHOLE_GAMMA n >= 1 a whole gamma = n,
+// raised by repeated squaring (sph/physics.py whole_power multiplies in the same order); 0 the library's pow
+// for any other gamma (step.gamma).
+#ifndef SPH_EOS_TAIT
+#define SPH_EOS_TAIT 0
+#endif
+#ifndef SPH_TAIT_WHOLE_GAMMA
+#define SPH_TAIT_WHOLE_GAMMA 0
+#endif
+
+SPH_INLINE float sph_pow(float x, float y) {
+#ifdef __CUDACC__
+    return powf(x, y);
+#else
+    return std::pow(x, y);
+#endif
+}
+SPH_INLINE double sph_pow(double x, double y) {
+#ifdef __CUDACC__
+    return pow(x, y);
+#else
+    return std::pow(x, y);
+#endif
+}
+
+// x^N by repeated squaring, N >= 1 known at compile time (the loop unrolls).
+template <int N, typename T>
+SPH_INLINE T whole_power(T x) {
+    T result = T(0), base = x;
+    bool first = true;
+#pragma unroll
+    for (int e = N; e > 0; e >>= 1) {
+        if (e & 1) {
+            result = first ? base : result * base;
+            first = false;
+        }
+        if (e > 1) base = base * base;
+    }
+    return result;
+}
+
+// P = B ((rho/rho0)^gamma - 1), before the clamp.
+template <typename T>
+SPH_INLINE T tait_pressure(T rho, const StepParams<T>& step) {
+    const T ratio = rho / step.rest_density;
+#if SPH_TAIT_WHOLE_GAMMA > 0
+    const T power = whole_power<SPH_TAIT_WHOLE_GAMMA>(ratio);
+#else
+    const T power = sph_pow(ratio, step.gamma);
+#endif
+    return step.tait_b * (power - T(1));
+}
 
 template <typename T, int K>
 __global__ void SPH_DENSITY_BOUNDS density_pressure(
@@ -106,7 +162,11 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
         rho += boundary_sum;
     }
     density[i] = rho;
+#if SPH_EOS_TAIT
+    const T p = tait_pressure(rho, step);
+#else
     const T p = step.stiffness * (rho - step.rest_density);
+#endif
     pressure[i] = step.clamp && p < T(0) ? T(0) : p;
 }
 
