@@ -272,6 +272,42 @@ class TerrainConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class PressureProbe:
+    """A pressure probe: the Shepard-normalised kernel interpolation of the fluid's pressure at a fixed point
+    (sph/probes.py, docs/probes.md), one column of the run folder's probes.csv."""
+
+    name: str = spec(doc="column name in probes.csv (unique among probes and gauges)")
+    position: Vector3 = spec(unit="m", doc="the point where the pressure is interpolated", check=finite_vector)
+
+
+@dataclass(frozen=True, kw_only=True)
+class HeightGauge:
+    """A water-height gauge: the free surface along a vertical line, the highest point where the fluid's
+    kernel-sum volume fraction is at least 1/2 (sph/probes.py, docs/probes.md). Vertical is the axis that
+    gravity points along; the gauge reads the surface's coordinate on that axis."""
+
+    name: str = spec(doc="column name in probes.csv (unique among probes and gauges)")
+    position: Vector2 = spec(
+        unit="m", check=finite_vector,
+        doc="where the vertical line stands: its coordinates on the two horizontal axes, in axis order "
+            "(x, y when gravity is along z)",
+    )
+    range: Vector2 | None = spec(
+        None, unit="m", check=finite_vector,
+        doc="lowest and highest coordinate searched on the vertical axis; none: the domain box's extent",
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class ProbesConfig:
+    """When the probes and gauges are read."""
+
+    every: int | None = spec(
+        None, doc="read them every this many steps; none: at every output frame", check=positive_int
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
 class CaseInfo:
     name: str = spec("case", doc="short name used in outputs")
     description: str = spec("", doc="what the case models")
@@ -290,6 +326,9 @@ class Case:
     output: OutputConfig
     case: CaseInfo = CaseInfo()
     terrain: TerrainConfig | None = None
+    pressure_probes: tuple[PressureProbe, ...] = ()  # the [[probe]] tables
+    height_gauges: tuple[HeightGauge, ...] = ()      # the [[gauge]] tables
+    probes: ProbesConfig = ProbesConfig()
     source: Path | None = None
     text: str | None = dataclasses.field(default=None, compare=False, repr=False)
 
@@ -313,6 +352,11 @@ SECTIONS = {  # top-level table name -> (Case attribute, schema)
     "time": ("time", TimeConfig),
     "output": ("output", OutputConfig),
     "terrain": ("terrain", TerrainConfig),
+    "probes": ("probes", ProbesConfig),
+}
+LISTS = {  # top-level array of tables -> (Case attribute, schema)
+    "probe": ("pressure_probes", PressureProbe),
+    "gauge": ("height_gauges", HeightGauge),
 }
 REQUIRED_SECTIONS = ("fluid", "body", "domain", "time", "output")
 MAX_PARTICLES = 2**31 - 1  # particle ids are int32
@@ -435,7 +479,7 @@ def case_from_dict(document: dict, base: Path = Path("."), source: Path | None =
                    text: str | None = None) -> Case:
     """Validate a parsed TOML document into a :class:`Case`; paths resolve relative to ``base``. ``text`` is the
     document's TOML text (default: the document written out with tomli_w)."""
-    _unknown_keys(document, list(SECTIONS) + ["body"], "")
+    _unknown_keys(document, list(SECTIONS) + ["body"] + list(LISTS), "")
     for name in REQUIRED_SECTIONS:
         if name not in document:
             raise CaseError(f"missing section '[{name}]'" if name != "body"
@@ -448,10 +492,30 @@ def case_from_dict(document: dict, base: Path = Path("."), source: Path | None =
     if not isinstance(bodies, list) or not bodies:
         raise CaseError("'body' must be an array of tables: write each fluid body as '[[body]]'")
     values["bodies"] = tuple(_build_body(b, f"body[{i}]", base) for i, b in enumerate(bodies))
+    for name, (attribute, schema) in LISTS.items():
+        if name in document:
+            values[attribute] = _build_list(schema, document[name], name, base)
     values["text"] = text if text is not None else _toml_text(document)
     case = Case(**values)
     _check_consistency(case)
+    from .probes import check_probes
+
+    check_probes(case)
     return case
+
+
+def _build_list(schema: type, tables: Any, name: str, base: Path) -> tuple:
+    """The entries of an array of tables ('[[probe]]'); an error in one names it by its 'name' key."""
+    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
+        raise CaseError(f"'{name}' must be an array of tables: write each one as '[[{name}]]'")
+    entries = []
+    for i, table in enumerate(tables):
+        try:
+            entries.append(_build(schema, table, f"{name}[{i}]", base))
+        except CaseError as error:
+            label = table.get("name")
+            raise CaseError(f"{name} {label!r}: {error}" if isinstance(label, str) else str(error)) from None
+    return tuple(entries)
 
 
 def _toml_text(document: dict) -> str:

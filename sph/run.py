@@ -50,6 +50,7 @@ from .io.run_folder import CASE_COPY, FRAME_STEM, SUMMARY_NAME, TERRAIN_NAME, fr
 from .io.series import SeriesIndex
 from .io.vtk import write_frame
 from .model import Grid, ParticleState
+from .probes import ProbeRecorder
 from .seeding import seed_particles
 from .solver import Solver
 
@@ -219,6 +220,10 @@ class FrameWriter:
 
         self._guarded(name, work)
 
+    def later(self, what: str, work) -> None:
+        """Run ``work()`` on the writer thread after what was submitted before (``what`` names it in errors)."""
+        self._guarded(what, work)
+
     def checkpoint(self, checkpoint: Checkpoint) -> None:
         self._guarded("the checkpoint", lambda: write_checkpoint(checkpoint_path(self.directory), checkpoint))
 
@@ -302,6 +307,11 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
 
     writer = FrameWriter(out_dir, case.output.fields, frames=list(resume.frames) if resume else [])
     record = _Progress(frames_counted=len(writer.frames))
+    probes = ProbeRecorder(case, out_dir, solver.params)
+    try:
+        probes.start(resume.step if resume is not None else None)  # a resumed run cuts rows after its step
+    except OSError as error:
+        raise OutputError(f"cannot write {probes.path}: {error.strerror or error}") from None
     if resume is not None:
         record.last_good, record.last_good_frames = resume.state, len(resume.frames)
         record.checkpoint_step = resume.step
@@ -323,6 +333,7 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
     every = case.output.checkpoint_every
 
     def checkpoint(host_state: ParticleState, frames_counted: int) -> None:
+        probes.flush(writer.later)  # the probe rows before a checkpoint land before it
         writer.checkpoint(Checkpoint(
             state=host_state, frames=tuple(writer.frames[:frames_counted]), total_steps=plan.total_steps,
             steps_per_frame=plan.steps_per_frame, backend=backend.name, dtype=str(backend.dtype),
@@ -331,9 +342,11 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
         record.checkpoint_step = host_state.step
 
     def write_regular_frame() -> None:
+        probes.maybe_record(solver.state, frame=True)
         host_state = solver.host_state()
         number = record.frames_counted
         writer.submit(host_state, number)
+        probes.flush(writer.later)
         record.frames_counted += 1
         record.last_good, record.last_good_frames = host_state, record.frames_counted
         if (number > 0 and number % every == 0) or host_state.step >= plan.total_steps:
@@ -376,6 +389,7 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
                 resumed_from = None  # taken up: from here on the backend chooses at every frame
                 while solver.state.step < target and not stopping():
                     piece = 1 if stop.requested else pacer.piece(target - solver.state.step)
+                    piece = probes.limit(solver.state.step, piece)
                     started = time.perf_counter()
                     solver.advance(piece)
                     backend.synchronize()
@@ -387,6 +401,7 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
                         done = solver.state.step - start_step
                         bar.set_postfix_str(f"t={solver.state.time:.4f} s, "
                                             f"{done / max(stepping_seconds, 1e-12):.1f} it/s")
+                    probes.maybe_record(solver.state)
                 check_health()
                 if solver.state.step == target:
                     write_regular_frame()

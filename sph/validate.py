@@ -768,6 +768,28 @@ def plot_walls(result: HydrostaticResult, path: Path, others=(), label: str = "t
     plt.close(fig)
 
 
+def plot_probes(table, path: Path, title: str = "") -> None:
+    """Each pressure probe (Pa) and height gauge (m) of a probes.csv table (sph.probes.ProbeTable) against time,
+    one panel per unit; gaps where a reading was NaN (no fluid there)."""
+    plt = _pyplot()
+    units = [unit for unit in dict.fromkeys(unit for _, unit, _ in table.columns)]
+    labels = {"Pa": "pressure, Pa", "m": "water height, m"}
+    fig, axes = plt.subplots(len(units), 1, figsize=(8, 3.2 * len(units)), sharex=True, squeeze=False)
+    for ax, unit in zip(axes[:, 0], units):
+        for name, column_unit, values in table.columns:
+            if column_unit == unit:
+                ax.plot(table.time, values, label=name, lw=1.2)
+        ax.set_ylabel(labels.get(unit, unit))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small", ncol=4)
+    axes[-1, 0].set_xlabel("t, s")
+    fig.suptitle(title or "probes")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def write_dam_break(result: DamBreakResult, out_dir: Path, plot: bool = True, references=(), others=(),
                     label: str = "SPH front") -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -1,5 +1,6 @@
 """``sph validate dam-break RUN_DIR`` and ``sph validate hydrostatic RUN_DIR``: compare a finished run with
-solutions no one here wrote (sph/validate.py says which, and how).
+solutions no one here wrote (sph/validate.py says which, and how). ``sph validate probes RUN_DIR`` plots the
+run's pressure probes and height gauges (probes.csv, sph/probes.py) against time.
 
 Each reads the frames and the case.toml of a run folder written by ``sph run`` on any backend, writes CSV
 tables and a JSON summary into ``RUN_DIR/validation`` (or ``--out``) and a PNG plot unless ``--no-plot``.
@@ -48,6 +49,14 @@ def add_arguments(parser) -> None:
                       help="overlay another run folder's wall layers (may repeat)")
     tank.add_argument("--label", default="this run", help="legend label of RUN_DIR in the wall plot")
     tank.set_defaults(validation_main=_hydrostatic)
+
+    probes = sub.add_parser("probes", help="plot the run's pressure probes and height gauges against time",
+                            description="Plot each pressure probe and water-height gauge of RUN_DIR/probes.csv "
+                                        "against time (docs/probes.md).")
+    probes.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="output folder of 'sph run'")
+    probes.add_argument("--out", type=Path, default=None,
+                        help="the PNG to write (default: RUN_DIR/validation/probes.png)")
+    probes.set_defaults(validation_main=_probes)
 
     variant = sub.add_parser(
         "variant", help="run a case with some keys set otherwise, to measure one solver option "
@@ -170,4 +179,30 @@ def _hydrostatic(args) -> int:
               f" final {s['kinetic_energy_final_J']:.3g} J ({s['kinetic_energy_final_over_peak']:.3g} of the peak)")
     for path in written:
         print(f"wrote {path}")
+    return 0
+
+
+def _probes(args) -> int:
+    import math
+
+    import numpy as np
+
+    from ..io.run_folder import RunFolder
+    from ..validate import plot_probes
+
+    run = RunFolder(args.run_dir)
+    table = run.probes()
+    out = args.out if args.out is not None else args.run_dir / "validation" / "probes.png"
+    document = run.case_document() or {}
+    plot_probes(table, out, title=f"probes of {document.get('case', {}).get('name', run.directory.name)}")
+    span = f"t = {table.time[0]:.4g} .. {table.time[-1]:.4g} s" if len(table.time) else "no rows yet"
+    print(f"probes: {len(table.time)} readings, {span}")
+    for name, unit, values in table.columns:
+        finite = values[np.isfinite(values)]
+        if finite.size:
+            last = f"{values[-1]:.4g} {unit}" if math.isfinite(values[-1]) else "no fluid"
+            print(f"  {name}: {finite.min():.4g} .. {finite.max():.4g} {unit}, last {last}")
+        else:
+            print(f"  {name}: no fluid there at any reading")
+    print(f"wrote {out}")
     return 0

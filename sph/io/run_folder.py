@@ -9,7 +9,9 @@ A run folder holds
   ``particles.pvd`` (ParaView's collection), rewritten after every frame (sph/io/series.py);
 - ``case.toml``, a copy of the case the run was started with (:data:`CASE_COPY`);
 - ``summary.json``, what the run did (:data:`SUMMARY_NAME`), ``checkpoint.npz``, the state to resume from
-  (:data:`CHECKPOINT_NAME`, sph/io/checkpoint.py), and ``terrain.vts`` where the case has a terrain.
+  (:data:`CHECKPOINT_NAME`, sph/io/checkpoint.py), and ``terrain.vts`` where the case has a terrain;
+- ``probes.csv`` where the case has pressure probes or height gauges: a row per reading (:data:`PROBES_NAME`,
+  sph/probes.py).
 
 :class:`RunFolder` reads them back as host NumPy arrays: the validation (sph/validate.py) and the pictures
 (sph/render.py) both read through it. A folder that is not a run folder, an index that cannot be read or a
@@ -35,8 +37,9 @@ FRAME_STEM = "particles"
 CASE_COPY = "case.toml"
 SUMMARY_NAME = "summary.json"
 TERRAIN_NAME = "terrain.vts"
+PROBES_NAME = "probes.csv"
 
-__all__ = ["FRAME_STEM", "CASE_COPY", "SUMMARY_NAME", "TERRAIN_NAME", "CHECKPOINT_NAME", "frame_name", "Frame",
+__all__ = ["FRAME_STEM", "CASE_COPY", "SUMMARY_NAME", "TERRAIN_NAME", "PROBES_NAME", "CHECKPOINT_NAME", "frame_name", "Frame",
            "FrameEntry", "RunFolder", "RunFolderError"]
 
 
@@ -195,3 +198,17 @@ class RunFolder:
         """checkpoint.npz, or None where there is none (sph/io/checkpoint.py reads it)."""
         path = self.directory / CHECKPOINT_NAME
         return path if path.is_file() else None
+
+    def probes(self):
+        """probes.csv read back (sph.probes.ProbeTable: time, step and a column per probe and gauge); raises
+        RunFolderError where the run wrote none (its case has no [[probe]] or [[gauge]]) or it cannot be read."""
+        from ..probes import read_probes
+
+        path = self.directory / PROBES_NAME
+        if not path.is_file():
+            raise RunFolderError(f"{self.directory} holds no {PROBES_NAME}: its case lists no [[probe]] or "
+                                 "[[gauge]] tables")
+        try:
+            return read_probes(path)
+        except ValueError as error:
+            raise RunFolderError(str(error)) from None
