@@ -51,7 +51,7 @@ def test_good_case_loads_into_frozen_typed_config():
     (("fluid", "particle_mass"), 0.0, "'fluid.particle_mass' must be a finite number > 0"),
     (("fluid", "particle_mass"), -0.1, "'fluid.particle_mass' must be a finite number > 0"),
     (("fluid", "support_radius"), True, "'fluid.support_radius' must be a number, got True"),
-    (("fluid", "kernel"), "wendland", "'fluid.kernel' must be one of 'cubic_spline', 'gaussian', 'muller'"),
+    (("fluid", "kernel"), "quartic", "'fluid.kernel' must be one of 'cubic_spline', 'gaussian', 'muller', 'wendland'"),
     (("fluid", "gravity"), [0.0, -9.81], "'fluid.gravity' must be an array of 3 numbers"),
     (("fluid", "stiffness"), KeyError, "missing key 'fluid.stiffness'"),
     (("time", "dt"), 0.0, "'time.dt' must be a finite number > 0"),
