@@ -8,7 +8,8 @@ writes the checkpoints, after the frames before them, so a checkpoint never list
 What a run guarantees (docs/reliability.md):
 
 - every file it writes (frames, index, summary, checkpoint) appears complete or not at all (write, then
-  rename), so a killed process never leaves a half-written one;
+  rename), so a killed process never leaves a half-written one; the probe table (probes.csv, sph/probes.py)
+  grows by whole rows written before each checkpoint, and a resume cuts the rows after its step;
 - a checkpoint every ``output.checkpoint_every`` frames and at the end; ``sph run --resume RUN_DIR`` continues
   from it and writes the same frames, bit for bit, as a run that was never stopped (same backend and machine);
 - SIGINT or SIGTERM stops the run between steps, after a final frame and checkpoint (exit 128 + signal);

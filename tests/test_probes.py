@@ -21,7 +21,7 @@ from sph.model import ParticleState
 from sph.probes import ProbeRecorder, ProbeSet, read_probes
 from sph.run import Pacer, load_resume, run_case
 from sph.seeding import seed_particles
-from tests.test_reliability import ReorderingBackend, StopAtStep
+from tests.test_reliability import ReorderingBackend, StopAtStep, emulated_gpu_backend
 
 RHO0, G, DP = 1000.0, 9.81, 0.01
 
@@ -198,12 +198,14 @@ def tiny_case(tmp_path: Path, every: int | None) -> Path:
     (NumpyBackend, None, 17),        # rows at the frames; the stop is between frames
     (ReorderingBackend, 3, 17),      # rows every 3 steps, out of step with the frames, rows reordered
     (ReorderingBackend, 3, 30),      # the stop on a frame, a checkpoint and a row
+    (emulated_gpu_backend, 3, 17),   # the GPU backend's kernels and its own reordering, float32 states
 ])
 def test_probes_csv_survives_a_stop_and_resume_bit_for_bit(tmp_path, monkeypatch, backend_class, every, stop_step):
     monkeypatch.setattr(Pacer, "SECONDS", 0.0)
+    dtype = "float32" if backend_class is emulated_gpu_backend else "float64"
     case = load_case(tiny_case(tmp_path, every))
     straight, stopped = tmp_path / "straight", tmp_path / "stopped"
-    run_case(case, backend_class("float64"), straight, progress=False)
+    run_case(case, backend_class(dtype), straight, progress=False)
     text = (straight / "probes.csv").read_text()
     table = read_probes(straight / "probes.csv")
     expected_steps = list(range(0, 41, 5)) if every is None else list(range(0, 40, every))
@@ -213,7 +215,7 @@ def test_probes_csv_survives_a_stop_and_resume_bit_for_bit(tmp_path, monkeypatch
     assert np.all(np.isfinite(table.values("P1")) & (table.values("P1") != 0)) and np.all(np.isnan(table.values("Pair")))
     assert np.all((table.values("H1") > 0.03) & (table.values("H1") < 0.07))
 
-    backend = StopAtStep(backend_class("float64"), stop_step, None)
+    backend = StopAtStep(backend_class(dtype), stop_step, None)
     with pytest.raises(Exception):
         run_case(case, backend, stopped, progress=False, stop=backend.stop)
     rows = read_probes(stopped / "probes.csv").step
@@ -224,7 +226,7 @@ def test_probes_csv_survives_a_stop_and_resume_bit_for_bit(tmp_path, monkeypatch
         stream.write("0.0195,39,12.5,,0.04\n0.0195,39,12.5")
     assert read_probes(stopped / "probes.csv").step.tolist() == rows.tolist() + [39]
     resumed_case, checkpoint = load_resume(stopped)
-    run_case(resumed_case, backend_class("float64"), stopped, progress=False, resume=checkpoint)
+    run_case(resumed_case, backend_class(dtype), stopped, progress=False, resume=checkpoint)
     assert (stopped / "probes.csv").read_bytes() == (straight / "probes.csv").read_bytes()
 
 
