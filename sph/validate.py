@@ -768,9 +768,28 @@ def plot_walls(result: HydrostaticResult, path: Path, others=(), label: str = "t
     plt.close(fig)
 
 
-def plot_probes(table, path: Path, title: str = "") -> None:
+def read_probe_reference(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A measured record to draw beside the probes: a CSV with a header row, time in s in the first column and
+    one column per instrument named like a probe or gauge of the case ('P1', or 'P1 [Pa]' as probes.csv
+    writes it), in the same units; empty cells are gaps. Returns (time, {name: values})."""
+    try:
+        with open(path, newline="", encoding="utf-8") as stream:
+            rows = list(csv.reader(stream))
+        header = [cell.strip().split(" [")[0] for cell in rows[0]]
+        body = [r for r in rows[1:] if r]
+        time = np.array([float(r[0]) for r in body])
+        columns = {name: np.array([float(r[k]) if r[k].strip() else np.nan for r in body])
+                   for k, name in enumerate(header) if k > 0}
+    except (OSError, IndexError, ValueError) as error:
+        raise ValidationError(f"cannot read the reference {path}: need a CSV with a header row, time in s in the "
+                              f"first column and columns named like the probes ({error})") from None
+    return time, columns
+
+
+def plot_probes(table, path: Path, title: str = "", references=()) -> None:
     """Each pressure probe (Pa) and height gauge (m) of a probes.csv table (sph.probes.ProbeTable) against time,
-    one panel per unit; gaps where a reading was NaN (no fluid there)."""
+    one panel per unit; gaps where a reading was NaN (no fluid there). ``references``: (label, (time,
+    {name: values})) records (read_probe_reference), drawn dashed beside the probes of the same names."""
     plt = _pyplot()
     units = [unit for unit in dict.fromkeys(unit for _, unit, _ in table.columns)]
     labels = {"Pa": "pressure, Pa", "m": "water height, m"}
@@ -778,7 +797,11 @@ def plot_probes(table, path: Path, title: str = "") -> None:
     for ax, unit in zip(axes[:, 0], units):
         for name, column_unit, values in table.columns:
             if column_unit == unit:
-                ax.plot(table.time, values, label=name, lw=1.2)
+                line, = ax.plot(table.time, values, label=name, lw=1.2)
+                for label, (time, measured) in references:
+                    if name in measured:
+                        ax.plot(time, measured[name], ls="--", lw=1.0, color=line.get_color(),
+                                label=f"{name} {label}")
         ax.set_ylabel(labels.get(unit, unit))
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small", ncol=4)

@@ -262,6 +262,24 @@ def test_validate_probes_writes_the_plot(tmp_path, capsys):
     assert "6 readings" in printed and "Pair: no fluid there" in printed and "H1:" in printed
     assert cli_main(["validate", "probes", str(folder)]) == 0
     assert (folder / "validation" / "probes.png").is_file()
+    measured = tmp_path / "measured.csv"
+    measured.write_text("t [s],H1 [m],P9\n0.0,0.05,1.0\n0.004,0.049,\n")
+    out.unlink()
+    assert cli_main(["validate", "probes", str(folder), "--out", str(out), "--reference", "lab", str(measured)]) == 0
+    assert out.is_file()
+
+
+def test_validate_probes_refuses_a_reference_that_matches_no_probe(tmp_path, capsys):
+    folder = tmp_path / "run"
+    run_case(load_case(tiny_case(tmp_path, None)), NumpyBackend("float64"), folder, steps=5, progress=False)
+    measured = tmp_path / "measured.csv"
+    measured.write_text("t,Q1,Q2\n0.0,1.0,2.0\n")
+    assert cli_main(["validate", "probes", str(folder), "--reference", "lab", str(measured)]) != 0
+    err = capsys.readouterr().err
+    assert "no column named like a probe" in err and "P1, Pair, H1" in err and "Q1, Q2" in err
+    measured.write_text("t,P1\n0.0,x\n")
+    assert cli_main(["validate", "probes", str(folder), "--reference", "lab", str(measured)]) != 0
+    assert "cannot read the reference" in capsys.readouterr().err
 
 
 def test_validate_probes_without_matplotlib_says_how_to_get_it(tmp_path, monkeypatch, capsys):

@@ -56,6 +56,9 @@ def add_arguments(parser) -> None:
     probes.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="output folder of 'sph run'")
     probes.add_argument("--out", type=Path, default=None,
                         help="the PNG to write (default: RUN_DIR/validation/probes.png)")
+    probes.add_argument("--reference", nargs=2, action="append", default=[], metavar=("LABEL", "CSV"),
+                        help="overlay measured data: a CSV with time in s first, then columns named like the "
+                             "probes and gauges (may repeat)")
     probes.set_defaults(validation_main=_probes)
 
     variant = sub.add_parser(
@@ -188,13 +191,22 @@ def _probes(args) -> int:
     import numpy as np
 
     from ..io.run_folder import RunFolder
-    from ..validate import plot_probes
+    from ..validate import plot_probes, read_probe_reference
 
     run = RunFolder(args.run_dir)
     table = run.probes()
+    names = [name for name, _, _ in table.columns]
+    references = []
+    for label, path in args.reference:
+        record = read_probe_reference(Path(path))
+        if not set(record[1]) & set(names):
+            raise SphError(f"the reference {path} has no column named like a probe or gauge of the run ("
+                           + ", ".join(names) + "); its columns: " + ", ".join(record[1]))
+        references.append((label, record))
     out = args.out if args.out is not None else args.run_dir / "validation" / "probes.png"
     document = run.case_document() or {}
-    plot_probes(table, out, title=f"probes of {document.get('case', {}).get('name', run.directory.name)}")
+    plot_probes(table, out, title=f"probes of {document.get('case', {}).get('name', run.directory.name)}",
+                references=references)
     span = f"t = {table.time[0]:.4g} .. {table.time[-1]:.4g} s" if len(table.time) else "no rows yet"
     print(f"probes: {len(table.time)} readings, {span}")
     for name, unit, values in table.columns:
