@@ -23,14 +23,19 @@ This page is generated from `sph/config.py` by `python tools/case_docs.py`; a te
 
 Across keys:
 - exactly one of `fluid.particle_mass` and `fluid.spacing` is given; m = rho0 * spacing^3 links them;
+- exactly one of `fluid.support_radius` (R), `fluid.smoothing_length` (h) and `fluid.smoothing_ratio` (h / dp)
+  is given; R = 2 h for `wendland`, `cubic_spline` and `muller`, 3 h for `gaussian`;
+- the linear EOS (`fluid.eos = "linear"`, the paper's) needs `fluid.stiffness`; the Tait EOS needs one of
+  `fluid.sound_speed` and `fluid.sound_speed_coefficient` (c0 = coefficient x sqrt(|g| H), H the highest
+  water above the domain floor) and takes no stiffness;
 - every body lies inside the domain box and holds at least one particle at that spacing;
 - `output.interval` >= `time.dt`; the run writes a frame every round(interval / dt) steps and ends after
   round(end / dt) steps (or `--steps`), so an interval or end that is not a whole number of steps is rounded
   to the nearest one (the frame times in the `.pvd` are the exact step times);
 - with a terrain, no body may start under its surface;
 - `time.dt` must not exceed the stability limits below unless `time.ignore_stability_limits = true`:
-  with h_s = support_radius / r (r = 2 for `cubic_spline` and `muller`, 3 for `gaussian`),
-  c = sqrt(stiffness), nu = viscosity / rest_density:
+  with h_s = support_radius / r (r = 2 for `wendland`, `cubic_spline` and `muller`, 3 for `gaussian`),
+  c = sqrt(stiffness) (the Tait EOS: c0), nu = viscosity / rest_density:
   Courant dt <= 0.25 h_s / c; viscous dt <= 0.125 h_s^2 / nu; body force dt <= 0.25 sqrt(h_s / |g|).
   The message names the limit that is exceeded and its value.
 
@@ -76,6 +81,9 @@ SECTIONS = [
     ("[time]", config.TimeConfig, ""),
     ("[output]", config.OutputConfig, ""),
     ("[terrain] (optional)", config.TerrainConfig, "See docs/terrain.md."),
+    ("[[probe]] (optional)", config.PressureProbe, "Pressure probes, as many as wanted (docs/probes.md)."),
+    ("[[gauge]] (optional)", config.HeightGauge, "Water-height gauges on vertical lines (docs/probes.md)."),
+    ("[probes] (optional)", config.ProbesConfig, "When the probes and gauges are read (docs/probes.md)."),
 ]
 
 
