@@ -217,7 +217,7 @@ def dam_break_summary(result: DamBreakResult, free: np.ndarray, run: RunFolder) 
         "spacing_m": g.spacing,
         "a_over_spacing": g.width / g.spacing,
         "support_radius_m": run.case.fluid.support_radius,
-        "stiffness_m2_s2": run.case.fluid.stiffness,
+        "stiffness_m2_s2": run.case.fluid.stiffness,  # None for the Tait EOS, which gives c0
         "viscosity_Pa_s": run.case.fluid.viscosity,
         "dt_s": run.case.time.dt,
         "time_unit_s": g.time_unit,
@@ -265,9 +265,11 @@ class TankGeometry:
     spacing: float
     support_radius: float
     rest_density: float
-    stiffness: float
+    stiffness: float        # m^2/s^2: k of the linear EOS, c0^2 of the Tait EOS (its slope at rest)
     gravity: float
     particle_mass: float
+    eos: str = "linear"
+    gamma: float = 7.0
 
     @classmethod
     def from_case(cls, case: Case) -> "TankGeometry":
@@ -279,16 +281,23 @@ class TankGeometry:
             raise ValidationError("the hydrostatic water body must fill the tank's floor from wall to wall "
                                   "(body.min = domain.min, body.max = domain.max along x and y)")
         f = case.fluid
+        from .model import Parameters
+
         return cls(lower=lo, upper=hi, water_height=body.max[2] - lo[2], spacing=s,
-                   support_radius=f.support_radius, rest_density=f.rest_density, stiffness=f.stiffness,
-                   gravity=gravity_magnitude(case), particle_mass=case.particle_mass)
+                   support_radius=f.support_radius, rest_density=f.rest_density,
+                   stiffness=Parameters.from_case(case).stiffness, gravity=gravity_magnitude(case),
+                   particle_mass=case.particle_mass, eos=f.eos, gamma=f.gamma)
 
     @property
     def floor(self) -> float:
         return self.lower[2]
 
     def pressure_exact(self, depth):
-        """P(d) = k rho0 (exp(g d / k) - 1), Pa: the equilibrium of this EOS under gravity."""
+        """P(d), Pa: the equilibrium dP/dd = rho g of the case's EOS. Linear: k rho0 (exp(g d / k) - 1); Tait:
+        B ((rho/rho0)^gamma - 1) at the density of :meth:`density_exact`, B = c0^2 rho0 / gamma."""
+        if self.eos == "tait":
+            ratio = self.density_exact(depth) / self.rest_density
+            return self.stiffness * self.rest_density / self.gamma * (ratio ** self.gamma - 1.0)
         return self.stiffness * self.rest_density * np.expm1(self.gravity * np.asarray(depth) / self.stiffness)
 
     def pressure_linear(self, depth):
@@ -296,7 +305,11 @@ class TankGeometry:
         return self.rest_density * self.gravity * np.asarray(depth)
 
     def density_exact(self, depth):
-        """rho(d) = rho0 exp(g d / k), kg/m^3 (first order: rho0 + rho0 g d / k)."""
+        """rho(d), kg/m^3. Linear: rho0 exp(g d / k) (first order: rho0 + rho0 g d / k). Tait, from
+        c0^2 (rho/rho0)^(gamma-1) drho = rho g dd: rho0 (1 + (gamma - 1) g d / c0^2)^(1/(gamma - 1))."""
+        if self.eos == "tait":
+            base = 1.0 + (self.gamma - 1.0) * self.gravity * np.asarray(depth) / self.stiffness
+            return self.rest_density * base ** (1.0 / (self.gamma - 1.0))
         return self.rest_density * np.exp(self.gravity * np.asarray(depth) / self.stiffness)
 
     def side_wall_distance(self, position: np.ndarray) -> np.ndarray:

@@ -408,3 +408,22 @@ def test_pressure_options_agree_on_every_backend(backend_name, tmp_path):
     assert reference.pressure.min() >= 0.0 and other.pressure.min() >= 0.0
     assert np.abs(reference.position - other.position).max() < 1e-7   # m; s = 7 mm
     assert reference.velocity[:, 0].max() > 0.05   # the column has started to spread
+
+
+def test_the_tait_tanks_exact_profile_is_the_equilibrium_of_its_eos():
+    """For the Tait EOS the exact profile satisfies dP/dd = rho g and P = B ((rho/rho0)^gamma - 1), checked by
+    finite differences; near the surface it is rho0 g d; the linear tank keeps its exponential profile."""
+    import dataclasses
+
+    linear = TankGeometry(lower=(0, 0, 0), upper=(1, 1, 1), water_height=0.5, spacing=0.01, support_radius=0.02,
+                          rest_density=1000.0, stiffness=400.0, gravity=9.81, particle_mass=1.0)
+    tait = dataclasses.replace(linear, eos="tait", gamma=7.0, stiffness=20.0**2)
+    d = np.linspace(0.0, 0.5, 501)
+    for tank in (linear, tait):
+        p, rho = tank.pressure_exact(d), tank.density_exact(d)
+        np.testing.assert_allclose(np.gradient(p, d)[1:-1], (rho * tank.gravity)[1:-1], rtol=1e-5)
+        assert p[0] == 0.0 and rho[0] == tank.rest_density
+    ratio = tait.density_exact(d) / tait.rest_density
+    np.testing.assert_allclose(tait.pressure_exact(d), 400.0 * 1000.0 / 7.0 * (ratio**7 - 1.0), rtol=1e-12)
+    np.testing.assert_allclose(tait.pressure_exact(d[:20]), 1000.0 * 9.81 * d[:20], rtol=2e-3)
+    assert not np.allclose(tait.density_exact(d), linear.density_exact(d), rtol=1e-4)
