@@ -2,10 +2,17 @@
 # Run the GPU tests on a machine with a CUDA GPU and CuPy (docs/gpu.md), and optionally the measurements.
 #
 #   tools/gpu_tests.sh                  the whole test suite, where the GPU tests then run instead of skipping
-#   tools/gpu_tests.sh --measure DIR    also sph compare (every shipped case, float32 and float64) and
-#                                       sph bench (float32, the issue's counts, and the splash's table
-#                                       schedules), writing compare.log, bench.log, bench.json, bench.png
-#                                       and splash.log into DIR (SPH_GPU_TESTS_BENCH=0: without the bench)
+#   tools/gpu_tests.sh --measure DIR    also sph compare (every shipped case, float32 and float64; and the
+#                                       reference on CuPy against both other backends) and sph bench
+#                                       (float32, the issue's counts, and the splash's table schedules),
+#                                       writing compare.log, reference_gpu.log, bench.log, bench.json,
+#                                       bench.png and splash.log into DIR (SPH_GPU_TESTS_BENCH=0: without
+#                                       the bench)
+#   SPH_BASELINE=TREE tools/gpu_tests.sh --measure DIR
+#                                       also times another build (a source tree of this project, e.g.
+#                                       `git archive COMMIT | tar -x -C TREE`, carried to the machine)
+#                                       against this one on the same card: before, after, before, after,
+#                                       at 1e4, 1e6 and 4e6 particles (before_after.log)
 #
 # Python packages the machine lacks (meshio, for instance) travel as wheels in .whl/ beside this checkout
 # (fetch them with: pip download --no-deps --only-binary=:all: -d .whl meshio); they are installed into
@@ -36,7 +43,23 @@ if [[ -n "$measure" ]]; then
       python3 -m sph compare "$case" --steps 100 --dtype "$dtype" 2>&1 | tee -a "$measure/compare.log" || status=1
     done
   done
+  for case in cases/*.toml; do
+    for pair in "numpy reference-gpu" "reference-gpu cupy"; do
+      set -- $pair
+      python3 -m sph compare "$case" --steps 100 --dtype float64 --reference "$1" --test "$2" 2>&1 \
+        | tee -a "$measure/reference_gpu.log" || status=1
+    done
+  done
   [[ "${SPH_GPU_TESTS_BENCH:-1}" == 0 ]] && exit $status   # SPH_GPU_TESTS_BENCH=0: tests and compare only
+  if [[ -n "${SPH_BASELINE:-}" ]]; then
+    here=$PWD
+    for round in 1 2; do
+      for tree in "$SPH_BASELINE" "$here"; do
+        (cd "$tree" && PYTHONPATH="$PWD:/tmp/site" python3 -m sph bench --backend cupy --particles 1e4,1e6,4e6 \
+          --seconds 0.4 2>&1 | sed "s|^|$(basename "$tree") |") | tee -a "$measure/before_after.log" || status=1
+      done
+    done
+  fi
   python3 -m sph bench --backend cupy --particles 1e4,3e4,1e5,3e5,1e6,4e6,1.6e7 --json "$measure/bench.json" \
     --plot "$measure/bench.png" 2>&1 | tee "$measure/bench.log" || status=1
   # The cell table's schedule in the splash (600 steps into the drop): fitted to the flow (the default),
