@@ -18,6 +18,7 @@ same grid, built once in ``allocate``; each step, every fluid particle searches 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -308,7 +309,9 @@ class ReferenceBackend(Backend):
     def forces(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         """a_i = sum_j [ -m Pi_ij F(r_ij) (x_i - x_j) + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g
         (physics.pressure_coefficient, physics.viscosity_coefficient, physics.pair_forces), with Pi_ij of
-        ``params.pressure_force`` (physics.pressure_term), plus the boundary particles' pressure force
+        ``params.pressure_force`` (physics.pressure_term); with ``viscosity_model = "artificial"`` the laminar
+        term gives way to Monaghan's -m Pi^visc_ij F(r_ij) (x_i - x_j) (physics.artificial_viscosity_coefficient,
+        c0 = sqrt(k), h = R / support_ratio), added to the pressure coefficient; plus the boundary particles' pressure force
         -sum_b Psi_b (P_i / rho_i^2) F(r_ib) (x_i - x_b) if any (physics.boundary_pressure_coefficient)."""
         xp = self.xp
         kernel = get_kernel(params.kernel)
@@ -319,8 +322,16 @@ class ReferenceBackend(Backend):
         rho_i, rho_j = xp.take(rho, i), xp.take(rho, j)
         pressure_coeff = physics.pressure_coefficient(params.pressure_force, m, xp.take(p, i), rho_i,
                                                       xp.take(p, j), rho_j, kernel.grad_factor(r, R))
-        viscous_coeff = physics.viscosity_coefficient(params.viscosity, m, rho_i, rho_j, kernel.laplacian(r, R))
         dv = xp.take(v, j, axis=0) - xp.take(v, i, axis=0)
+        if params.viscosity_model == "artificial":
+            # Monaghan's viscosity acts along x_i - x_j, as the pressure does: one coefficient of both.
+            h = params.support_radius / kernel.support_ratio
+            pressure_coeff = pressure_coeff + physics.artificial_viscosity_coefficient(
+                params.alpha, math.sqrt(params.stiffness), h, m, dx, dv, r, rho_i, rho_j, kernel.grad_factor(r, R))
+            viscous_coeff = xp.zeros_like(pressure_coeff)
+        else:
+            viscous_coeff = physics.viscosity_coefficient(params.viscosity, m, rho_i, rho_j,
+                                                          kernel.laplacian(r, R))
         n = state.count
         for axis, component in enumerate(physics.pair_forces(pressure_coeff, viscous_coeff, i, j, dx, dv, n,
                                                              params.gravity)):

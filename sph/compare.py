@@ -29,6 +29,9 @@ them):
   for Mueller's pressure term (for Monaghan's, m |F_ij| |x_ij| sum over i, j of (k rho + 2|P|) / rho^2),
   and the rounding of the terms and their sum, (n + 8) u sum_j |t_ij|. Divided by ||a|| (max |a|), this
   is the cancellation factor sum_j |t_ij| / |a_i| at work: forces are small differences of large terms.
+  With Monaghan's artificial viscosity (fluid.viscosity_model = "artificial") the terms include
+  |m Pi_ij F_ij| |x_ij|, and v_ij . x_ij, which cancels, adds VISCOSITY_DOT_ROUNDINGS u times the term it would
+  be with |v_ij| |x_ij| in its place, on every pair.
   Boundary particles (domain.boundary = "particles") add their terms Psi_b |P_i| / rho_i^2 |F_ib| |x_ib| to
   sum_j |t_ij| and their count to n.
 * velocity v1 = v0 + dt a: dt times the acceleration's absolute bound, plus 4 u |v1|; position
@@ -59,6 +62,7 @@ QUANTITIES = ("density", "pressure", "acceleration", "position", "velocity")
 DENSITY_TERM_ROUNDINGS = 4.0   # C_W: roundings per W evaluation and product, in units of u
 FORCE_TERM_ROUNDINGS = 8.0     # roundings per pair term of the force
 TAIT_ROUNDINGS = 8.0           # roundings of (rho/rho0)^gamma (a few products, or pow) and B (x - 1)
+VISCOSITY_DOT_ROUNDINGS = 6.0  # roundings of v_ij . x_ij (three differences, three products, two sums)
 
 
 def unit_roundoff(dtype) -> float:
@@ -165,7 +169,21 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
     pressure_coeff = np.abs(physics.pressure_coefficient(params.pressure_force, m, p[i], rho[i], p[j], rho[j], grad))
     viscous_coeff = np.abs(physics.viscosity_coefficient(params.viscosity, m, rho[i], rho[j],
                                                          kernel.laplacian(r, R)))
-    term = pressure_coeff * distance + viscous_coeff * np.linalg.norm(v_before[j] - v_before[i], axis=1)
+    dv = v_before[j] - v_before[i]
+    term = pressure_coeff * distance + viscous_coeff * np.linalg.norm(dv, axis=1)
+    dot_error = np.zeros_like(term)
+    if params.viscosity_model == "artificial":
+        # Monaghan's term |m Pi_ij F| |x_ij| (physics.artificial_viscosity_coefficient, zero on receding pairs),
+        # and the rounding of v_ij . x_ij, which cancels: relative to |v_ij| |x_ij|, not to the product, on every
+        # pair (one that rounds to the other sign switches the term on or off at that size).
+        h = R / kernel.support_ratio
+        c0 = math.sqrt(params.stiffness)
+        term += np.abs(physics.artificial_viscosity_coefficient(params.alpha, c0, h, m, dx, dv, r, rho[i], rho[j],
+                                                                grad)) * distance
+        eta2 = physics.ARTIFICIAL_VISCOSITY_ETA2 * h * h
+        unsigned = (m * np.abs(grad) * distance * params.alpha * c0 * h * np.linalg.norm(dv, axis=1) * distance
+                    / ((r * r + eta2) * (0.5 * (rho[i] + rho[j]))))
+        dot_error = VISCOSITY_DOT_ROUNDINGS * u * unsigned
     # The density error eps carried into each term (module docstring). d(P/rho^2)/d rho = k/rho^2 - 2P/rho^3,
     # so P/rho^2 moves by at most eps (k rho + 2|P|)/rho^2: Monaghan's Pi_ij (a sum of two such) and the
     # boundary's term carry that; Mueller's carries 2 k rho_max m |F| |x| / (2 rho_i rho_j).
@@ -175,6 +193,7 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
     else:
         carried = float(np.max(slope * rho)) * m * np.abs(grad) / (rho[i] * rho[j]) * distance
     term_sum = physics.scatter_sum(i, term, n)
+    dot_error_sum = physics.scatter_sum(i, dot_error, n)
     carried_sum = physics.scatter_sum(i, carried, n)
     if len(wi):
         # Boundary terms |t_ib| = |Psi_b (P_i / rho_i^2) F(r_ib)| |x_ib| (physics.boundary_pressure_coefficient).
@@ -184,7 +203,8 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
             wi, np.abs(physics.boundary_pressure_coefficient(psi, p[wi], rho[wi], wall_grad)) * wall_distance, n)
         carried_sum += physics.scatter_sum(wi, psi * np.abs(wall_grad) * wall_distance * sensitivity[wi], n)
     eps_rho = mx["density"] + eos_error
-    bound_a = eps_rho * (carried_sum + 2 * term_sum) + (neighbours + FORCE_TERM_ROUNDINGS) * u * term_sum
+    bound_a = (eps_rho * (carried_sum + 2 * term_sum) + (neighbours + FORCE_TERM_ROUNDINGS) * u * term_sum
+               + dot_error_sum)
     a_norm = np.linalg.norm(a, axis=1)
     l2["acceleration"] = float(np.linalg.norm(bound_a)) / max(float(np.linalg.norm(a_norm)), tiny)
     mx["acceleration"] = float(np.max(bound_a, initial=0.0)) / max(float(np.max(np.abs(a), initial=0.0)), tiny)

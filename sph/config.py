@@ -28,6 +28,8 @@ Vector2 = tuple[float, float]
 
 KERNELS = ("cubic_spline", "gaussian", "muller", "wendland")
 PRESSURE_FORCES = ("monaghan", "muller")
+VISCOSITY_MODELS = ("laminar", "artificial")
+ARTIFICIAL_VISCOSITY_ALPHA = 0.01   # fluid.alpha when absent
 NEGATIVE_PRESSURE = ("clamp", "keep")
 EQUATIONS_OF_STATE = ("linear", "tait")
 BOUNDARIES = ("particles", "reflect")
@@ -106,7 +108,21 @@ class FluidConfig:
         doc="c0 of the Tait EOS as this times sqrt(|g| H), H the height of the highest water above the "
             "domain's floor (docs/method.md)",
     )
-    viscosity: float = spec(unit="Pa s", doc="dynamic viscosity mu of the viscosity force (6)", check=non_negative)
+    viscosity: float | None = spec(
+        None, unit="Pa s", check=non_negative,
+        doc="dynamic viscosity mu of the laminar viscosity force (6). Required by viscosity_model = 'laminar'; "
+            "with 'artificial' 0 or absent (then 0)",
+    )
+    viscosity_model: str = spec(
+        "laminar", check=one_of(*VISCOSITY_MODELS),
+        doc="'laminar': the paper's mu m/(rho_i rho_j) L(r) (v_j - v_i) (6); 'artificial': Monaghan's (1992) "
+            "-m Pi_ij grad W, Pi_ij = -alpha c0 mu_ij / rho_bar_ij on approaching pairs (docs/method.md)",
+    )
+    alpha: float | None = spec(
+        None, check=non_negative,
+        doc="alpha of the artificial viscosity, 0.01 if absent; a key of viscosity_model = 'artificial' only "
+            "(SPHERIC 2 is run with 0.02)",
+    )
     kernel: str = spec("cubic_spline", doc="smoothing kernel", check=one_of(*KERNELS))
     support_radius: float | None = spec(
         None, unit="m", check=positive,
@@ -141,6 +157,7 @@ class FluidConfig:
         from .kernels import get_kernel
 
         self._check_equation_of_state()
+        self._check_viscosity()
         given = [key for key in self.SUPPORT_KEYS if getattr(self, key) is not None]
         if len(given) != 1:
             keys = ", ".join(f"'fluid.{key}'" for key in self.SUPPORT_KEYS)
@@ -160,6 +177,25 @@ class FluidConfig:
         object.__setattr__(self, "support_radius", get_kernel(self.kernel).support_ratio * h)
         object.__setattr__(self, "smoothing_length", None)
         object.__setattr__(self, "smoothing_ratio", None)
+
+    def _check_viscosity(self) -> None:
+        """'laminar' needs mu; 'artificial' replaces it, so mu is 0 or absent (then 0) and alpha is its
+        strength. A loaded FluidConfig carries mu as a number in either case."""
+        if self.viscosity_model == "laminar":
+            if self.viscosity is None:
+                raise CaseError("missing key 'fluid.viscosity': dynamic viscosity mu [Pa s] of the laminar "
+                                "viscosity force (6) (or set fluid.viscosity_model = 'artificial' with fluid.alpha)")
+            if self.alpha is not None:
+                raise CaseError("'fluid.alpha' is a key of the artificial viscosity: set fluid.viscosity_model = "
+                                "'artificial' (and drop 'fluid.viscosity'), or remove it")
+            return
+        if self.viscosity:
+            raise CaseError(f"'fluid.viscosity' = {self.viscosity} is the laminar viscosity's mu; the artificial "
+                            "viscosity (fluid.viscosity_model = 'artificial') takes 'fluid.alpha' instead: remove "
+                            "'fluid.viscosity' or set it to 0")
+        object.__setattr__(self, "viscosity", 0.0)
+        if self.alpha is None:
+            object.__setattr__(self, "alpha", ARTIFICIAL_VISCOSITY_ALPHA)
 
     def _check_equation_of_state(self) -> None:
         """The keys each EOS takes: 'linear' k alone; 'tait' exactly one of c0 and its coefficient, no k."""

@@ -99,6 +99,8 @@ class Parameters:
     clamp_negative_pressure: bool = True    # P = max(0, P(rho)) when True
     eos: str = "linear"         # "linear" or "tait" (sph/physics.py equation_of_state)
     gamma: float = 7.0          # the Tait EOS's exponent
+    viscosity_model: str = "laminar"  # "laminar" (mu, eq. 6) or "artificial" (Monaghan's alpha; sph/physics.py)
+    alpha: float = 0.0          # alpha of the artificial viscosity (unread by "laminar")
 
     @classmethod
     def from_case(cls, case: Case) -> "Parameters":
@@ -112,6 +114,7 @@ class Parameters:
             dt=case.time.dt, domain_min=case.domain.min, domain_max=case.domain.max,
             wall_restitution=case.domain.restitution, pressure_force=f.pressure_force,
             clamp_negative_pressure=f.negative_pressure == "clamp", eos=f.eos, gamma=f.gamma,
+            viscosity_model=f.viscosity_model, alpha=f.alpha if f.alpha is not None else 0.0,
         )
 
 

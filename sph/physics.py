@@ -133,8 +133,38 @@ def pressure_coefficient(form: str, mass: float, p_i, rho_i, p_j, rho_j, grad_fa
 
 def viscosity_coefficient(viscosity: float, mass: float, rho_i, rho_j, laplacian):
     """mu m L(r_ij) / (rho_i rho_j) per pair (1/s): the viscous acceleration of i from j is this times
-    (v_j - v_i) (6); symmetric in i and j."""
+    (v_j - v_i) (6), the laminar viscosity of Morris et al. (1997); symmetric in i and j."""
     return (viscosity * mass) / (rho_i * rho_j) * laplacian
+
+
+VISCOSITY_MODELS = ("laminar", "artificial")
+ARTIFICIAL_VISCOSITY_ETA2 = 0.01   # eta^2 / h^2 of Monaghan's mu_ij: keeps it finite as r_ij -> 0
+
+
+def artificial_viscosity_term(alpha: float, sound_speed: float, smoothing_length: float, pair_dx, pair_dv,
+                              pair_r, rho_i, rho_j):
+    """Pi_ij (m^5/(kg s^2)) of Monaghan's artificial viscosity (Monaghan 1992, the form of DualSPHysics):
+
+        Pi_ij = -alpha c mu_ij / rho_bar_ij  if v_ij . x_ij < 0 (i and j approach), else 0,
+        mu_ij = h v_ij . x_ij / (r_ij^2 + eta^2),  eta^2 = 0.01 h^2,  rho_bar_ij = (rho_i + rho_j) / 2,
+
+    with v_ij = v_i - v_j, x_ij = x_i - x_j, c the sound speed c0 at rho0 (docs/method.md says why it is
+    constant) and h the smoothing length (m). ``pair_dx`` = x_ij and ``pair_dv`` = v_j - v_i (P, 3), as
+    :func:`pair_forces` takes them; ``pair_r`` (P,). Pi_ij >= 0, symmetric in i and j."""
+    xp = namespace(pair_dx, pair_dv)
+    approach = -(pair_dv[:, 0] * pair_dx[:, 0] + pair_dv[:, 1] * pair_dx[:, 1] + pair_dv[:, 2] * pair_dx[:, 2])
+    eta2 = ARTIFICIAL_VISCOSITY_ETA2 * smoothing_length * smoothing_length
+    mu = smoothing_length * approach / (pair_r * pair_r + eta2)
+    term = -(alpha * sound_speed) * mu / (0.5 * (rho_i + rho_j))
+    return xp.where(approach < 0, term, xp.zeros_like(term))
+
+
+def artificial_viscosity_coefficient(alpha: float, sound_speed: float, smoothing_length: float, mass: float,
+                                     pair_dx, pair_dv, pair_r, rho_i, rho_j, grad_factor):
+    """-m Pi_ij F(r_ij) per pair (1/s^2), Pi_ij of :func:`artificial_viscosity_term`: the viscous acceleration
+    of i from j is this times (x_i - x_j), a_i = -sum_j m Pi_ij grad_i W_ij; it repels approaching pairs."""
+    return -mass * artificial_viscosity_term(alpha, sound_speed, smoothing_length, pair_dx, pair_dv, pair_r,
+                                             rho_i, rho_j) * grad_factor
 
 
 def pair_forces(pressure_coeff, viscous_coeff, pair_i, pair_j, pair_dx, dv, count: int, gravity):

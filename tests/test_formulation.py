@@ -266,3 +266,200 @@ def test_emulated_kernels_match_the_reference_on_wendland_and_tait(dtype, gamma)
     assert not failed, failed
     # The drop lands within the 5 steps: the pressures are Tait's, not zero.
     assert report.bounds.pressure_amplification[0] > 1.0
+
+
+# --------------------------------------------------------------------------------------------------------
+# Monaghan's artificial viscosity (fluid.viscosity_model = "artificial").
+
+
+def artificial(**fluid) -> dict:
+    """The BASE case with the artificial viscosity in place of the laminar one."""
+    return document(**{"viscosity": None, "viscosity_model": "artificial", **fluid})
+
+
+def pair_term(x_i, x_j, v_i, v_j, rho_i=1000.0, rho_j=1010.0, alpha=0.02, c0=40.0, h=0.01):
+    """physics.artificial_viscosity_term of one pair, as a float."""
+    from sph import physics
+
+    dx = np.array([np.subtract(x_i, x_j)], dtype=np.float64)
+    dv = np.array([np.subtract(v_j, v_i)], dtype=np.float64)
+    r = np.linalg.norm(dx, axis=1)
+    return float(physics.artificial_viscosity_term(alpha, c0, h, dx, dv, r, np.array([rho_i]),
+                                                   np.array([rho_j]))[0])
+
+
+def test_artificial_viscosity_term_by_hand():
+    """Pi_ij = -alpha c0 mu_ij / rho_bar, mu_ij = h v_ij.x_ij / (r^2 + 0.01 h^2), on approaching pairs only."""
+    # Head on: x_ij = (8 mm, 0, 0), v_ij = (-2, 0, 0) m/s: v_ij.x_ij = -0.016 m^2/s, r^2 = 6.4e-5 m^2,
+    # eta^2 = 1e-6 m^2, mu = 0.01 (-0.016) / 6.5e-5 = -2.4615... m/s, rho_bar = 1005 kg/m^3.
+    head_on = 0.02 * 40.0 * (0.01 * 0.016 / 6.5e-5) / 1005.0
+    assert pair_term((0.008, 0, 0), (0, 0, 0), (-1, 0, 0), (1, 0, 0)) == pytest.approx(head_on, rel=1e-14)
+    assert head_on == pytest.approx(1.9594336e-3, rel=1e-7) and head_on > 0
+    # Oblique: x_ij = (3, 4, 0) mm, v_ij = (0, -1, 0.5): v_ij.x_ij = -0.004, r^2 = 2.5e-5.
+    oblique = 0.02 * 40.0 * (0.01 * 0.004 / 2.6e-5) / 1005.0
+    assert pair_term((0.003, 0.004, 0), (0, 0, 0), (0, -0.5, 0.5), (0, 0.5, 0)) == pytest.approx(oblique, rel=1e-14)
+    # Receding (the same pairs with the velocities reversed) and sliding past (v_ij . x_ij = 0): no viscosity.
+    assert pair_term((0.008, 0, 0), (0, 0, 0), (1, 0, 0), (-1, 0, 0)) == 0.0
+    assert pair_term((0.003, 0.004, 0), (0, 0, 0), (0, 0.5, -0.5), (0, -0.5, 0)) == 0.0
+    assert pair_term((0.008, 0, 0), (0, 0, 0), (0, 1, 0), (0, -1, 3)) == 0.0
+    # Symmetric in i and j, and the coefficient repels: a_i along x_i - x_j (F < 0).
+    assert pair_term((0, 0, 0), (0.008, 0, 0), (1, 0, 0), (-1, 0, 0), 1010.0, 1000.0) == pytest.approx(head_on,
+                                                                                                        rel=1e-14)
+    from sph import physics
+
+    grad = kernels.get_kernel("wendland").grad_factor(np.array([0.008]), 0.02)
+    coeff = physics.artificial_viscosity_coefficient(0.02, 40.0, 0.01, 1e-3, np.array([[0.008, 0, 0]]),
+                                                     np.array([[2.0, 0, 0]]), np.array([0.008]),
+                                                     np.array([1000.0]), np.array([1010.0]), grad)
+    assert float(coeff[0]) == pytest.approx(-1e-3 * head_on * float(grad[0]), rel=1e-14) and coeff[0] > 0
+
+
+def run_without_pressure(position, velocity, alpha, steps, dtype="float64"):
+    """Steps of the NumPy reference with the artificial viscosity alone: no gravity, particles so light that
+    rho < rho0 everywhere (the clamp makes every P zero), in a box far from them. Returns the velocities
+    after each step, (steps + 1, N, 3)."""
+    from backends.numpy_ref import NumpyBackend
+    from sph.model import Grid, Parameters, ParticleState
+
+    params = Parameters(particle_mass=1e-4, rest_density=1000.0, stiffness=1600.0, viscosity=0.0,
+                        support_radius=0.02, kernel="wendland", gravity=(0.0, 0.0, 0.0), dt=1e-4,
+                        domain_min=(-1.0, -1.0, -1.0), domain_max=(1.0, 1.0, 1.0), wall_restitution=1.0,
+                        viscosity_model="artificial", alpha=alpha)
+    grid = Grid.for_domain(params.domain_min, params.domain_max, params.support_radius)
+    backend = NumpyBackend(dtype)
+    state = backend.upload(ParticleState.at_rest(position, velocity, params.rest_density))
+    workspace = backend.allocate(state.count, grid, params)
+    history = [np.array(state.velocity, dtype=np.float64)]
+    for _ in range(steps):
+        backend.build_grid(state, grid, workspace)
+        backend.density_pressure(state, params, workspace)
+        assert not np.any(state.pressure)
+        backend.forces(state, params, workspace)
+        backend.integrate(state, params)
+        backend.collide(state, params, None)
+        history.append(np.array(state.velocity, dtype=np.float64))
+    return history
+
+
+def test_artificial_viscosity_damps_an_approaching_pair():
+    """Two particles 8 mm apart closing at 2 m/s: the first step's change of velocity is dt m Pi_ij |F| r,
+    by hand; the closing speed then falls every step, and a receding pair keeps its speed."""
+    position = np.array([[0.004, 0.0, 0.0], [-0.004, 0.0, 0.0]])
+    approaching = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    history = run_without_pressure(position, approaching, alpha=1.0, steps=30)
+    # Step 1 by hand: rho = m (W(0) + W(r)) for both, Pi = alpha c0 h 2 r / (r^2 + eta^2) / rho.
+    wendland = kernels.get_kernel("wendland")
+    r, h, m = 0.008, 0.01, 1e-4
+    rho = m * float(wendland.w(np.array([0.0]), 0.02)[0] + wendland.w(np.array([r]), 0.02)[0])
+    pi = 1.0 * 40.0 * h * (2.0 * r) / (r * r + 0.01 * h * h) / rho
+    dv = 1e-4 * m * pi * abs(float(wendland.grad_factor(np.array([r]), 0.02)[0])) * r
+    assert history[1][0, 0] == pytest.approx(-1.0 + dv, rel=1e-12)
+    assert history[1][1, 0] == pytest.approx(1.0 - dv, rel=1e-12)
+    closing = [v[1, 0] - v[0, 0] for v in history]
+    assert all(later < earlier for earlier, later in zip(closing, closing[1:]))
+    assert closing[-1] < 0.9 * closing[0]
+    receding = run_without_pressure(position, -approaching, alpha=1.0, steps=5)
+    assert np.array_equal(receding[-1], -approaching)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_artificial_viscosity_conserves_momentum_and_damps_shear(dtype):
+    """A 5 x 5 x 5 lattice in a shear flow u_x = U sin(2 pi z / L) with a random stir: the pair term is
+    antisymmetric, so the total momentum stays put to rounding over the steps, while the kinetic energy in
+    the centre-of-mass frame falls every step (Pi_ij F v_ij.x_ij >= 0 on every pair); alpha = 0 keeps it."""
+    rng = np.random.default_rng(17)
+    axis = 0.01 * np.arange(5)
+    position = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    velocity = rng.normal(scale=0.3, size=position.shape) + np.array([0.5, -0.2, 0.1])
+    velocity[:, 0] += 1.0 * np.sin(2 * np.pi * position[:, 2] / 0.05)
+    history = run_without_pressure(position, velocity, alpha=1.0, steps=20, dtype=dtype)
+    u = float(np.finfo(np.dtype(dtype)).eps)
+    momentum = [v.sum(axis=0) for v in history]
+    scale = np.abs(history[0]).sum()
+    for total in momentum[1:]:
+        assert np.max(np.abs(total - momentum[0])) <= 50 * u * scale
+    energy = [float(np.sum((v - v.mean(axis=0)) ** 2)) for v in history]
+    assert all(later < earlier for earlier, later in zip(energy, energy[1:]))
+    assert energy[-1] < 0.99 * energy[0]
+    undamped = run_without_pressure(position, velocity, alpha=0.0, steps=3, dtype=dtype)
+    assert np.array_equal(undamped[-1], undamped[0])
+
+
+def test_viscosity_model_resolves_its_keys():
+    laminar = case_from_dict(document(viscosity=0.5))
+    assert (laminar.fluid.viscosity_model, laminar.fluid.viscosity, laminar.fluid.alpha) == ("laminar", 0.5, None)
+    default = case_from_dict(artificial())
+    assert (default.fluid.viscosity, default.fluid.alpha) == (0.0, 0.01)
+    spheric = case_from_dict(artificial(alpha=0.02, viscosity=0.0))
+    from sph.model import Parameters
+
+    params = Parameters.from_case(spheric)
+    assert (params.viscosity_model, params.alpha, params.viscosity) == ("artificial", 0.02, 0.0)
+    assert Parameters.from_case(laminar).viscosity_model == "laminar"
+
+
+@pytest.mark.parametrize("fluid, message", [
+    ({"viscosity_model": "artificial", "viscosity": 0.5},
+     "'fluid.viscosity' = 0.5 is the laminar viscosity's mu; the artificial viscosity"),
+    ({"alpha": 0.02}, "'fluid.alpha' is a key of the artificial viscosity"),
+    ({"viscosity": None}, "missing key 'fluid.viscosity'"),
+    ({"viscosity_model": "sps"}, "'fluid.viscosity_model' must be one of 'laminar', 'artificial'"),
+    ({"viscosity_model": "artificial", "viscosity": None, "alpha": -0.1}, "'fluid.alpha' must be a finite number >= 0"),
+], ids=["artificial-with-mu", "laminar-with-alpha", "laminar-without-mu", "unknown-model", "negative-alpha"])
+def test_viscosity_keys_get_one_message(fluid, message):
+    with pytest.raises(CaseError, match="^" + re.escape(message)):
+        case_from_dict(document(**fluid))
+
+
+def test_compile_defines_select_the_artificial_viscosity_only_when_asked():
+    from backends.cupy import CupyBackend
+    from sph.model import Parameters
+
+    class NoDevice:
+        xp = np
+
+    backend = CupyBackend("float64", device=NoDevice())
+    laminar = Parameters.from_case(case_from_dict(document()))
+    assert "SPH_ARTIFICIAL_VISCOSITY" not in backend.compile_defines(laminar)
+    monaghan = Parameters.from_case(case_from_dict(artificial()))
+    assert backend.compile_defines(monaghan) == {**backend.compile_defines(), "SPH_ARTIFICIAL_VISCOSITY": 1}
+    assert backend._variant(monaghan) != backend._variant(laminar)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("eos", ["linear", "tait"])
+def test_emulated_kernels_match_the_reference_with_artificial_viscosity(dtype, eos):
+    """sph compare's check, on a drop falling fast onto a block of water with Monaghan's viscosity (a strong
+    alpha, so the term is a large share of the force where the two meet): the CUDA kernels in the CPU emulation against the NumPy
+    reference within the rounding bounds, after 1 and 5 steps."""
+    if compiler() is None:
+        pytest.skip("no C++ compiler to emulate the kernels")
+    from backends.cupy.emulate import emulated_backend
+    from backends.numpy_ref import NumpyBackend
+    from sph.compare import compare_case
+
+    if eos == "tait":
+        drop = artificial(alpha=0.5, eos="tait", stiffness=None, sound_speed=4.0, kernel="wendland",
+                          support_radius=None, smoothing_ratio=1.3, negative_pressure="keep")
+    else:
+        drop = artificial(alpha=0.5)
+    # The drop's lowest particles are within R of the block's top from the start: approaching pairs at step 1.
+    drop["body"] = [{"shape": "sphere", "center": [0.05, 0.05, 0.042], "radius": 0.035, "velocity": [0.3, 0.0, -2.0]},
+                    {"shape": "box", "min": [0.0, 0.0, -0.05], "max": [0.1, 0.1, 0.0]}]
+    drop["fluid"]["spacing"] = 0.008
+    case = case_from_dict(drop)
+    report = compare_case(case, emulated_backend(dtype), NumpyBackend(dtype), steps=5)
+    failed = [row for row in report.rows if not row.passed]
+    assert not failed, failed
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_artificial_viscosity_program_compiles_with_nvrtc(dtype):
+    """The CUDA program with SPH_ARTIFICIAL_VISCOSITY (and Tait, as SPHERIC 2 runs it) compiles for the device."""
+    from tests.test_nvrtc import NVRTC, compile_with_nvrtc, defines_of
+
+    if NVRTC is None:
+        pytest.skip("NVRTC (pip install nvidia-cuda-nvrtc-cu12) not installed")
+    defines = {**defines_of(dtype), "SPH_ARTIFICIAL_VISCOSITY": 1, "SPH_EOS_TAIT": 1, "SPH_TAIT_WHOLE_GAMMA": 7}
+    result, log = compile_with_nvrtc(defines, np.dtype(dtype), loader.KERNEL_IDS["wendland"])
+    assert result == 0, log

@@ -54,6 +54,7 @@ import numpy as np
 
 from backends.protocol import Backend
 from sph.errors import BackendUnavailable, DeviceMemoryError
+from sph.kernels import get_kernel
 from sph.model import Grid, Parameters, ParticleState
 
 from . import loader
@@ -275,7 +276,7 @@ class CupyBackend(Backend):
         self._graph_cache: dict[tuple, list[_GraphEntry]] = {}
         self._recording: _CaptureRecord | None = None
         self._terrains: dict[int, tuple[Any, dict]] = {}
-        self._kernel_key = (0, "linear", None)  # _variant of the last allocate's parameters
+        self._kernel_key = (0, "linear", None, "laminar")  # _variant of the last allocate's parameters
         # (workspace, position buffer) of the last density pass, until a stage moves the rows or positions:
         # then forces may read that pass's pair list.
         self._pairs_owner: tuple | None = None
@@ -450,9 +451,9 @@ class CupyBackend(Backend):
 
     def compile_defines(self, params: Parameters | None = None) -> dict:
         """The compile-time choices of this backend's options, as the CUDA sources read them (device_math.cuh
-        lists them), and of the equation of state of ``params`` (sph.cu SPH_EOS_TAIT, SPH_TAIT_WHOLE_GAMMA;
-        none for the linear EOS, whose program is then the same as without them): what ``KernelSet``
-        compiles with."""
+        lists them), of the equation of state of ``params`` (sph.cu SPH_EOS_TAIT, SPH_TAIT_WHOLE_GAMMA;
+        none for the linear EOS) and of its viscosity (SPH_ARTIFICIAL_VISCOSITY; none for the laminar one): what
+        ``KernelSet`` compiles with. The defaults add none, so their program is the same as without ``params``."""
         defines = {"SPH_FAST_MATH": self.fast_math, "SPH_PAIR_CAPACITY": self.pair_list,
                    "SPH_KEEP_TABLE": self.rebuild_every > 1,
                    # Launch bounds were measured in float32; in float64 they spill hundreds of bytes per thread
@@ -461,6 +462,8 @@ class CupyBackend(Backend):
         if params is not None and params.eos == "tait":
             whole = float(params.gamma).is_integer() and params.gamma >= 1
             defines.update({"SPH_EOS_TAIT": 1, "SPH_TAIT_WHOLE_GAMMA": int(params.gamma) if whole else 0})
+        if params is not None and params.viscosity_model == "artificial":
+            defines["SPH_ARTIFICIAL_VISCOSITY"] = 1
         return defines
 
     def _kernels(self, params: Parameters | None = None) -> KernelSet:
@@ -476,8 +479,9 @@ class CupyBackend(Backend):
 
     @staticmethod
     def _variant(params: Parameters) -> tuple:
-        """(kernel id, eos, gamma): what a compiled program depends on among the parameters."""
-        return (loader.KERNEL_IDS[params.kernel], params.eos, params.gamma if params.eos == "tait" else None)
+        """(kernel id, eos, gamma, viscosity model): what a compiled program depends on among the parameters."""
+        return (loader.KERNEL_IDS[params.kernel], params.eos, params.gamma if params.eos == "tait" else None,
+                params.viscosity_model)
 
     def observe_launches(self, observer) -> None:
         """Call ``observer(kernel_name)`` right after every kernel launch (None: stop). sph bench uses it to
@@ -517,6 +521,9 @@ class CupyBackend(Backend):
             "tait_b": params.stiffness * params.rest_density / params.gamma,
             "gamma": params.gamma,
             "viscosity_mass": params.viscosity * params.particle_mass,
+            "alpha": params.alpha,
+            "sound_speed": math.sqrt(params.stiffness),
+            "smoothing_length": params.support_radius / get_kernel(params.kernel).support_ratio,
             "gravity": tuple(params.gravity),
             "dt": params.dt,
             "clamp": int(params.clamp_negative_pressure),

@@ -9,6 +9,8 @@
 //                                   + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g          (6)
 //                     Pi_ij = (P_i + P_j) / (2 rho_i rho_j)  (Mueller et al. 2003, monaghan = 0)
 //                     Pi_ij = P_i / rho_i^2 + P_j / rho_j^2   (Monaghan 1992, monaghan = 1)
+//                     SPH_ARTIFICIAL_VISCOSITY: instead of the mu term, -m Pi^visc_ij F(r_ij) (x_i - x_j),
+//                     Pi^visc_ij = -alpha c0 h v_ij.x_ij / ((r^2 + 0.01 h^2) rho_bar_ij) when v_ij.x_ij < 0
 //   boundary          with fixed boundary particles b (Akinci et al. 2012, sph/boundary.py; boundary = 1):
 //                     rho_i += sum_b Psi_b W(r_ib),  a_i += -(P_i / rho_i^2) sum_b Psi_b F(r_ib) (x_i - x_b),
 //                     b over the boundary's own static cell table (bstart), the 27 cells of R
@@ -48,6 +50,9 @@ struct StepParams {
     T stiffness, rest_density;  // k (Pa m^3 / kg), rho0 (kg / m^3) of P = k (rho - rho0)
     T tait_b, gamma;            // B (Pa), gamma of the Tait EOS (SPH_EOS_TAIT; unread otherwise)
     T viscosity_mass;           // mu m
+    T alpha;                    // alpha of the artificial viscosity (SPH_ARTIFICIAL_VISCOSITY; unread otherwise)
+    T sound_speed;              // c0 (m / s), sqrt(k): the artificial viscosity's c_ij
+    T smoothing_length;         // h = R / the kernel's support ratio (m): the artificial viscosity's
     T gravity[3];               // g (m / s^2)
     T dt;                       // s
     int clamp;                  // 1: P = max(0, k (rho - rho0))
@@ -66,6 +71,13 @@ struct StepParams {
     T lower[3], upper[3];       // the domain box (m)
     T minus_e_walls;            // -e of its walls
 };
+
+// The viscosity is a compile-time choice too: SPH_ARTIFICIAL_VISCOSITY 1 replaces the laminar term (6) by
+// Monaghan's artificial viscosity (sph/physics.py artificial_viscosity_term), so the default program is the
+// laminar one, unchanged.
+#ifndef SPH_ARTIFICIAL_VISCOSITY
+#define SPH_ARTIFICIAL_VISCOSITY 0
+#endif
 
 // The equation of state is a compile-time choice (backend.py compile_defines), so the paper's linear EOS
 // pays nothing for Tait's: SPH_EOS_TAIT 1 selects Tait's, and SPH_TAIT_WHOLE_GAMMA n >= 1 a whole gamma = n,
@@ -199,6 +211,10 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
 #else
     const T p_over_rho2_i = p_i / (rho_i * rho_i);
 #endif
+#if SPH_ARTIFICIAL_VISCOSITY
+    const T alpha_sound_speed = step.alpha * step.sound_speed, smoothing_length = step.smoothing_length;
+    const T eta2 = T(0.01) * smoothing_length * smoothing_length;  // physics.ARTIFICIAL_VISCOSITY_ETA2 h^2
+#endif
     T ax = T(0), ay = T(0), az = T(0);
     // The branch on `monaghan` is the same for every thread of the launch: no divergence.
     auto add = [&](int j, T dx, T dy, T dz, T r2) {
@@ -229,9 +245,25 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
                            const T pressure_coeff = minus_mass * pressure_term * grad_factor;
                            const T viscous_coeff = viscosity_mass / rho_ij * laplacian;
 #endif
+#if SPH_ARTIFICIAL_VISCOSITY
+                           // Monaghan's viscosity on approaching pairs, along x_i - x_j with the pressure,
+                           // in the reference's operation order (sph/physics.py artificial_viscosity_term).
+                           (void)viscous_coeff;
+                           const T approach = -((vxj - vxi) * dx + (vyj - vyi) * dy + (vzj - vzi) * dz);
+                           T viscous_pi = T(0);
+                           if (approach < T(0)) {
+                               const T mu = smoothing_length * approach / (r2 + eta2);
+                               viscous_pi = -alpha_sound_speed * mu / (T(0.5) * (rho_i + rho_j));
+                           }
+                           const T coeff = pressure_coeff + minus_mass * viscous_pi * grad_factor;
+                           ax += coeff * dx;
+                           ay += coeff * dy;
+                           az += coeff * dz;
+#else
                            ax += pressure_coeff * dx + viscous_coeff * (vxj - vxi);
                            ay += pressure_coeff * dy + viscous_coeff * (vyj - vyi);
                            az += pressure_coeff * dz + viscous_coeff * (vzj - vzi);
+#endif
                        };
 #if SPH_PAIR_CAPACITY > 0
     // The list of this step's density pass (use_pairs), unless it overflowed: then the walk, as without a
