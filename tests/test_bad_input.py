@@ -243,7 +243,8 @@ def test_real_command_prints_one_line_and_debug_shows_the_traceback(tmp_path):
     assert plain.stderr.strip().splitlines() == [
         f"sph run: error: {case}: unknown key 'fluid.viscosty' (did you mean 'viscosity'?); expected one of: "
         "rest_density, particle_mass, spacing, stiffness, eos, gamma, sound_speed, sound_speed_coefficient, "
-        "viscosity, kernel, support_radius, smoothing_length, smoothing_ratio, gravity, pressure_force, "
+        "viscosity, viscosity_model, alpha, kernel, support_radius, smoothing_length, smoothing_ratio, gravity, "
+        "pressure_force, "
         "negative_pressure"]
     debug = subprocess.run([sys.executable, "-m", "sph", "--debug", "run", str(case)], cwd=REPO,
                            capture_output=True, text=True, timeout=60)
