@@ -16,6 +16,8 @@ L = ceil(R / s) layers:
   faces) are merged with a k-d tree;
 - a terrain, if the case has one: a horizontal lattice of spacing s over the terrain's extent, at the
   up-coordinate h(u, v) - (k + 1/2) s, k = 0..L-1 (h sampled bilinearly by :func:`sph.terrain.sample`).
+- each fixed obstacle of the case (``[[obstacle]]``, a box or a closed triangle mesh): its ``layers``
+  layers of lattice points inside the solid below its surface (:mod:`sph.obstacles`).
 
 Volumes (Akinci et al. 2012, eq. 4): the boundary particles sample the wall at their own number density,
 
@@ -186,8 +188,9 @@ def make_boundary(points: np.ndarray, spacing: float, support_radius: float, ker
 
 def build_boundary(case: Case, terrain=None) -> BoundaryParticles | None:
     """The boundary particles of a case with ``domain.boundary = "particles"`` (None for "reflect"):
-    the six faces of the domain box and, when ``terrain`` (a :class:`sph.terrain.Terrain`) is given, the
-    layers under its surface. Volumes are computed over all of them together."""
+    the six faces of the domain box, when ``terrain`` (a :class:`sph.terrain.Terrain`) is given the
+    layers under its surface, and the layers inside each ``[[obstacle]]`` (sph/obstacles.py). Volumes are
+    computed over all of them together."""
     if case.domain.boundary != "particles":
         return None
     s, R = case.spacing, case.fluid.support_radius
@@ -195,4 +198,8 @@ def build_boundary(case: Case, terrain=None) -> BoundaryParticles | None:
     pieces = [box_boundary_points(case.domain.min, case.domain.max, s, layers)]
     if terrain is not None:
         pieces.append(terrain_boundary_points(terrain, s, layers, case.domain.min, case.domain.max))
+    if case.obstacles:
+        from .obstacles import all_obstacle_points
+
+        pieces.append(all_obstacle_points(case))
     return make_boundary(np.concatenate(pieces), s, R, case.fluid.kernel, case.fluid.rest_density)

@@ -344,6 +344,26 @@ class ProbesConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class Obstacle:
+    """A fixed solid in the domain, sampled into boundary particles at the case's spacing (sph/obstacles.py,
+    docs/obstacles.md): an axis-aligned box (`min`, `max`) or a closed triangle mesh (`file`, `scale`,
+    `translate`). Needs ``domain.boundary = "particles"``."""
+
+    name: str = spec("", doc="label used in messages (optional)")
+    shape: str = spec(doc="'box' or 'mesh'", check=one_of("box", "mesh"))
+    min: Vector3 | None = spec(None, unit="m", doc="box: lower corner", check=finite_vector)
+    max: Vector3 | None = spec(None, unit="m", doc="box: upper corner", check=finite_vector)
+    file: Path | None = spec(
+        None, doc="mesh: a closed triangle mesh, STL, OBJ or PLY (read with meshio), relative to the case file")
+    scale: float = spec(1.0, doc="mesh: factor applied to the file's coordinates (before `translate`)",
+                        check=positive)
+    translate: Vector3 = spec((0.0, 0.0, 0.0), unit="m", doc="mesh: offset added after scaling",
+                              check=finite_vector)
+    layers: int = spec(3, doc="layers of boundary particles inside the solid, below its surface",
+                       check=positive_int)
+
+
+@dataclass(frozen=True, kw_only=True)
 class CaseInfo:
     name: str = spec("case", doc="short name used in outputs")
     description: str = spec("", doc="what the case models")
@@ -365,6 +385,7 @@ class Case:
     pressure_probes: tuple[PressureProbe, ...] = ()  # the [[probe]] tables
     height_gauges: tuple[HeightGauge, ...] = ()      # the [[gauge]] tables
     probes: ProbesConfig = ProbesConfig()
+    obstacles: tuple[Obstacle, ...] = ()            # the [[obstacle]] tables
     source: Path | None = None
     text: str | None = dataclasses.field(default=None, compare=False, repr=False)
 
@@ -393,6 +414,7 @@ SECTIONS = {  # top-level table name -> (Case attribute, schema)
 LISTS = {  # top-level array of tables -> (Case attribute, schema)
     "probe": ("pressure_probes", PressureProbe),
     "gauge": ("height_gauges", HeightGauge),
+    "obstacle": ("obstacles", Obstacle),
 }
 REQUIRED_SECTIONS = ("fluid", "body", "domain", "time", "output")
 MAX_PARTICLES = 2**31 - 1  # particle ids are int32
@@ -537,6 +559,9 @@ def case_from_dict(document: dict, base: Path = Path("."), source: Path | None =
     from .probes import check_probes
 
     check_probes(case)
+    from .obstacles import check_obstacles
+
+    check_obstacles(case)
     return case
 
 

@@ -7,9 +7,10 @@ writes the checkpoints, after the frames before them, so a checkpoint never list
 
 What a run guarantees (docs/reliability.md):
 
-- every file it writes (frames, index, summary, checkpoint) appears complete or not at all (write, then
-  rename), so a killed process never leaves a half-written one; the probe table (probes.csv, sph/probes.py)
-  grows by whole rows written before each checkpoint, and a resume cuts the rows after its step;
+- every file it writes (frames, index, summary, checkpoint, terrain.vts, obstacles.vtu) appears complete or
+  not at all (write, then rename), so a killed process never leaves a half-written one; the probe table
+  (probes.csv, sph/probes.py) grows by whole rows written before each checkpoint, and a resume cuts the rows
+  after its step;
 - a checkpoint every ``output.checkpoint_every`` frames and at the end; ``sph run --resume RUN_DIR`` continues
   from it and writes the same frames, bit for bit, as a run that was never stopped (same backend and machine);
 - SIGINT or SIGTERM stops the run between steps, after a final frame and checkpoint (exit 128 + signal);
@@ -47,7 +48,7 @@ from .io.checkpoint import (
     read_checkpoint,
     write_checkpoint,
 )
-from .io.run_folder import CASE_COPY, FRAME_STEM, SUMMARY_NAME, TERRAIN_NAME, frame_name
+from .io.run_folder import CASE_COPY, FRAME_STEM, OBSTACLES_NAME, SUMMARY_NAME, TERRAIN_NAME, frame_name
 from .io.series import SeriesIndex
 from .io.vtk import write_frame
 from .model import Grid, ParticleState
@@ -305,6 +306,13 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
             write_terrain_vts(terrain, out_dir / TERRAIN_NAME)
         except OSError as error:
             raise OutputError(f"cannot write {out_dir / TERRAIN_NAME}: {error.strerror or error}") from None
+    if case.obstacles:
+        from .obstacles import write_obstacles_surface
+
+        try:
+            write_obstacles_surface(case, out_dir / OBSTACLES_NAME)
+        except OSError as error:
+            raise OutputError(f"cannot write {out_dir / OBSTACLES_NAME}: {error.strerror or error}") from None
 
     writer = FrameWriter(out_dir, case.output.fields, frames=list(resume.frames) if resume else [])
     record = _Progress(frames_counted=len(writer.frames))

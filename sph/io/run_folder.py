@@ -12,6 +12,8 @@ A run folder holds
   (:data:`CHECKPOINT_NAME`, sph/io/checkpoint.py), and ``terrain.vts`` where the case has a terrain;
 - ``probes.csv`` where the case has pressure probes or height gauges: a row per reading (:data:`PROBES_NAME`,
   sph/probes.py).
+- ``obstacles.vtu`` where the case has ``[[obstacle]]`` tables: their surfaces as triangles
+  (:data:`OBSTACLES_NAME`, sph/obstacles.py).
 
 :class:`RunFolder` reads them back as host NumPy arrays: the validation (sph/validate.py) and the pictures
 (sph/render.py) both read through it. A folder that is not a run folder, an index that cannot be read or a
@@ -38,8 +40,9 @@ CASE_COPY = "case.toml"
 SUMMARY_NAME = "summary.json"
 TERRAIN_NAME = "terrain.vts"
 PROBES_NAME = "probes.csv"
+OBSTACLES_NAME = "obstacles.vtu"
 
-__all__ = ["FRAME_STEM", "CASE_COPY", "SUMMARY_NAME", "TERRAIN_NAME", "PROBES_NAME", "CHECKPOINT_NAME", "frame_name", "Frame",
+__all__ = ["FRAME_STEM", "CASE_COPY", "SUMMARY_NAME", "TERRAIN_NAME", "PROBES_NAME", "OBSTACLES_NAME", "CHECKPOINT_NAME", "frame_name", "Frame",
            "FrameEntry", "RunFolder", "RunFolderError"]
 
 
