@@ -18,7 +18,7 @@ from sph.boundary import build_boundary
 from sph.config import case_from_dict
 from sph.errors import CaseError
 from sph.obstacles import all_obstacle_points, carve_fluid, obstacle_boundary_points
-from sph.seeding import seed_particles
+from sph.seeding import body_positions
 from sph.solver import Solver
 
 S = 0.01  # m, particle spacing
@@ -161,7 +161,7 @@ def test_fluid_inside_or_within_half_a_spacing_of_an_obstacle_is_carved(tmp_path
     for obstacle in ({"shape": "box", "min": list(lower), "max": list(upper)},
                      {"shape": "mesh", "file": "cube.stl", "scale": CUBE_SIDE, "translate": list(CUBE_MIN)}):
         case = make_case([obstacle], base=tmp_path, bodies=body)
-        position = seed_particles(case).position
+        position = body_positions(case.bodies[0], S)   # the body's lattice, before any carving
         keep = carve_fluid(case, position)
         outside = np.linalg.norm(np.maximum(np.maximum(lower - position, position - upper), 0.0), axis=1)
         np.testing.assert_array_equal(keep, outside >= 0.5 * S)
