@@ -65,6 +65,12 @@ def seed_particles(case: Case) -> ParticleState:
             points = points[distance > 0.5 * spacing]
         positions.append(points)
         velocities.append(np.broadcast_to(np.asarray(body.velocity, dtype=np.float64), points.shape))
-    position = np.ascontiguousarray(np.concatenate(positions))
-    velocity = np.ascontiguousarray(np.concatenate(velocities))
-    return ParticleState.at_rest(position, velocity, case.fluid.rest_density)
+    position = np.concatenate(positions)
+    velocity = np.concatenate(velocities)
+    if case.obstacles:  # the bodies are filled, then the solids carved out of them (sph/obstacles.py)
+        from .obstacles import carve_fluid
+
+        keep = carve_fluid(case, position)
+        position, velocity = position[keep], velocity[keep]
+    return ParticleState.at_rest(np.ascontiguousarray(position), np.ascontiguousarray(velocity),
+                                 case.fluid.rest_density)

@@ -18,7 +18,7 @@ from sph.boundary import build_boundary
 from sph.config import case_from_dict
 from sph.errors import CaseError
 from sph.obstacles import all_obstacle_points, carve_fluid, obstacle_boundary_points
-from sph.seeding import body_positions
+from sph.seeding import body_positions, seed_particles
 from sph.solver import Solver
 
 S = 0.01  # m, particle spacing
@@ -166,6 +166,7 @@ def test_fluid_inside_or_within_half_a_spacing_of_an_obstacle_is_carved(tmp_path
         outside = np.linalg.norm(np.maximum(np.maximum(lower - position, position - upper), 0.0), axis=1)
         np.testing.assert_array_equal(keep, outside >= 0.5 * S)
         assert 0 < np.count_nonzero(~keep) < len(position)
+        np.testing.assert_allclose(seed_particles(case).position, position[keep], rtol=0, atol=0)  # seeding carves
 
 
 # --------------------------------------------------------------------------------------------------------

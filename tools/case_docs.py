@@ -84,6 +84,8 @@ SECTIONS = [
     ("[[probe]] (optional)", config.PressureProbe, "Pressure probes, as many as wanted (docs/probes.md)."),
     ("[[gauge]] (optional)", config.HeightGauge, "Water-height gauges on vertical lines (docs/probes.md)."),
     ("[probes] (optional)", config.ProbesConfig, "When the probes and gauges are read (docs/probes.md)."),
+    ("[[obstacle]] (optional)", config.Obstacle, "Fixed solids, boxes or closed triangle meshes, sampled into "
+     "boundary particles; needs domain.boundary = \"particles\" (docs/obstacles.md)."),
 ]
 
 
