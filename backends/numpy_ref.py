@@ -71,6 +71,8 @@ class Workspace:
     wall_b: Any = None    # (Q,) int64 boundary particle
     wall_r: Any = None    # (Q,) |x_i - x_b| in m
     wall_dx: Any = None   # (Q, 3) x_i - x_b in m
+    # fluid.density = "continuity": d rho_i/dt of the last forces pass, (N,) kg/(m^3 s); None otherwise.
+    density_rate: Any = None
 
 
 def _device(array):
@@ -293,11 +295,17 @@ class ReferenceBackend(Backend):
     def density_pressure(self, state: ParticleState, params: Parameters, workspace: Workspace) -> None:
         """rho_i by the kernel sum (2) over the fluid neighbours (physics.fluid_density), plus the boundary
         particles' sum_b Psi_b W(r_ib) (physics.boundary_density) if any; P_i by the EOS (5)
-        (physics.equation_of_state), clamped at 0 with ``negative_pressure = "clamp"``."""
+        (physics.equation_of_state), clamped at 0 with ``negative_pressure = "clamp"``. With ``density =
+        "continuity"`` rho_i is the evolved one and only P_i is computed."""
         xp = self.xp
         kernel = get_kernel(params.kernel)
         R = self.dtype.type(params.support_radius)
         n = state.count
+        if params.density == "continuity":
+            # The density is evolved (forces_and_move integrates it): only the EOS of the current rho.
+            state.pressure[:] = physics.equation_of_state(state.density, params.rest_density, params.stiffness,
+                                                          params.clamp_negative_pressure, params.eos, params.gamma)
+            return
         state.density[:] = physics.fluid_density(kernel, workspace.pair_i, workspace.pair_j, workspace.pair_r,
                                                  n, params.particle_mass, R)
         if workspace.boundary_table is not None:
@@ -312,7 +320,8 @@ class ReferenceBackend(Backend):
         ``params.pressure_force`` (physics.pressure_term); with ``viscosity_model = "artificial"`` the laminar
         term gives way to Monaghan's -m Pi^visc_ij F(r_ij) (x_i - x_j) (physics.artificial_viscosity_coefficient,
         c0 = sqrt(k), h = R / support_ratio), added to the pressure coefficient; plus the boundary particles' pressure force
-        -sum_b Psi_b (P_i / rho_i^2) F(r_ib) (x_i - x_b) if any (physics.boundary_pressure_coefficient)."""
+        -sum_b Psi_b (P_i / rho_i^2) F(r_ib) (x_i - x_b) if any (physics.boundary_pressure_coefficient). With
+        ``density = "continuity"``, d rho_i/dt too, into ``workspace.density_rate``."""
         xp = self.xp
         kernel = get_kernel(params.kernel)
         i, j, r, dx = workspace.pair_i, workspace.pair_j, workspace.pair_r, workspace.pair_dx
@@ -343,6 +352,28 @@ class ReferenceBackend(Backend):
                 kernel.grad_factor(workspace.wall_r, R))
             for axis, component in enumerate(physics.boundary_forces(wall_coeff, wi, workspace.wall_dx, n)):
                 state.acceleration[:, axis] += component
+        if params.density == "continuity":
+            h = params.support_radius / kernel.support_ratio
+            grad = kernel.grad_factor(r, R)
+            rate = physics.continuity_rate(m, i, j, dx, dv, grad, n)
+            if params.delta:
+                rate = rate + physics.density_diffusion(params.delta, h, math.sqrt(params.stiffness), m, rho, i, j,
+                                                        r, grad, n)
+            if workspace.boundary_table is not None:
+                wi = workspace.wall_i
+                rate = rate + physics.boundary_continuity_rate(
+                    xp.take(workspace.boundary_psi, workspace.wall_b), wi, workspace.wall_dx,
+                    xp.take(v, wi, axis=0), kernel.grad_factor(workspace.wall_r, R), n)
+            workspace.density_rate = rate
+
+    def forces_and_move(self, state: ParticleState, params: Parameters, workspace: Workspace, terrain) -> None:
+        """forces, then move_particles; with ``density = "continuity"`` also rho^{n+1} = rho^n + dt d rho/dt,
+        the rate of this step's forces pass (physics.continuity_rate, physics.density_diffusion,
+        physics.boundary_continuity_rate), by the step's semi-implicit Euler."""
+        self.forces(state, params, workspace)
+        self.move_particles(state, params, terrain)
+        if params.density == "continuity":
+            state.density[:] = state.density + self.dtype.type(params.dt) * workspace.density_rate
 
     def integrate(self, state: ParticleState, params: Parameters) -> None:
         """Semi-implicit Euler (7)-(8) (physics.integrate), dt in the state's dtype."""

@@ -17,6 +17,11 @@ them):
   few roundings and the sum adds n - 1 more, so |d rho| <= C_W u n rho with u the unit roundoff
   (2^-24 in float32, 2^-53 in float64) and C_W = 4; in L2 the errors of different particles are
   independent and the sum's rounding grows as sqrt(n), so the L2 bound is C_W u sqrt(n).
+  With fluid.density = "continuity" the density is rho1 = rho0 + dt d rho/dt instead: dt times the rate's
+  bound, (n + 8) u sum_j |r_ij| over its terms r_ij (m F v_ij . x_ij, the diffusion's D_ij of
+  physics.density_diffusion_term, the boundary's Psi_b F v_i . x_ib), plus the rounding of the dot products,
+  which cancel, VISCOSITY_DOT_ROUNDINGS u times the term with |v_ij| |x_ij| in place of the product, plus
+  4 u |rho1| for the update.
 * pressure P = k (rho - rho0) inherits the absolute error of rho, so its relative error is that of rho times
   ||rho|| / ||rho - rho0|| (max|rho| / max|rho - rho0| for rel_max): the cancellation of rho - rho0. With
   the clamp P = max(0, k (rho - rho0)) the absolute error is no larger, over the smaller ||P||: the factor
@@ -123,6 +128,34 @@ class Bounds:
                       self.neighbours, self.pressure_amplification, self.acceleration_cancellation)
 
 
+def continuity_rate_bound(params, u: float, neighbours: float, rho, initial_velocity, pairs, walls):
+    """(N,) bound on the rounding error of d rho_i/dt (kg/(m^3 s)) of the continuity density (module
+    docstring), from the ordered ``pairs`` (i, j, r, dx) and the wall pairs (wi, wr, wdx, psi) of the step, the
+    densities ``rho`` (N,) and the velocities the step started from (N, 3), host float64."""
+    i, j, r, dx = pairs
+    wi, wr, wdx, psi = walls
+    n = rho.shape[0]
+    kernel = get_kernel(params.kernel)
+    R = params.support_radius
+    m = params.particle_mass
+    h = R / kernel.support_ratio
+    v = np.asarray(initial_velocity, dtype=np.float64)
+    grad = kernel.grad_factor(r, R)
+    dv = v[j] - v[i]
+    unsigned = m * np.abs(grad) * np.linalg.norm(dv, axis=1) * np.linalg.norm(dx, axis=1)
+    term = (np.abs(physics.continuity_rate(m, np.arange(len(i)), np.arange(len(i)), dx, dv, grad, len(i))) / 2
+            + np.abs(physics.density_diffusion_term(params.delta, h, math.sqrt(params.stiffness), m, rho[i], rho[j],
+                                                    r, grad)))
+    term_sum = physics.scatter_sum(i, term, n)
+    unsigned_sum = physics.scatter_sum(i, unsigned, n)
+    if len(wi):
+        wall_grad = kernel.grad_factor(wr, R)
+        wall_unsigned = psi * np.abs(wall_grad) * np.linalg.norm(v[wi], axis=1) * np.linalg.norm(wdx, axis=1)
+        term_sum += physics.scatter_sum(wi, wall_unsigned, n)
+        unsigned_sum += physics.scatter_sum(wi, wall_unsigned, n)
+    return (neighbours + FORCE_TERM_ROUNDINGS) * u * term_sum + VISCOSITY_DOT_ROUNDINGS * u * unsigned_sum
+
+
 def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> Bounds:
     """The bounds of the module docstring, from a reference solver right after its first step.
 
@@ -145,6 +178,12 @@ def one_step_bounds(reference: Solver, dtype, initial_velocity: np.ndarray) -> B
 
     l2["density"] = DENSITY_TERM_ROUNDINGS * u * math.sqrt(neighbours)
     mx["density"] = DENSITY_TERM_ROUNDINGS * u * neighbours
+    if params.density == "continuity":
+        bound_rho = params.dt * continuity_rate_bound(params, u, neighbours, rho, initial_velocity, (i, j, r, dx),
+                                                      (wi, wr, wdx, psi)) + 4 * u * np.abs(rho)
+        tiny = np.finfo(np.float64).tiny
+        l2["density"] = float(np.linalg.norm(bound_rho)) / max(float(np.linalg.norm(rho)), tiny)
+        mx["density"] = float(np.max(bound_rho, initial=0.0)) / max(float(np.max(np.abs(rho), initial=0.0)), tiny)
     # |dP| <= k |d rho| with k = dP/drho at the particle's density (the clamp only lowers the slope), so the
     # relative error is that of rho times ||k rho|| / ||P||. Tait's power rounds on its own: more density error.
     slope = physics.eos_slope(rho, params.rest_density, params.stiffness, params.eos, params.gamma)

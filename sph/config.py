@@ -147,6 +147,16 @@ class FluidConfig:
         doc="'clamp': P = max(0, k (rho - rho0)); 'keep': the paper's EOS (5), whose tension at free "
             "surfaces and walls can tear the fluid apart (docs/validation.md)",
     )
+    density: str = spec(
+        "summation", check=one_of("summation", "continuity"),
+        doc="'summation': rho_i = m sum_j W_ij (2) every step; 'continuity': rho_i evolved by d rho_i/dt = "
+            "sum_j m v_ij . grad W_ij with the density diffusion of `delta` (Molteni and Colagrossi 2009; "
+            "docs/method.md), starting from rho0",
+    )
+    delta: float | None = spec(
+        None, check=non_negative,
+        doc="delta of the density diffusion term, 0.1 if absent (0: none); a key of density = 'continuity' only",
+    )
 
     SUPPORT_KEYS = ("support_radius", "smoothing_length", "smoothing_ratio")
 
@@ -158,6 +168,7 @@ class FluidConfig:
 
         self._check_equation_of_state()
         self._check_viscosity()
+        self._check_density()
         given = [key for key in self.SUPPORT_KEYS if getattr(self, key) is not None]
         if len(given) != 1:
             keys = ", ".join(f"'fluid.{key}'" for key in self.SUPPORT_KEYS)
@@ -177,6 +188,16 @@ class FluidConfig:
         object.__setattr__(self, "support_radius", get_kernel(self.kernel).support_ratio * h)
         object.__setattr__(self, "smoothing_length", None)
         object.__setattr__(self, "smoothing_ratio", None)
+
+    def _check_density(self) -> None:
+        """'continuity' takes delta (0.1 if absent); 'summation' has no diffusion term, so delta is refused."""
+        if self.density == "summation":
+            if self.delta is not None:
+                raise CaseError("'fluid.delta' is a key of the continuity density: set fluid.density = "
+                                "'continuity', or remove it")
+            return
+        if self.delta is None:
+            object.__setattr__(self, "delta", 0.1)  # Molteni and Colagrossi's (and DualSPHysics's) value
 
     def _check_viscosity(self) -> None:
         """'laminar' needs mu; 'artificial' replaces it, so mu is 0 or absent (then 0) and alpha is its

@@ -101,6 +101,8 @@ class Parameters:
     gamma: float = 7.0          # the Tait EOS's exponent
     viscosity_model: str = "laminar"  # "laminar" (mu, eq. 6) or "artificial" (Monaghan's alpha; sph/physics.py)
     alpha: float = 0.0          # alpha of the artificial viscosity (unread by "laminar")
+    density: str = "summation"  # "summation" (2) or "continuity" (evolved; sph/physics.py continuity_rate)
+    delta: float = 0.0          # delta of the density diffusion (unread by "summation")
 
     @classmethod
     def from_case(cls, case: Case) -> "Parameters":
@@ -115,6 +117,7 @@ class Parameters:
             wall_restitution=case.domain.restitution, pressure_force=f.pressure_force,
             clamp_negative_pressure=f.negative_pressure == "clamp", eos=f.eos, gamma=f.gamma,
             viscosity_model=f.viscosity_model, alpha=f.alpha if f.alpha is not None else 0.0,
+            density=f.density, delta=f.delta if f.delta is not None else 0.0,
         )
 
 

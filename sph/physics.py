@@ -111,6 +111,57 @@ def eos_slope(density, rest_density: float, stiffness: float, eos: str = "linear
     return stiffness * xp.pow(density / rest_density, gamma - 1.0)
 
 
+DENSITY_DIFFUSION_ETA2 = 0.01   # eta^2 / h^2 of the diffusion term's psi_ij: keeps it finite as r_ij -> 0
+
+
+def continuity_rate(mass: float, pair_i, pair_j, pair_dx, dv, grad_factor, count: int):
+    """d rho_i/dt = sum_j m v_ij . grad_i W_ij (continuity equation, Monaghan 1992), (count,) kg/(m^3 s).
+
+    v_ij = v_i - v_j, grad_i W_ij = x_ij F(r_ij). ``dv`` = v_j - v_i (P, 3), as :func:`pair_forces` takes it,
+    so the pair's term is -m dv . x_ij F; it is symmetric in i and j (v_ji . x_ji = v_ij . x_ij), so each
+    unordered pair adds it to both of its particles."""
+    term = -mass * grad_factor * (dv[:, 0] * pair_dx[:, 0] + dv[:, 1] * pair_dx[:, 1] + dv[:, 2] * pair_dx[:, 2])
+    return scatter_sum(pair_i, term, count) + scatter_sum(pair_j, term, count)
+
+
+def density_diffusion_term(delta: float, smoothing_length: float, sound_speed: float, mass: float, rho_i, rho_j,
+                           pair_r, grad_factor):
+    """D_ij (kg/(m^3 s)) of the Molteni-Colagrossi (2009) density diffusion, the pair's share in d rho_i/dt:
+
+        D_i = delta h c0 sum_j psi_ij . grad_i W_ij m / rho_j,  psi_ij = 2 (rho_j - rho_i) x_ji / (r_ij^2 + eta^2),
+
+    x_ji = x_j - x_i, eta^2 = 0.01 h^2, so per pair D_ij = -2 delta h c0 m (rho_j - rho_i) r^2 F / ((r^2 + eta^2)
+    rho_j). The vector is x_ji, not x_ij: F < 0, so D_ij has the sign of rho_j - rho_i and i gains density from a
+    denser neighbour and gives it to a lighter one, as a diffusion does (D_i ~ delta h c0 laplacian(rho) for a
+    smooth field; Molteni and Colagrossi 2009 eq. 9, Antuono et al. 2010). ``pair_r`` and ``grad_factor`` (P,),
+    ``rho_i``, ``rho_j`` the pair's densities."""
+    eta2 = DENSITY_DIFFUSION_ETA2 * smoothing_length * smoothing_length
+    r2 = pair_r * pair_r
+    return (-2.0 * delta * smoothing_length * sound_speed * mass) * (rho_j - rho_i) * r2 * grad_factor / (
+        (r2 + eta2) * rho_j)
+
+
+def density_diffusion(delta: float, smoothing_length: float, sound_speed: float, mass: float, density, pair_i,
+                      pair_j, pair_r, grad_factor, count: int):
+    """The diffusion term of :func:`density_diffusion_term` for every particle, (count,) kg/(m^3 s): each
+    unordered pair adds D_ij to i and D_ji to j. Since rho_i D_ij = -rho_j D_ji, sum_i (m / rho_i) D_i = 0:
+    the diffusion keeps the volume-weighted total sum_i V_i d rho_i/dt, the rate of the fluid's mass
+    sum_i m_i = sum_i V_i rho_i at fixed volumes, zero (docs/method.md)."""
+    xp = namespace(density)
+    rho_i, rho_j = xp.take(density, pair_i), xp.take(density, pair_j)
+    d_ij = density_diffusion_term(delta, smoothing_length, sound_speed, mass, rho_i, rho_j, pair_r, grad_factor)
+    d_ji = density_diffusion_term(delta, smoothing_length, sound_speed, mass, rho_j, rho_i, pair_r, grad_factor)
+    return scatter_sum(pair_i, d_ij, count) + scatter_sum(pair_j, d_ji, count)
+
+
+def boundary_continuity_rate(wall_psi, wall_i, wall_dx, velocity_i, grad_factor, count: int):
+    """sum_b Psi_b v_i . grad_i W_ib: the fixed boundary particles' share of d rho_i/dt (their velocity is 0,
+    Psi_b their mass), (count,) kg/(m^3 s). ``velocity_i`` (Q, 3) the fluid particle's velocity per pair."""
+    term = wall_psi * grad_factor * (velocity_i[:, 0] * wall_dx[:, 0] + velocity_i[:, 1] * wall_dx[:, 1]
+                                     + velocity_i[:, 2] * wall_dx[:, 2])
+    return scatter_sum(wall_i, term, count)
+
+
 # --- forces, eq. (6) and the symmetric pressure force ------------------------------------------------------
 
 

@@ -1,7 +1,7 @@
 """The weakly compressible formulation's pieces: the quintic Wendland kernel (its normalisation and gradient
 are in tests/test_kernels.py; here its CUDA twin and the smoothing-length keys) and the Tait equation of state
 (by hand, B and c0 from the case, the bad keys, and the emulated kernels against the reference through
-sph compare's bounds)."""
+sph compare's bounds), the artificial viscosity, and the continuity density with its diffusion term."""
 
 from __future__ import annotations
 
@@ -461,5 +461,241 @@ def test_artificial_viscosity_program_compiles_with_nvrtc(dtype):
     if NVRTC is None:
         pytest.skip("NVRTC (pip install nvidia-cuda-nvrtc-cu12) not installed")
     defines = {**defines_of(dtype), "SPH_ARTIFICIAL_VISCOSITY": 1, "SPH_EOS_TAIT": 1, "SPH_TAIT_WHOLE_GAMMA": 7}
+    result, log = compile_with_nvrtc(defines, np.dtype(dtype), loader.KERNEL_IDS["wendland"])
+    assert result == 0, log
+
+
+# --------------------------------------------------------------------------------------------------------
+# The continuity density (fluid.density = "continuity") with the Molteni-Colagrossi diffusion (fluid.delta).
+
+
+def continuity(**fluid) -> dict:
+    """The BASE case with the density evolved by the continuity equation."""
+    return document(**{"density": "continuity", **fluid})
+
+
+def lattice(count=5, spacing=0.01):
+    """(count^3, 3) points of a cubic lattice of ``spacing`` (m)."""
+    axis = np.arange(count) * spacing
+    return np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def all_pairs(position, radius):
+    """Each unordered pair {i, j} closer than ``radius`` once, by brute force: (i, j, r, dx = x_i - x_j)."""
+    i, j = np.triu_indices(len(position), k=1)
+    dx = position[i] - position[j]
+    r = np.linalg.norm(dx, axis=1)
+    keep = r < radius
+    return i[keep], j[keep], r[keep], dx[keep]
+
+
+def swirl(position):
+    """A smooth velocity field (m/s) with shear and compression, so that every pair's v_ij . x_ij differs."""
+    x, y, z = position.T
+    return np.stack([np.sin(20 * y) + 3 * x, np.cos(15 * z) - 2 * y, 0.5 * np.sin(10 * x + 5 * y)], axis=1)
+
+
+def test_continuity_rate_is_zero_at_rest_and_the_density_stays_the_summations():
+    """On a lattice at rest with a uniform density both the continuity rate and the diffusion are exactly 0;
+    the reference backend, started from the lattice's summation density, keeps it: the two agree."""
+    from backends.numpy_ref import NumpyBackend
+    from sph import physics
+    from sph.model import Grid, Parameters, ParticleState
+
+    position = lattice()
+    i, j, r, dx = all_pairs(position, 0.02)
+    grad = kernels.get_kernel("wendland").grad_factor(r, 0.02)
+    n = len(position)
+    zero_v = np.zeros((len(i), 3))
+    assert not np.any(physics.continuity_rate(1e-3, i, j, dx, zero_v, grad, n))
+    uniform = np.full(n, 1000.0)
+    assert not np.any(physics.density_diffusion(0.1, 0.01, 40.0, 1e-3, uniform, i, j, r, grad, n))
+
+    # Started from the summation density with rho0 its largest (interior) value, every pressure is clamped to 0;
+    # without gravity nothing moves, and with delta = 0 (the edges' lower density would diffuse) the rate is 0.
+    summation = physics.fluid_density(kernels.get_kernel("wendland"), i, j, r, n, 1e-3, 0.02)
+    params = Parameters(particle_mass=1e-3, rest_density=float(summation.max()), stiffness=16.0, viscosity=0.0,
+                        support_radius=0.02, kernel="wendland", gravity=(0.0, 0.0, 0.0), dt=1e-4,
+                        domain_min=(-1.0, -1.0, -1.0), domain_max=(1.0, 1.0, 1.0), wall_restitution=1.0,
+                        clamp_negative_pressure=True, density="continuity", delta=0.0)
+    grid = Grid.for_domain(params.domain_min, params.domain_max, params.support_radius)
+    backend = NumpyBackend("float64")
+    state = backend.upload(ParticleState.at_rest(position, np.zeros_like(position), params.rest_density))
+    state.density[:] = summation
+    workspace = backend.allocate(n, grid, params)
+    for _ in range(3):
+        backend.build_grid(state, grid, workspace)
+        backend.density_pressure(state, params, workspace)
+        backend.forces_and_move(state, params, workspace, None)
+        assert not np.any(workspace.density_rate)
+    np.testing.assert_array_equal(state.density, summation)
+    np.testing.assert_array_equal(state.position, position)
+
+
+@pytest.mark.parametrize("kernel", ["wendland", "cubic_spline"])
+def test_continuity_rate_is_the_time_derivative_of_the_summation_density(kernel):
+    """d/dt of m sum_j W(|x_i + t v_i - x_j - t v_j|) at t = 0, by central differences on a moving lattice,
+    equals physics.continuity_rate (the self term W(0) is constant): the rate is the summation's derivative."""
+    from sph import physics
+
+    smoothing = kernels.get_kernel(kernel)
+    radius = 0.02
+    rng = np.random.default_rng(3)
+    position = lattice(6, 0.008) + rng.uniform(-1e-3, 1e-3, (216, 3))
+    velocity = swirl(position)
+    n = len(position)
+    # Pairs well inside the support at both ends of the difference, so none enters or leaves it.
+    i, j, r, dx = all_pairs(position, radius)
+    mass = 1e-3
+
+    def summation(t):
+        moved = position + t * velocity
+        d = moved[i] - moved[j]
+        return physics.fluid_density(smoothing, i, j, np.linalg.norm(d, axis=1), n, mass, radius)
+
+    step = 1e-7
+    numerical = (summation(step) - summation(-step)) / (2 * step)
+    dv = velocity[j] - velocity[i]
+    rate = physics.continuity_rate(mass, i, j, dx, dv, smoothing.grad_factor(r, radius), n)
+    assert np.max(np.abs(rate)) > 1.0   # the flow compresses and stretches: a real test
+    np.testing.assert_allclose(rate, numerical, rtol=0, atol=1e-6 * np.max(np.abs(rate)))
+
+
+def test_density_diffusion_flows_from_dense_to_light_and_conserves_the_volume_weighted_total():
+    """The diffusion term: zero on a uniform density (above); on a random one the total sum_i (m/rho_i) D_i
+    = sum_i V_i D_i, the rate of the mass sum_i V_i rho_i at fixed volumes, is 0 to rounding while the plain
+    sum_i D_i is not (so that is the conserved quantity for unequal densities); a denser particle among
+    lighter ones loses density and they gain it."""
+    from sph import physics
+
+    position = lattice(6, 0.008)
+    n = len(position)
+    i, j, r, dx = all_pairs(position, 0.02)
+    grad = kernels.get_kernel("wendland").grad_factor(r, 0.02)
+    mass = 0.512
+    rng = np.random.default_rng(7)
+    rho = 1000.0 + rng.uniform(-20.0, 20.0, n)
+    diffusion = physics.density_diffusion(0.1, 0.01, 40.0, mass, rho, i, j, r, grad, n)
+    scale = float(np.sum(np.abs(mass / rho * diffusion)))
+    assert scale > 0
+    assert abs(float(np.sum(mass / rho * diffusion))) < 1e-12 * scale
+    assert abs(float(np.sum(diffusion))) > 1e-6 * float(np.sum(np.abs(diffusion)))
+    # A bump: the centre particle (the lattice's middle) 10 kg/m^3 denser than the rest.
+    centre = int(np.argmin(np.linalg.norm(position - position.mean(axis=0) - 0.004, axis=1)))
+    bump = np.full(n, 1000.0)
+    bump[centre] = 1010.0
+    diffusion = physics.density_diffusion(0.1, 0.01, 40.0, mass, bump, i, j, r, grad, n)
+    assert diffusion[centre] < 0
+    neighbours = np.concatenate([j[i == centre], i[j == centre]])
+    assert len(neighbours) > 6 and np.all(diffusion[neighbours] > 0)
+    others = np.setdiff1d(np.arange(n), np.append(neighbours, centre))
+    assert not np.any(diffusion[others])
+
+
+def test_continuity_step_integrates_the_rate_on_the_reference():
+    """A moving lattice through the reference backend: rho^1 = rho^0 + dt d rho/dt, with the rate of
+    physics.continuity_rate + physics.density_diffusion over the brute-force pairs, and P from rho^0."""
+    from backends.numpy_ref import NumpyBackend
+    from sph import physics
+    from sph.model import Grid, Parameters, ParticleState
+
+    position = lattice(5, 0.008)
+    velocity = swirl(position)
+    n = len(position)
+    rng = np.random.default_rng(11)
+    rho0 = 1000.0 + rng.uniform(-5.0, 5.0, n)
+    params = Parameters(particle_mass=0.512, rest_density=1000.0, stiffness=1600.0, viscosity=0.0,
+                        support_radius=0.02, kernel="wendland", gravity=(0.0, 0.0, -9.81), dt=1e-5,
+                        domain_min=(-1.0, -1.0, -1.0), domain_max=(1.0, 1.0, 1.0), wall_restitution=1.0,
+                        clamp_negative_pressure=False, eos="tait", density="continuity", delta=0.1)
+    grid = Grid.for_domain(params.domain_min, params.domain_max, params.support_radius)
+    backend = NumpyBackend("float64")
+    state = backend.upload(ParticleState.at_rest(position, velocity, params.rest_density))
+    state.density[:] = rho0
+    workspace = backend.allocate(n, grid, params)
+    backend.build_grid(state, grid, workspace)
+    backend.density_pressure(state, params, workspace)
+    np.testing.assert_array_equal(state.density, rho0)
+    np.testing.assert_allclose(state.pressure, physics.equation_of_state(rho0, 1000.0, 1600.0, False, "tait"),
+                               rtol=1e-15)
+    backend.forces_and_move(state, params, workspace, None)
+    i, j, r, dx = all_pairs(position, 0.02)
+    grad = kernels.get_kernel("wendland").grad_factor(r, 0.02)
+    rate = (physics.continuity_rate(0.512, i, j, dx, velocity[j] - velocity[i], grad, n)
+            + physics.density_diffusion(0.1, 0.01, 40.0, 0.512, rho0, i, j, r, grad, n))
+    np.testing.assert_allclose(state.density, rho0 + 1e-5 * rate, rtol=1e-13)
+    assert np.max(np.abs(state.density - rho0)) > 1e-3
+
+
+@pytest.mark.parametrize("fluid, message", [
+    ({"delta": 0.1}, "'fluid.delta' is a key of the continuity density"),
+    ({"density": "integral"}, "'fluid.density' must be one of 'summation', 'continuity'"),
+    ({"density": "continuity", "delta": -0.1}, "'fluid.delta' must be a finite number >= 0"),
+], ids=["summation-with-delta", "unknown-method", "negative-delta"])
+def test_density_keys_get_one_message(fluid, message):
+    with pytest.raises(CaseError, match="^" + re.escape(message)):
+        case_from_dict(document(**fluid))
+
+
+def test_density_keys_resolve():
+    from sph.model import Parameters
+
+    assert case_from_dict(document()).fluid.density == "summation"
+    assert case_from_dict(document()).fluid.delta is None
+    assert Parameters.from_case(case_from_dict(continuity())).delta == 0.1
+    assert Parameters.from_case(case_from_dict(continuity(delta=0.0))).delta == 0.0
+
+
+def test_compile_defines_select_the_continuity_density_only_when_asked():
+    from backends.cupy import CupyBackend
+    from sph.model import Parameters
+
+    class NoDevice:
+        xp = np
+
+    backend = CupyBackend("float64", device=NoDevice())
+    summation = Parameters.from_case(case_from_dict(document()))
+    assert "SPH_DENSITY_CONTINUITY" not in backend.compile_defines(summation)
+    evolved = Parameters.from_case(case_from_dict(continuity()))
+    assert backend.compile_defines(evolved) == {**backend.compile_defines(), "SPH_DENSITY_CONTINUITY": 1}
+    assert backend._variant(evolved) != backend._variant(summation)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("boundary", ["reflect", "particles"])
+def test_emulated_kernels_match_the_reference_with_the_continuity_density(dtype, boundary):
+    """sph compare's check on a drop landing on a block with the continuity density, delta = 0.1, Tait and
+    Wendland (and the boundary particles' share of the rate): the CUDA kernels in the CPU emulation against
+    the NumPy reference within the rounding bounds after 1 and 5 steps; the reorder of every step carries the
+    evolved density with its particles (compare matches them by id)."""
+    if compiler() is None:
+        pytest.skip("no C++ compiler to emulate the kernels")
+    from backends.cupy.emulate import emulated_backend
+    from backends.numpy_ref import NumpyBackend
+    from sph.compare import compare_case
+
+    drop = continuity(eos="tait", stiffness=None, sound_speed=4.0, kernel="wendland", support_radius=None,
+                      smoothing_ratio=1.3, negative_pressure="keep", viscosity=0.5)
+    drop["body"] = [{"shape": "sphere", "center": [0.05, 0.05, 0.042], "radius": 0.035, "velocity": [0.3, 0.0, -2.0]},
+                    {"shape": "box", "min": [0.0, 0.0, -0.05], "max": [0.1, 0.1, 0.0]}]
+    drop["fluid"]["spacing"] = 0.008
+    drop["domain"]["boundary"] = boundary
+    case = case_from_dict(drop)
+    report = compare_case(case, emulated_backend(dtype), NumpyBackend(dtype), steps=5)
+    failed = [row for row in report.rows if not row.passed]
+    assert not failed, failed
+    density = [row for row in report.rows if row.quantity == "density"]
+    assert density and all(row.bound_l2 > 0 for row in density)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_continuity_program_compiles_with_nvrtc(dtype):
+    """The CUDA program with SPH_DENSITY_CONTINUITY (and Tait, artificial viscosity) compiles for the device."""
+    from tests.test_nvrtc import NVRTC, compile_with_nvrtc, defines_of
+
+    if NVRTC is None:
+        pytest.skip("NVRTC (pip install nvidia-cuda-nvrtc-cu12) not installed")
+    defines = {**defines_of(dtype), "SPH_DENSITY_CONTINUITY": 1, "SPH_ARTIFICIAL_VISCOSITY": 1, "SPH_EOS_TAIT": 1,
+               "SPH_TAIT_WHOLE_GAMMA": 7}
     result, log = compile_with_nvrtc(defines, np.dtype(dtype), loader.KERNEL_IDS["wendland"])
     assert result == 0, log

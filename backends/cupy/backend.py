@@ -70,7 +70,10 @@ class Workspace:
                  during build_grid)
     tile_sums:   (tiles,) int32, scan scratch
     spare_*:     the second set of position (N, 3), velocity (N, 3) and id (N,) buffers, which the reorder
-                 and forces_move write into
+                 and forces_move write into; spare_density (N,) with ``continuity``, which forces_move writes
+                 the integrated density into and the reorder passes it through by id ((1,) placeholder
+                 otherwise)
+    continuity:  fluid.density = "continuity": the density is evolved, so it follows the reorder
     boundary_position: (B, 3) fixed boundary particles sorted by cell (sph/boundary.py), m
     boundary_psi:      (B,) their Psi_b = rho0 V_b in the same order, kg
     boundary_start:    (C+1,) int32, first slot of each cell of the domain's grid in that order;
@@ -108,6 +111,8 @@ class Workspace:
     spare_position: Any = None
     spare_velocity: Any = None
     spare_id: Any = None
+    spare_density: Any = None
+    continuity: bool = False
     boundary_position: Any = None
     boundary_psi: Any = None
     boundary_start: Any = None
@@ -387,6 +392,8 @@ class CupyBackend(Backend):
                 spare_position=xp.zeros((count, 3), dtype=self.dtype),
                 spare_velocity=xp.zeros((count, 3), dtype=self.dtype),
                 spare_id=xp.zeros(count, dtype=np.int32),
+                spare_density=xp.zeros(count if params.density == "continuity" else 1, dtype=self.dtype),
+                continuity=params.density == "continuity",
                 grid_box=xp.array(np.array([*grid.origin, grid.cell_size, *grid.dims], dtype=self.dtype)),
                 bounds=xp.zeros(6, dtype=np.int32),
                 table_used=xp.array(np.array([capacity + 1], dtype=np.int32)),
@@ -464,6 +471,8 @@ class CupyBackend(Backend):
             defines.update({"SPH_EOS_TAIT": 1, "SPH_TAIT_WHOLE_GAMMA": int(params.gamma) if whole else 0})
         if params is not None and params.viscosity_model == "artificial":
             defines["SPH_ARTIFICIAL_VISCOSITY"] = 1
+        if params is not None and params.density == "continuity":
+            defines["SPH_DENSITY_CONTINUITY"] = 1
         return defines
 
     def _kernels(self, params: Parameters | None = None) -> KernelSet:
@@ -479,9 +488,9 @@ class CupyBackend(Backend):
 
     @staticmethod
     def _variant(params: Parameters) -> tuple:
-        """(kernel id, eos, gamma, viscosity model): what a compiled program depends on among the parameters."""
+        """(kernel id, eos, gamma, viscosity model, density method): what a compiled program depends on among the parameters."""
         return (loader.KERNEL_IDS[params.kernel], params.eos, params.gamma if params.eos == "tait" else None,
-                params.viscosity_model)
+                params.viscosity_model, params.density)
 
     def observe_launches(self, observer) -> None:
         """Call ``observer(kernel_name)`` right after every kernel launch (None: stop). sph bench uses it to
@@ -524,6 +533,8 @@ class CupyBackend(Backend):
             "alpha": params.alpha,
             "sound_speed": math.sqrt(params.stiffness),
             "smoothing_length": params.support_radius / get_kernel(params.kernel).support_ratio,
+            "diffusion": (2.0 * params.delta * params.support_radius / get_kernel(params.kernel).support_ratio
+                          * math.sqrt(params.stiffness) * params.particle_mass),
             "gravity": tuple(params.gravity),
             "dt": params.dt,
             "clamp": int(params.clamp_negative_pressure),
@@ -583,10 +594,14 @@ class CupyBackend(Backend):
             k("hash_count", n, x, n, g, table)
             self._exclusive_scan(k, table, table, w.tile_sums, w.table_used)
             k("scatter_to_cells", n, x, n, g, table, w.slots)
+            if w.continuity:
+                k("density_by_id", n, state.density, state.id, n, w.spare_density)
             k("reorder_by_cell", n, w.slots, table, n, g, x, v, state.id, w.spare_position, w.spare_velocity,
               w.spare_id)
             self._swap_moved(state, w)
             state.id, w.spare_id = w.spare_id, state.id
+            if w.continuity:  # the evolved density follows its particles into their new rows
+                k("density_from_id", n, w.spare_density, state.id, n, state.density)
 
     @staticmethod
     def _exclusive_scan(k: KernelSet, count, start, tile_sums, used) -> None:
@@ -638,11 +653,14 @@ class CupyBackend(Backend):
         with self.device.context():
             k("forces_move", state.count, *self._force_arrays(state, w), state.acceleration,
               *self._terrain_maps_or_placeholders(terrain, state), w.spare_position, w.spare_velocity,
+              w.spare_density,
               self._step_params(state, params, w, terrain, note_group))
         self._pairs_owner = None  # the particles moved
         if age is not None:
             w.table_age = age + 1
         self._swap_moved(state, w)
+        if w.continuity:  # forces_move wrote rho + dt d rho/dt there
+            state.density, w.spare_density = w.spare_density, state.density
 
     @staticmethod
     def _swap_moved(state: ParticleState, w: Workspace) -> None:

@@ -5,6 +5,7 @@
 //                     P_i = k (rho_i - rho0), or max(0, k (rho_i - rho0)) when clamp            (5)
 //                     SPH_EOS_TAIT: P_i = B ((rho_i/rho0)^gamma - 1) (Tait; tait_pressure below)
 //                     (SPH_PAIR_CAPACITY: and the list of the j found, which forces then reuses)
+//                     SPH_DENSITY_CONTINUITY: rho_i is evolved (forces_move), only P_i from it
 //   forces            a_i = sum_j [ -m Pi_ij F(r_ij) (x_i - x_j)
 //                                   + mu m / (rho_i rho_j) L(r_ij) (v_j - v_i) ] + g          (6)
 //                     Pi_ij = (P_i + P_j) / (2 rho_i rho_j)  (Mueller et al. 2003, monaghan = 0)
@@ -18,6 +19,8 @@
 //   collide_terrain   sph/terrain.py collide_with_terrain, rule 1-2 of its docstring
 //   collide_box       clamp into the domain box, reverse and scale the outward normal velocity
 //   forces_move       forces, integrate and both collisions in one pass: the step's last stage
+//                     (SPH_DENSITY_CONTINUITY: and rho += dt d rho/dt, d rho_i/dt = sum_j m v_ij . grad_i W_ij
+//                     + the Molteni-Colagrossi diffusion D_ij + sum_b Psi_b v_i . grad_i W_ib)
 //
 // Each sum runs over the neighbours in the fixed order of cells.cuh, in registers: no atomics, so a run is
 // repeatable bit for bit. T is float or double, K the smoothing kernel (smoothing.cuh).
@@ -53,6 +56,7 @@ struct StepParams {
     T alpha;                    // alpha of the artificial viscosity (SPH_ARTIFICIAL_VISCOSITY; unread otherwise)
     T sound_speed;              // c0 (m / s), sqrt(k): the artificial viscosity's c_ij
     T smoothing_length;         // h = R / the kernel's support ratio (m): the artificial viscosity's
+    T diffusion;                // 2 delta h c0 m (kg m^2 / s) of the density diffusion (SPH_DENSITY_CONTINUITY)
     T gravity[3];               // g (m / s^2)
     T dt;                       // s
     int clamp;                  // 1: P = max(0, k (rho - rho0))
@@ -85,6 +89,14 @@ struct StepParams {
 // for any other gamma (step.gamma).
 #ifndef SPH_EOS_TAIT
 #define SPH_EOS_TAIT 0
+#endif
+
+// The density too: SPH_DENSITY_CONTINUITY 1 evolves rho by the continuity equation with the Molteni-Colagrossi
+// diffusion (sph/physics.py continuity_rate, density_diffusion_term): density_pressure keeps the state's rho
+// and computes P from it, forces_move adds d rho_i/dt = sum_j [-m F (v_j - v_i).x_ij + D_ij]
+// + sum_b Psi_b F v_i.x_ib and writes rho + dt d rho/dt to density_out. 0 (default): the summation (2).
+#ifndef SPH_DENSITY_CONTINUITY
+#define SPH_DENSITY_CONTINUITY 0
 #endif
 #ifndef SPH_TAIT_WHOLE_GAMMA
 #define SPH_TAIT_WHOLE_GAMMA 0
@@ -163,6 +175,14 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
 #if SPH_PAIR_CAPACITY > 0
     pair_count[i] = finish_pairs(noted);
 #endif
+#if SPH_DENSITY_CONTINUITY
+    (void)sum;  // the walk only notes the pairs for the forces pass: rho is the evolved one
+    (void)domain_grid;
+    (void)bpos;
+    (void)bpsi;
+    (void)bstart;
+    const T rho = density[i];
+#else
     T rho = step.mass * sum;
     if (step.boundary) {
         // The boundary's particles are sorted by cell once, with their own table over the domain's grid.
@@ -174,6 +194,7 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
         rho += boundary_sum;
     }
     density[i] = rho;
+#endif
 #if SPH_EOS_TAIT
     const T p = tait_pressure(rho, step);
 #else
@@ -195,7 +216,8 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
 
 // a = the acceleration (6) of particle row i, gravity included.
 template <typename T, int K>
-SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step, long long i, T a[3]) {
+SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step, long long i, T a[3],
+                                      T* density_rate) {
     const GridSpec<T> grid = load_grid(grid_box);  // the fluid's table
     const GridSpec<T> domain_grid = step.domain_grid;  // the boundary's static table
     const int monaghan = step.monaghan;
@@ -216,6 +238,11 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
     const T eta2 = T(0.01) * smoothing_length * smoothing_length;  // physics.ARTIFICIAL_VISCOSITY_ETA2 h^2
 #endif
     T ax = T(0), ay = T(0), az = T(0);
+#if SPH_DENSITY_CONTINUITY
+    T rate = T(0);  // d rho_i / dt
+    const T diffusion = step.diffusion;
+    const T diffusion_eta2 = T(0.01) * step.smoothing_length * step.smoothing_length;  // DENSITY_DIFFUSION_ETA2
+#endif
     // The branch on `monaghan` is the same for every thread of the launch: no divergence.
     auto add = [&](int j, T dx, T dy, T dz, T r2) {
                            const T r = sph_distance(r2);
@@ -224,6 +251,11 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
                            const T vxj = vel[3 * j], vyj = vel[3 * j + 1], vzj = vel[3 * j + 2];
                            const T grad_factor = kernel_grad_factor<K>(r, support_radius);
                            const T laplacian = kernel_laplacian_given<K>(r, support_radius, grad_factor);
+#if SPH_DENSITY_CONTINUITY
+                           // m v_ij . grad_i W_ij, then D_ij (physics.density_diffusion_term)
+                           rate += minus_mass * grad_factor * ((vxj - vxi) * dx + (vyj - vyi) * dy + (vzj - vzi) * dz);
+                           rate += -diffusion * (rho_j - rho_i) * r2 * grad_factor / ((r2 + diffusion_eta2) * rho_j);
+#endif
 #if SPH_FAST_MATH
                            // One approximate division per pair: 1 / rho_j, or 1 / (rho_i rho_j).
                            T pressure_term, inverse_rho_ij;
@@ -288,6 +320,9 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
             bx += weight * dx;
             by += weight * dy;
             bz += weight * dz;
+#if SPH_DENSITY_CONTINUITY
+            rate += weight * (vxi * dx + vyi * dy + vzi * dz);  // physics.boundary_continuity_rate
+#endif
         };
         for_each_neighbour(bpos, bstart, domain_grid, xi, yi, zi, radius2, add_boundary);
         ax -= p_over_rho2_i * bx;
@@ -297,6 +332,11 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
     a[0] = ax + step.gravity[0];
     a[1] = ay + step.gravity[1];
     a[2] = az + step.gravity[2];
+#if SPH_DENSITY_CONTINUITY
+    *density_rate = rate;
+#else
+    (void)density_rate;
+#endif
 }
 
 template <typename T, int K>
@@ -304,8 +344,8 @@ __global__ void SPH_FORCES_BOUNDS forces(FORCE_PARAMS(T), T* SPH_RESTRICT accele
                                          StepParams<T> step) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= step.n) return;
-    T a[3];
-    particle_acceleration<T, K>(FORCE_ARGS, step, i, a);
+    T a[3], rate;
+    particle_acceleration<T, K>(FORCE_ARGS, step, i, a, &rate);
 #pragma unroll
     for (int c = 0; c < 3; ++c) acceleration[3 * i + c] = a[c];
 }
@@ -419,15 +459,21 @@ __global__ void collide_terrain(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const 
 template <typename T, int K>
 __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT acceleration,
                                               const T* SPH_RESTRICT heights, const T* SPH_RESTRICT normals,
-                                              T* SPH_RESTRICT pos_out, T* SPH_RESTRICT vel_out, StepParams<T> step) {
+                                              T* SPH_RESTRICT pos_out, T* SPH_RESTRICT vel_out,
+                                              T* SPH_RESTRICT density_out, StepParams<T> step) {
     const long long i = SPH_THREAD_INDEX;
     const T dt = step.dt;
     const int note_group = step.note_group;
     float moved = 0.0f;  // m, |x_new - x_old| of this thread's particle when note_group >= 0
     // Every thread of a warp takes part in the drift's reduction: none returns early.
     if (i < step.n) {
-        T a[3];
-        particle_acceleration<T, K>(FORCE_ARGS, step, i, a);
+        T a[3], rate;
+        particle_acceleration<T, K>(FORCE_ARGS, step, i, a, &rate);
+#if SPH_DENSITY_CONTINUITY
+        density_out[i] = density[i] + dt * rate;  // the step's semi-implicit Euler for rho
+#else
+        (void)density_out;
+#endif
 #pragma unroll
         for (int c = 0; c < 3; ++c) {
             acceleration[3 * i + c] = a[c];
@@ -447,4 +493,22 @@ __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT a
         }
     }
     if (note_group >= 0) note_drift(drift, note_group, moved);  // the same for every thread of the launch
+}
+
+// SPH_DENSITY_CONTINUITY: the evolved density follows the reorder of build_grid (which gathers position, velocity
+// and id) through the particles' ids, a permutation of 0..n-1: density_by_id before it, density_from_id after.
+template <typename T>
+__global__ void density_by_id(const T* SPH_RESTRICT density, const int* SPH_RESTRICT id, int n,
+                              T* SPH_RESTRICT by_id) {
+    const long long i = SPH_THREAD_INDEX;
+    if (i >= n) return;
+    by_id[id[i]] = density[i];
+}
+
+template <typename T>
+__global__ void density_from_id(const T* SPH_RESTRICT by_id, const int* SPH_RESTRICT id, int n,
+                                T* SPH_RESTRICT density) {
+    const long long i = SPH_THREAD_INDEX;
+    if (i >= n) return;
+    density[i] = by_id[id[i]];
 }
