@@ -390,14 +390,16 @@ def plot(records: list[dict], path: Path, title: str = "") -> None:
 
 
 def run_bench(backend, counts, case_path: Path | None = None, seconds: float = 1.0, progress=None,
-              start_step: int = 0) -> dict:
-    """Measure every count; the result holds the records, the real-time counts and what was measured."""
+              start_step: int = 0, overrides: dict | None = None) -> dict:
+    """Measure every count; the result holds the records, the real-time counts and what was measured
+    (``overrides``: case keys set before scaling, recorded in the result)."""
     case_path = Path(case_path) if case_path is not None else default_case_path()
-    case = load_case(case_path)
+    case = load_case(case_path, overrides=overrides)
     records = []
     for count in counts:
         record = measure(case, backend, count, seconds=seconds, start_step=start_step)
         records.append(record)
         if progress is not None:
             progress(record)
-    return {"case_file": str(case_path), "records": records, "real_time": real_time_counts(records)}
+    return {"case_file": str(case_path), "overrides": dict(overrides or {}), "records": records,
+            "real_time": real_time_counts(records)}

@@ -254,3 +254,17 @@ def test_every_gpu_backend_option_can_be_given_to_the_bench():
     for bad in ("fast_math=2", "no_such_option=1", "pair_list=many", "fused_move=1", "block"):
         with pytest.raises(SphError, match="expected NAME=0 or NAME=1 .* fast_math.* NAME=NUMBER .* pair_list"):
             _options([bad])
+
+
+def test_run_bench_sets_case_keys_before_scaling(cases_dir):
+    """`sph bench --set KEY=VALUE`: the case is changed before it is scaled, and the result records how."""
+    from sph.bench import run_bench
+
+    case = cases_dir / "sphere_in_box.toml"
+    plain = run_bench(NumpyBackend("float32"), [400], case, seconds=0.02)
+    changed = run_bench(NumpyBackend("float32"), [400], case, seconds=0.02,
+                        overrides={"fluid.support_radius": 0.02})
+    assert plain["overrides"] == {} and changed["overrides"] == {"fluid.support_radius": 0.02}
+    assert changed["records"][0]["support_radius"] == pytest.approx(0.02)
+    assert plain["records"][0]["support_radius"] == pytest.approx(0.0161527)
+    assert changed["records"][0]["mean_neighbours"] > plain["records"][0]["mean_neighbours"]

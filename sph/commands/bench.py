@@ -15,6 +15,7 @@ from backends import NAMES, get_backend
 
 from ..bench import DEFAULT_COUNTS, format_table, parse_counts, plot, run_bench
 from ..errors import SphError
+from .run import parse_overrides
 
 
 def add_arguments(parser) -> None:
@@ -29,11 +30,11 @@ def add_arguments(parser) -> None:
                         help="case to scale (default cases/sphere_on_terrain.toml, else sphere_in_box.toml)")
     parser.add_argument("--seconds", type=float, default=1.0, help="stepping time to measure per count (s)")
     parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
-                        help="GPU backend option, to measure one optimisation at a time: "
-                             + ", ".join(SWITCHES) + " =0|1; block=THREADS, subdivision=1..4 (cells per support "
-                             "radius of the fluid grid), table_cells=CELLS (per particle), forces_blocks=BLOCKS and "
-                             "density_blocks=BLOCKS (per SM), "
-                             "pair_list=CAPACITY (neighbours listed for the forces pass, 0 = none)")
+                        help="GPU backend option, to measure one against the defaults (docs/performance.md): "
+                             + ", ".join(f"{name}=0|1" for name in SWITCHES) + "; "
+                             + ", ".join(f"{name}=NUMBER" for name in NUMBERS))
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                        help="set a key of the case before it is scaled, as sph run --set does")
     parser.add_argument("--start-step", type=int, default=0, metavar="STEPS",
                         help="time the windows from this step of the drop on (default 0, its start, before the "
                              "sphere lands; later steps measure the splash)")
@@ -100,7 +101,7 @@ def main(args) -> int:
               f"{record['ns_per_particle_step']:.3f} ns per particle-step", file=sys.stderr, flush=True)
 
     result = run_bench(backend, counts, args.case, seconds=args.seconds, progress=progress,
-                       start_step=args.start_step)
+                       start_step=args.start_step, overrides=parse_overrides(args.overrides))
     print(f"sph bench: {Path(result['case_file']).name} scaled to each count")
     print(format_table(result["records"], result["real_time"]))
     if args.json is not None:
