@@ -411,21 +411,6 @@ def test_viscosity_keys_get_one_message(fluid, message):
         case_from_dict(document(**fluid))
 
 
-def test_compile_defines_select_the_artificial_viscosity_only_when_asked():
-    from backends.cupy import CupyBackend
-    from sph.model import Parameters
-
-    class NoDevice:
-        xp = np
-
-    backend = CupyBackend("float64", device=NoDevice())
-    laminar = Parameters.from_case(case_from_dict(document()))
-    assert "SPH_ARTIFICIAL_VISCOSITY" not in backend.compile_defines(laminar)
-    monaghan = Parameters.from_case(case_from_dict(artificial()))
-    assert backend.compile_defines(monaghan) == {**backend.compile_defines(), "SPH_ARTIFICIAL_VISCOSITY": 1}
-    assert backend._variant(monaghan) != backend._variant(laminar)
-
-
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("eos", ["linear", "tait"])
 def test_emulated_kernels_match_the_reference_with_artificial_viscosity(dtype, eos):
@@ -646,7 +631,11 @@ def test_density_keys_resolve():
     assert Parameters.from_case(case_from_dict(continuity(delta=0.0))).delta == 0.0
 
 
-def test_compile_defines_select_the_continuity_density_only_when_asked():
+@pytest.mark.parametrize("variant, define", [("artificial", "SPH_ARTIFICIAL_VISCOSITY"),
+                                             ("continuity", "SPH_DENSITY_CONTINUITY")])
+def test_compile_defines_select_an_option_only_when_asked(variant, define):
+    """The artificial viscosity and the continuity density are compile-time choices: the default program has
+    neither define, a case asking for one adds exactly it, and the two compile as different programs."""
     from backends.cupy import CupyBackend
     from sph.model import Parameters
 
@@ -654,11 +643,11 @@ def test_compile_defines_select_the_continuity_density_only_when_asked():
         xp = np
 
     backend = CupyBackend("float64", device=NoDevice())
-    summation = Parameters.from_case(case_from_dict(document()))
-    assert "SPH_DENSITY_CONTINUITY" not in backend.compile_defines(summation)
-    evolved = Parameters.from_case(case_from_dict(continuity()))
-    assert backend.compile_defines(evolved) == {**backend.compile_defines(), "SPH_DENSITY_CONTINUITY": 1}
-    assert backend._variant(evolved) != backend._variant(summation)
+    plain = Parameters.from_case(case_from_dict(document()))
+    assert define not in backend.compile_defines(plain)
+    chosen = Parameters.from_case(case_from_dict({"artificial": artificial, "continuity": continuity}[variant]()))
+    assert backend.compile_defines(chosen) == {**backend.compile_defines(), define: 1}
+    assert backend._variant(chosen) != backend._variant(plain)
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
