@@ -264,7 +264,7 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
         // The boundary's particles are sorted by cell once, with their own table over the domain's grid.
         T boundary_sum = T(0);
         auto add_boundary = [&](int b, T, T, T, T r2) {
-            boundary_sum += bpsi[b] * kernel_w<K>(sph_sqrt(r2), support_radius);
+            boundary_sum += bpsi[b] * kernel_w<K>(sph_distance(r2), support_radius);
         };
         for_each_neighbour(bpos, bstart, domain_grid, xi, yi, zi, radius2, add_boundary);
         rho += boundary_sum;
@@ -343,7 +343,7 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
 #if SPH_ADAPTIVE_STEP
                            {
                                const T dot = (vxj - vxi) * dx + (vyj - vyi) * dy + (vzj - vzi) * dz;
-                               const T mu = approach_h * dot / (r2 + approach_eta2);
+                               const T mu = sph_div(approach_h * dot, r2 + approach_eta2);
                                const T size = mu < T(0) ? -mu : mu;
                                approach_max = size > approach_max ? size : approach_max;
                            }
@@ -352,8 +352,8 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
                            // m v_ij . grad_i W_ij, then D_ij (physics.density_diffusion_term)
                            rate += minus_mass * grad_factor * ((vxj - vxi) * dx + (vyj - vyi) * dy + (vzj - vzi) * dz);
                            const T hydrostatic = hydrostatic_scale * -(gx * dx + gy * dy + gz * dz);
-                           rate += -diffusion * (rho_j - rho_i - hydrostatic) * r2 * grad_factor
-                                   / ((r2 + diffusion_eta2) * rho_j);
+                           rate += sph_div(-diffusion * (rho_j - rho_i - hydrostatic) * r2 * grad_factor,
+                                           (r2 + diffusion_eta2) * rho_j);
 #endif
 #if SPH_FAST_MATH
                            // One approximate division per pair: 1 / rho_j, or 1 / (rho_i rho_j).
@@ -383,8 +383,8 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
                            const T approach = -((vxj - vxi) * dx + (vyj - vyi) * dy + (vzj - vzi) * dz);
                            T viscous_pi = T(0);
                            if (approach < T(0)) {
-                               const T mu = smoothing_length * approach / (r2 + eta2);
-                               viscous_pi = -alpha_sound_speed * mu / (T(0.5) * (rho_i + rho_j));
+                               const T mu = sph_div(smoothing_length * approach, r2 + eta2);
+                               viscous_pi = sph_div(-alpha_sound_speed * mu, T(0.5) * (rho_i + rho_j));
                            }
                            const T coeff = pressure_coeff + minus_mass * viscous_pi * grad_factor;
                            ax += coeff * dx;
@@ -416,25 +416,26 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
         // Dynamic boundary particles: fixed fluid neighbours of mass m = bpsi[b], density rho_b and pressure
         // P_b, velocity 0 (sph/physics.py dynamic_boundary_forces, in the reference's operation order).
         auto add_boundary = [&](int b, T dx, T dy, T dz, T r2) {
-            const T r = sph_sqrt(r2);
+            const T r = sph_distance(r2);
             const T rho_b = bdensity[b];
             const T p_b = bpressure[b];
             const T grad_factor = kernel_grad_factor<K>(r, support_radius);
             const T rho_ib = rho_i * rho_b;
-            const T pressure_term = monaghan ? p_over_rho2_i + p_b / (rho_b * rho_b) : (p_i + p_b) / (T(2) * rho_ib);
+            const T pressure_term = monaghan ? p_over_rho2_i + sph_div(p_b, rho_b * rho_b)
+                                             : sph_div(p_i + p_b, T(2) * rho_ib);
             T coeff = -bpsi[b] * pressure_term * grad_factor;
             const T approach_ib = vxi * dx + vyi * dy + vzi * dz;  // -(v_b - v_i) . x_ib
 #if SPH_ARTIFICIAL_VISCOSITY
             if (approach_ib < T(0)) {
-                const T mu = smoothing_length * approach_ib / (r2 + eta2);
-                const T viscous_pi = -alpha_sound_speed * mu / (T(0.5) * (rho_i + rho_b));
+                const T mu = sph_div(smoothing_length * approach_ib, r2 + eta2);
+                const T viscous_pi = sph_div(-alpha_sound_speed * mu, T(0.5) * (rho_i + rho_b));
                 coeff += minus_mass * viscous_pi * grad_factor;
             }
             ax += coeff * dx;
             ay += coeff * dy;
             az += coeff * dz;
 #else
-            const T viscous_coeff = viscosity_mass / rho_ib * kernel_laplacian_given<K>(r, support_radius, grad_factor);
+            const T viscous_coeff = sph_div(viscosity_mass, rho_ib) * kernel_laplacian_given<K>(r, support_radius, grad_factor);
             ax += coeff * dx - viscous_coeff * vxi;
             ay += coeff * dy - viscous_coeff * vyi;
             az += coeff * dz - viscous_coeff * vzi;
@@ -443,7 +444,7 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
             rate += bpsi[b] * grad_factor * approach_ib;  // physics.boundary_continuity_rate, Psi_b = m
 #endif
 #if SPH_ADAPTIVE_STEP
-            const T mu_ib = approach_h * approach_ib / (r2 + approach_eta2);
+            const T mu_ib = sph_div(approach_h * approach_ib, r2 + approach_eta2);
             const T size = mu_ib < T(0) ? -mu_ib : mu_ib;
             approach_max = size > approach_max ? size : approach_max;
 #endif
@@ -453,7 +454,7 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
         // Akinci's boundary pressure force at the fluid particle's own P_i / rho_i^2; no viscosity.
         T bx = T(0), by = T(0), bz = T(0);
         auto add_boundary = [&](int b, T dx, T dy, T dz, T r2) {
-            const T weight = bpsi[b] * kernel_grad_factor<K>(sph_sqrt(r2), support_radius);
+            const T weight = bpsi[b] * kernel_grad_factor<K>(sph_distance(r2), support_radius);
             bx += weight * dx;
             by += weight * dy;
             bz += weight * dz;
@@ -461,7 +462,7 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
             rate += weight * (vxi * dx + vyi * dy + vzi * dz);  // physics.boundary_continuity_rate
 #endif
 #if SPH_ADAPTIVE_STEP
-            const T mu_ib = approach_h * (vxi * dx + vyi * dy + vzi * dz) / (r2 + approach_eta2);
+            const T mu_ib = sph_div(approach_h * (vxi * dx + vyi * dy + vzi * dz), r2 + approach_eta2);
             const T size = mu_ib < T(0) ? -mu_ib : mu_ib;
             approach_max = size > approach_max ? size : approach_max;
 #endif
@@ -806,7 +807,7 @@ __global__ void boundary_update(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT
     if (outside2 >= reach * reach) return;
     T rate = T(0);
     auto add = [&](int j, T dx, T dy, T dz, T r2) {  // dx = x_b - x_j
-        const T grad_factor = kernel_grad_factor<K>(sph_sqrt(r2), support_radius);
+        const T grad_factor = kernel_grad_factor<K>(sph_distance(r2), support_radius);
         rate -= mass * grad_factor * (vel[3 * j] * dx + vel[3 * j + 1] * dy + vel[3 * j + 2] * dz);
     };
     for_each_neighbour_pruned(pos, start, grid, xb, yb, zb, step.radius2, margin, add);
