@@ -188,15 +188,19 @@ def hydrostatic_start(state: ParticleState, params: Parameters, spacing: float, 
         fluid_tree = cKDTree(state.position[fluid])
         weight = np.zeros(len(boundary_position))
         weighted_pressure = np.zeros(len(boundary_position))
-        for start in range(0, len(boundary_position), BOUNDARY_CHUNK):   # bounded memory at 10^6 particles
-            chunk = boundary_position[start:start + BOUNDARY_CHUNK]
+        # Most of a tank's boundary is far from its water: the pairs are gathered for the boundary particles
+        # with a resting fluid particle within R only (the nearest-neighbour query runs on every core).
+        nearest, _ = fluid_tree.query(boundary_position, distance_upper_bound=R, workers=-1)
+        wet = np.flatnonzero(np.isfinite(nearest))
+        for start in range(0, len(wet), BOUNDARY_CHUNK):   # bounded memory at 10^6 particles
+            rows = wet[start:start + BOUNDARY_CHUNK]
+            chunk = boundary_position[rows]
             pairs = cKDTree(chunk).sparse_distance_matrix(fluid_tree, R, output_type="ndarray")
             b, f = pairs["i"], fluid[pairs["j"]]
             w = kernel.w(pairs["v"], R)
             extrapolated = pressure[f] + density[f] * ((chunk[b] - state.position[f]) @ gravity)
-            weight[start:start + len(chunk)] = np.bincount(b, weights=w, minlength=len(chunk))
-            weighted_pressure[start:start + len(chunk)] = np.bincount(b, weights=w * extrapolated,
-                                                                      minlength=len(chunk))
+            weight[rows] = np.bincount(b, weights=w, minlength=len(chunk))
+            weighted_pressure[rows] = np.bincount(b, weights=w * extrapolated, minlength=len(chunk))
         near = weight > 0
         wall_pressure = np.maximum(weighted_pressure[near] / weight[near], 0.0)
         boundary_density[near] = np.maximum(rho0, physics.density_at_pressure(
