@@ -20,6 +20,15 @@ per cell      2 x int64                    first particle and count of each cell
                                            only for boundary particles)
 fixed         64 MiB                       kernels, CUDA graphs, memory-pool granularity
 all times     1.25                         fragmentation of the memory pool
+
+That generic layout is an upper bound for a backend that sorts with a radix sort. The GPU backend, told the
+case's parameters, gives its own bytes per particle and per cell instead (CupyBackend.planned_bytes: its
+arrays for the case's formulation, 96 B per particle for the paper's case without the pair list and 4 B per
+cell, where the generic figures are 140 and 16): the margin and the fixed part stay. The boundary
+particles (32 B each in float32: position, Psi, density, pressure and their int64 order) are not counted
+apart, since they are built after this check: where memory matters, in large runs, they are a fraction of
+the fluid (SPHERIC 2 at dp = 0.01: 0.70 per fluid particle, 22 B against the margin's 32 B per fluid
+particle), and their share falls as the spacing does (a surface against a volume).
 """
 
 from __future__ import annotations
@@ -42,14 +51,17 @@ def bytes_per_particle(dtype="float32") -> int:
 
 
 def estimate_device_bytes(count: int, grid, dtype="float32", cells: int | None = None,
-                          extra_per_particle: int = 0) -> int:
+                          extra_per_particle: int = 0, per_particle: int | None = None,
+                          cell_bytes: int = CELL_BYTES) -> int:
     """Device bytes needed for ``count`` particles on ``grid`` (a :class:`sph.solver.Grid`) in ``dtype``;
     ``cells``: the cells of the backend's cell tables where they are not the grid's (the GPU backend's
     fluid grid holds a table sized by the particle count); ``extra_per_particle``: bytes per particle that
-    the backend's options add (the GPU's pair list)."""
+    the backend's options add (the GPU's pair list). ``per_particle`` and ``cell_bytes``: a backend that
+    knows its own layout gives its bytes per particle and per cell instead of the generic ones above (the
+    GPU backend does, for the case's formulation)."""
     cells = math.prod(grid.dims) if cells is None else int(cells)
-    per_particle = bytes_per_particle(dtype) + int(extra_per_particle)
-    return int(MARGIN * (count * per_particle + cells * CELL_BYTES + FIXED_BYTES))
+    base = bytes_per_particle(dtype) if per_particle is None else int(per_particle)
+    return int(MARGIN * (count * (base + int(extra_per_particle)) + cells * cell_bytes + FIXED_BYTES))
 
 
 def _gib(value: float) -> str:
@@ -57,18 +69,21 @@ def _gib(value: float) -> str:
 
 
 def check_device_memory(count: int, grid, free_bytes: int, dtype="float32", device: str = "the GPU",
-                        cells: int | None = None, extra_per_particle: int = 0) -> int:
+                        cells: int | None = None, extra_per_particle: int = 0, per_particle: int | None = None,
+                        cell_bytes: int = CELL_BYTES) -> int:
     """Raise :class:`DeviceMemoryError` when ``count`` particles on ``grid`` (with ``cells`` cells of cell
-    tables, by default the grid's) would not fit in ``free_bytes``.
+    tables, by default the grid's) would not fit in ``free_bytes``; ``per_particle`` and ``cell_bytes`` as
+    :func:`estimate_device_bytes` takes them.
 
     Returns the estimate in bytes when they fit.
     """
-    need = estimate_device_bytes(count, grid, dtype, cells, extra_per_particle)
+    need = estimate_device_bytes(count, grid, dtype, cells, extra_per_particle, per_particle, cell_bytes)
     if need > free_bytes:
         cells = math.prod(grid.dims) if cells is None else int(cells)
+        each = (bytes_per_particle(dtype) if per_particle is None else int(per_particle)) + int(extra_per_particle)
         raise DeviceMemoryError(
             f"{count:,} particles on a grid of {cells:,} cells need about {_gib(need)} on {device} "
-            f"(estimate: {bytes_per_particle(dtype) + int(extra_per_particle)} B per particle in {np.dtype(dtype).name}, {CELL_BYTES} B per "
+            f"(estimate: {each} B per particle in {np.dtype(dtype).name}, {cell_bytes} B per "
             f"cell, {FIXED_BYTES // 2**20} MiB fixed, x{MARGIN}), but only {_gib(free_bytes)} is free; use fewer "
             "particles (a larger fluid.spacing or fluid.particle_mass), a smaller domain, or the NumPy backend")
     return need

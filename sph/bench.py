@@ -42,7 +42,7 @@ import numpy as np
 
 from .config import Case, load_case
 from .errors import SphError
-from .model import Grid
+from .model import Grid, Parameters
 from .run import RunPlan, next_multiple
 from .seeding import seed_particles
 from .solver import Solver, max_step_over_radius
@@ -628,7 +628,7 @@ def time_case(backend, case_path: Path, steps: int | None = None, t_end: float |
     host = seed_particles(case)
     # As sph run: refused where it does not fit, and an optional buffer given up where that makes it fit.
     grid = Grid.for_domain(case.domain.min, case.domain.max, case.fluid.support_radius)
-    notes = backend.fit_memory(host.count, grid, case.domain.boundary != "reflect")
+    notes = backend.fit_memory(host.count, grid, case.domain.boundary != "reflect", Parameters.from_case(case))
     solver = Solver(case, backend, state=host)
     record = time_solver(solver, steps=steps, t_end=t_end, progress=progress)
     record["notes"] = notes

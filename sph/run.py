@@ -48,7 +48,7 @@ from .io.checkpoint import (
 )
 from .io.run_folder import CASE_COPY, OBSTACLES_NAME, SUMMARY_NAME, TERRAIN_NAME
 from .io.writer import FrameWriter
-from .model import Grid, ParticleState
+from .model import Grid, Parameters, ParticleState
 from .probes import ProbeRecorder
 from .seeding import seed_particles
 from .solver import Solver
@@ -370,7 +370,8 @@ def run_case(case: Case, backend, out_dir: Path, steps: int | None = None, t_end
     # Everything that can be refused is checked before the output folder is touched.
     start = start_of_run(case, out_dir, steps, t_end, resume)
     grid = Grid.for_domain(case.domain.min, case.domain.max, case.fluid.support_radius)
-    notes = backend.fit_memory(start.host.count, grid, case.domain.boundary != "reflect")
+    notes = backend.fit_memory(start.host.count, grid, case.domain.boundary != "reflect",
+                               Parameters.from_case(case))
 
     def make_stepping() -> DeviceStepping:
         return DeviceStepping(Solver(case, backend, state=start.host, terrain=start.terrain), notes)

@@ -1218,3 +1218,28 @@ def test_fit_memory_drops_the_pair_list_only_when_the_run_needs_it(make_backend)
         assert len(found) == notes and backend.options()["pair_list"] == (0 if notes else 36)
         if notes:
             assert "pair list (76 B per particle)" in found[0]
+
+
+@pytest.mark.parametrize("case_name", ["sphere_in_box.toml", "dam_break_wcsph.toml", "hydrostatic_wcsph.toml"])
+def test_planned_bytes_per_particle_are_what_the_backend_holds(make_backend, cases_dir, case_name):
+    """fit_memory's estimate of the GPU backend's layout (planned_bytes_per_particle, the pair list and 4 B
+    per cell) against the bytes of every array a solver's state and workspace hold, the boundary particles
+    aside: the paper's formulation and the WCSPH ones (Verlet and Euler, evolved density, dynamic boundary,
+    adaptive step). Only the fixed arrays (clock, maxima, drift, placeholders: under 64 KiB) may be left over,
+    so a new per-particle array that the estimate does not count fails here."""
+    from backends.cupy.backend import CELL_INDEX_BYTES
+    from sph.bench import _array_bytes
+    from sph.model import Parameters
+
+    case = small_case(cases_dir, case_name)
+    backend = make_backend("float32")
+    solver = Solver(case, backend)
+    workspace, count = solver.workspace, solver.state.count
+    held = _array_bytes(solver.state, set()) + _array_bytes(workspace, set())
+    boundary = sum(int(a.nbytes) for a in (workspace.boundary_position, workspace.boundary_psi,
+                                           workspace.boundary_start, workspace.boundary_density,
+                                           workspace.boundary_pressure, workspace.boundary_order))
+    planned = (backend.planned_bytes_per_particle(Parameters.from_case(case)) * count
+               + backend._extra_bytes_per_particle() * count + CELL_INDEX_BYTES * (workspace.capacity + 1))
+    left_over = held - boundary - planned
+    assert 0 <= left_over < 64 * 2**10, (held, boundary, planned)

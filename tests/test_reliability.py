@@ -606,7 +606,7 @@ def test_device_memory_estimate_and_check():
 
 def test_run_refuses_a_case_too_large_for_the_device_before_allocating(tmp_path, monkeypatch, capsys):
     class SmallGpu(NumpyBackend):
-        def fit_memory(self, count, grid, boundary):
+        def fit_memory(self, count, grid, boundary, params=None):
             check_device_memory(count, grid, free_bytes=2**20, dtype=self.dtype)  # 1 MiB free
             return []
 
@@ -649,10 +649,16 @@ def test_run_drops_the_pair_list_when_only_that_fits(tmp_path):
         def free_bytes(self):
             return self.free
 
+    from backends.cupy.backend import CELL_INDEX_BYTES
+    from sph.model import Parameters
+
     probe = CupyBackend("float64", device=EmulatedDevice())
     cells = probe._cell_table_size(count, grid)
-    without = estimate_device_bytes(count, grid, "float64", cells)
-    assert estimate_device_bytes(count, grid, "float64", cells, probe._extra_bytes_per_particle()) > without
+    # run_case's check: the backend's own layout for the case's formulation (backends/memory.py)
+    layout = {"per_particle": probe.planned_bytes_per_particle(Parameters.from_case(case)),
+              "cell_bytes": CELL_INDEX_BYTES}
+    without = estimate_device_bytes(count, grid, "float64", cells, **layout)
+    assert estimate_device_bytes(count, grid, "float64", cells, probe._extra_bytes_per_particle(), **layout) > without
     summaries = []
     for name, free in (("roomy", 2**40), ("tight", without)):
         backend = CupyBackend("float64", device=Device(free))

@@ -228,6 +228,7 @@ _NO_TERRAIN = {"terrain_nx": 2, "terrain_ny": 2, "origin_a": 0.0, "origin_b": 0.
 # int32 indexing: 3 N components of a (N, 3) array and C + 1 table entries must stay below 2^31.
 MAX_PARTICLES = (2**31 - 1) // 3
 MAX_CELLS = 2**31 - 2
+CELL_INDEX_BYTES = 4        # a cell table's entry: the int32 first slot of the cell (the scan's tile sums aside)
 PAIR_OVERFLOW = 2**31 - 1   # cells.cuh SPH_PAIR_OVERFLOW: a count whose neighbours did not fit the pair list
 
 # A workspace that ``reserve`` grows takes this fraction more particles than asked for.
@@ -379,15 +380,23 @@ class CupyBackend(Backend):
     def synchronize(self) -> None:
         self.device.synchronize()
 
-    def fit_memory(self, count: int, grid: Grid, boundary: bool) -> list[str]:
-        """Check the estimate of backends/memory.py against the device's free memory. The pair list trades
-        memory for speed: when the run fits only without it, the list is dropped (the returned note says so)
-        rather than the run refused. Raises DeviceMemoryError when it does not fit even then."""
+    def fit_memory(self, count: int, grid: Grid, boundary: bool, params: Parameters | None = None) -> list[str]:
+        """Check the estimate of backends/memory.py against the device's free memory: with ``params``, this
+        backend's own arrays for that formulation (:meth:`planned_bytes_per_particle`, 4 B per cell), else
+        the generic layout. The pair list trades memory for speed: when the run fits only without it, the
+        list is dropped (the returned note says so) rather than the run refused; a case whose neighbours no
+        list holds (``allocate`` drops it) is counted without it. Raises DeviceMemoryError when it does not
+        fit even then."""
         from backends.memory import check_device_memory
 
         extra = self._extra_bytes_per_particle()
+        layout = {}
+        if params is not None:
+            if not self._pair_list_chosen and expected_neighbours(params) > self.pair_list:
+                extra = 0
+            layout = {"per_particle": self.planned_bytes_per_particle(params), "cell_bytes": CELL_INDEX_BYTES}
         check = functools.partial(check_device_memory, count, grid, self.device.free_bytes(), self.dtype,
-                                  self.device_name(), cells=self._cell_table_size(count, grid, boundary))
+                                  self.device_name(), cells=self._cell_table_size(count, grid, boundary), **layout)
         try:
             check(extra_per_particle=extra)
             return []
@@ -411,6 +420,23 @@ class CupyBackend(Backend):
         self._pairs_owner = None
         self._kernel_sets.clear()   # compiled with the list: the next allocate compiles without it
         self._graph_cache.clear()
+
+    def planned_bytes_per_particle(self, params: Parameters) -> int:
+        """Device bytes per fluid particle that ``upload`` and ``allocate`` hold for a case of ``params``,
+        the pair list and the cell tables apart (:meth:`_extra_bytes_per_particle`, 4 B per cell): the state
+        (position, velocity, acceleration, density, pressure and id, and the carried Verlet arrays), the
+        reorder's spare position, velocity, id (and density where the summation's density is carried), and
+        the row buffers of :meth:`_row_buffers` (slots, the carry scratch, the clocked step's density rate).
+        tests/test_gpu_parity.py holds it to what a solver's backend actually holds."""
+        size = self.dtype.itemsize
+        carried = self._carried(params)
+        continuity = params.density == "continuity"
+        state = 11 * size + 4 + (3 * size if "previous_velocity" in carried else 0) + \
+            (size if "previous_density" in carried else 0)
+        spares = 6 * size + 4 + (size if continuity and not params.clocked else 0)
+        widest_carried = max([3 if name == "previous_velocity" else 1 for name in carried] or [0])
+        rows = 4 + widest_carried * size + (size if params.clocked and continuity else 0)
+        return state + spares + rows
 
     def _pair_words_each(self) -> int:
         """int32 words of one particle's pair list: two 16-bit entries per word."""
