@@ -25,9 +25,9 @@ That generic layout is an upper bound for a backend that sorts with a radix sort
 case's parameters, gives its own bytes per particle and per cell instead (CupyBackend.planned_bytes: its
 arrays for the case's formulation, 96 B per particle for the paper's case without the pair list and 4 B per
 cell, where the generic figures are 140 and 16): the margin and the fixed part stay. The boundary
-particles (32 B each in float32: position, Psi, density, pressure and their int64 order) are not counted
-apart, since they are built after this check: where memory matters, in large runs, they are a fraction of
-the fluid (SPHERIC 2 at dp = 0.01: 0.70 per fluid particle, 22 B against the margin's 32 B per fluid
+particles (24 B each on the device in float32: position, Psi, density, pressure) are not counted apart,
+since they are built after this check: where memory matters, in large runs, they are a fraction of the
+fluid (SPHERIC 2 at dp = 0.01: 0.70 per fluid particle, 17 B against the margin's 32 B per fluid
 particle), and their share falls as the spacing does (a surface against a volume).
 """
 
