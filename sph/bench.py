@@ -125,14 +125,16 @@ def scaled_case(case: Case, particles: int) -> Case:
 
 
 def _array_bytes(value, seen: set[int]) -> int:
-    """Bytes of the arrays held by ``value`` (an array, a dataclass, or a container of them)."""
+    """Bytes of the arrays held by ``value`` (an array, a dataclass, or a container of them); a dataclass's
+    fields marked ``metadata={"host": True}`` hold host arrays and are not counted."""
     if value is None or id(value) in seen:
         return 0
     seen.add(id(value))
     if hasattr(value, "nbytes") and hasattr(value, "dtype") and hasattr(value, "shape"):
         return int(value.nbytes)
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return sum(_array_bytes(getattr(value, f.name), seen) for f in dataclasses.fields(value))
+        return sum(_array_bytes(getattr(value, f.name), seen) for f in dataclasses.fields(value)
+                   if not f.metadata.get("host"))
     if isinstance(value, (list, tuple)):
         return sum(_array_bytes(v, seen) for v in value)
     if isinstance(value, dict):

@@ -1238,8 +1238,7 @@ def test_planned_bytes_per_particle_are_what_the_backend_holds(make_backend, cas
     held = _array_bytes(solver.state, set()) + _array_bytes(workspace, set())
     boundary = sum(int(a.nbytes) for a in (workspace.boundary_position, workspace.boundary_psi,
                                            workspace.boundary_start, workspace.boundary_density,
-                                           workspace.boundary_pressure,
-                                           workspace.boundary_order))   # the order: a host array
+                                           workspace.boundary_pressure))
     planned = (backend.planned_bytes_per_particle(Parameters.from_case(case)) * count
                + backend._extra_bytes_per_particle() * count + CELL_INDEX_BYTES * (workspace.capacity + 1))
     left_over = held - boundary - planned

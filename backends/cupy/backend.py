@@ -136,7 +136,7 @@ class Workspace:
     density_rate: Any = None
     boundary_density: Any = None
     boundary_pressure: Any = None
-    boundary_order: Any = None
+    boundary_order: Any = field(default=None, metadata={"host": True})  # not device memory
     fixed_dt: float = 0.0
     boundary_position: Any = None
     boundary_psi: Any = None
