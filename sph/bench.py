@@ -261,7 +261,13 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
     """One record of the benchmark for ``case`` scaled to about ``particles`` particles on ``backend``, its
     windows timed from step ``start_step`` of the drop (0: its start)."""
     scaled = scaled_case(case, particles)
-    solver = Solver(scaled, backend, state=initial_state(scaled))
+    host = initial_state(scaled)
+    # As sph run: refused where it does not fit, and the pair list given up where only that makes it fit
+    # (the backend then runs the counts after this one without it too; the record's notes say so).
+    grid = Grid.for_domain(scaled.domain.min, scaled.domain.max, scaled.fluid.support_radius)
+    notes = backend.fit_memory(host.count, grid, scaled.domain.boundary != "reflect", Parameters.from_case(scaled))
+    solver = Solver(scaled, backend, state=host)
+    del host
     n = solver.state.count
     # The drop up to the windows as a run would start it (whatever an earlier count chose).
     solver.start_interval()
@@ -328,6 +334,7 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
         "kernel_ms": kernel_ms,
         "stage_steps": stage_steps,
         "timing": f"{backend.timing} around Solver.advance",
+        "notes": notes,
     }
     del solver, snapshot
     backend.release_memory()  # the count's memory back before the next
@@ -382,6 +389,8 @@ def format_table(records: list[dict], real_time: dict | None = None) -> str:
                      f"{r.get('max_step_over_radius', float('nan')):>8.4f} {_settings_text(r.get('search_settings')):>16}   "
                      + " ".join(f"{r['stage_ms'][name]:>9.3f}" for name in STAGES))
     for r in records:
+        lines.extend(f"note at {r['particles']:,}: {note}" for note in r.get("notes") or ())
+    for r in records:
         if r.get("kernel_ms"):
             lines.append(f"kernel ms at {r['particles']:,} (direct launches): "
                          + ", ".join(f"{name} {ms:.3f}" for name, ms in r["kernel_ms"].items()))
@@ -408,7 +417,6 @@ def format_case_timing(result: dict) -> str:
              (f"particles: {r['fluid_particles']:,} fluid + {r['boundary_particles']:,} boundary = "
               f"{r['particles']:,}; {r['held_bytes'] / 2**20:.1f} MiB held, {r['bytes_per_particle']:.1f} "
               "bytes per particle"),
-             *(f"note: {note}" for note in r.get("notes") or ()),
              format_table([r])]
     return "\n".join(lines)
 

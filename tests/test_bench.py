@@ -71,6 +71,42 @@ def test_measure_times_the_gpu_backends_kernels_one_by_one(cases_dir):
     assert "kernel ms at" in format_table([record])
 
 
+def test_measure_checks_the_device_memory_as_a_run_does(cases_dir):
+    """The scaled bench checks each count against the device's free memory before building it, as sph run
+    does: a count that fits only without the pair list runs without it, and its record and table say so; one
+    that does not fit even then is refused with DeviceMemoryError, before anything is allocated."""
+    from backends.cupy.backend import CELL_INDEX_BYTES
+    from backends.cupy.emulate import compiler, emulated_backend
+    from backends.memory import estimate_device_bytes
+    from sph.bench import initial_state
+    from sph.errors import DeviceMemoryError
+    from sph.model import Grid, Parameters
+
+    if compiler() is None:
+        pytest.skip("no C++ compiler to emulate the kernels")
+    case = load_case(cases_dir / "sphere_on_terrain.toml")
+    scaled = scaled_case(case, 2_000)
+    count = initial_state(scaled).count
+    grid = Grid.for_domain(scaled.domain.min, scaled.domain.max, scaled.fluid.support_radius)
+    probe = emulated_backend("float32")
+    layout = {"per_particle": probe.planned_bytes_per_particle(Parameters.from_case(scaled)),
+              "cell_bytes": CELL_INDEX_BYTES}
+    cells = probe._cell_table_size(count, grid, scaled.domain.boundary != "reflect")
+    without = estimate_device_bytes(count, grid, "float32", cells, **layout)
+
+    backend = emulated_backend("float32")
+    backend.device.free_bytes = lambda: without   # room for everything but the pair list
+    record = measure(case, backend, 2_000, seconds=0.05, stage_seconds=0.05)
+    assert record["options"]["pair_list"] == 0 and "pair list" in record["notes"][0]
+    assert f"note at {record['particles']:,}: the pair list" in format_table([record])
+
+    backend = emulated_backend("float32")
+    backend.device.free_bytes = lambda: without - 1
+    backend.allocate = None   # never reached
+    with pytest.raises(DeviceMemoryError):
+        measure(case, backend, 2_000, seconds=0.05, stage_seconds=0.05)
+
+
 def test_measure_fits_the_gpu_backends_table_schedule_to_the_flow(cases_dir):
     """The windows run with the cell-table schedule that the flow at their start chooses, as sph run's frames
     do (Backend.start_interval), and the record says which: kept for rebuild_every steps below
