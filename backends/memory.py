@@ -22,7 +22,7 @@ fixed         64 MiB                       kernels, CUDA graphs, memory-pool gra
 all times     1.25                         fragmentation of the memory pool
 
 That generic layout is an upper bound for a backend that sorts with a radix sort. The GPU backend, told the
-case's parameters, gives its own bytes per particle and per cell instead (CupyBackend.planned_bytes: its
+case's parameters, gives its own bytes per particle and per cell instead (CupyBackend.planned_bytes_per_particle: its
 arrays for the case's formulation, 96 B per particle for the paper's case without the pair list and 4 B per
 cell, where the generic figures are 140 and 16): the margin and the fixed part stay. The boundary
 particles (24 B each on the device in float32: position, Psi, density, pressure) are not counted apart,
@@ -60,8 +60,13 @@ def estimate_device_bytes(count: int, grid, dtype="float32", cells: int | None =
     knows its own layout gives its bytes per particle and per cell instead of the generic ones above (the
     GPU backend does, for the case's formulation)."""
     cells = math.prod(grid.dims) if cells is None else int(cells)
-    base = bytes_per_particle(dtype) if per_particle is None else int(per_particle)
-    return int(MARGIN * (count * (base + int(extra_per_particle)) + cells * cell_bytes + FIXED_BYTES))
+    each = _particle_bytes(dtype, per_particle, extra_per_particle)
+    return int(MARGIN * (count * each + cells * cell_bytes + FIXED_BYTES))
+
+
+def _particle_bytes(dtype, per_particle: int | None, extra_per_particle: int) -> int:
+    """Bytes per particle before the margin: the backend's own figure or the generic one, plus the extra."""
+    return (bytes_per_particle(dtype) if per_particle is None else int(per_particle)) + int(extra_per_particle)
 
 
 def _gib(value: float) -> str:
@@ -80,7 +85,7 @@ def check_device_memory(count: int, grid, free_bytes: int, dtype="float32", devi
     need = estimate_device_bytes(count, grid, dtype, cells, extra_per_particle, per_particle, cell_bytes)
     if need > free_bytes:
         cells = math.prod(grid.dims) if cells is None else int(cells)
-        each = (bytes_per_particle(dtype) if per_particle is None else int(per_particle)) + int(extra_per_particle)
+        each = _particle_bytes(dtype, per_particle, extra_per_particle)
         raise DeviceMemoryError(
             f"{count:,} particles on a grid of {cells:,} cells need about {_gib(need)} on {device} "
             f"(estimate: {each} B per particle in {np.dtype(dtype).name}, {cell_bytes} B per "

@@ -262,10 +262,8 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
     windows timed from step ``start_step`` of the drop (0: its start)."""
     scaled = scaled_case(case, particles)
     host = initial_state(scaled)
-    # As sph run: refused where it does not fit, and the pair list given up where only that makes it fit
-    # (the backend then runs the counts after this one without it too; the record's notes say so).
-    grid = Grid.for_domain(scaled.domain.min, scaled.domain.max, scaled.fluid.support_radius)
-    notes = backend.fit_memory(host.count, grid, scaled.domain.boundary != "reflect", Parameters.from_case(scaled))
+    # (after fit_memory gives up the pair list, the backend runs the counts after this one without it too)
+    notes = fit_case(backend, scaled, host.count)
     solver = Solver(scaled, backend, state=host)
     del host
     n = solver.state.count
@@ -627,6 +625,14 @@ def time_solver(solver: Solver, steps: int | None = None, t_end: float | None = 
     }
 
 
+def fit_case(backend, case: Case, count: int) -> list[str]:
+    """As sph run checks a case: ``count`` particles of ``case`` against the backend's memory
+    (``Backend.fit_memory``), refused where they do not fit, an optional buffer given up where that makes them
+    fit; returns the notes."""
+    grid = Grid.for_domain(case.domain.min, case.domain.max, case.fluid.support_radius)
+    return backend.fit_memory(count, grid, case.domain.boundary != "reflect", Parameters.from_case(case))
+
+
 def time_case(backend, case_path: Path, steps: int | None = None, t_end: float | None = None,
               overrides: dict | None = None, progress=None) -> dict:
     """The case file at ``case_path`` (with ``overrides``, as ``sph run --set`` sets them) timed at its own
@@ -636,9 +642,7 @@ def time_case(backend, case_path: Path, steps: int | None = None, t_end: float |
     case_path = Path(case_path)
     case = load_case(case_path, overrides=overrides)
     host = seed_particles(case)
-    # As sph run: refused where it does not fit, and an optional buffer given up where that makes it fit.
-    grid = Grid.for_domain(case.domain.min, case.domain.max, case.fluid.support_radius)
-    notes = backend.fit_memory(host.count, grid, case.domain.boundary != "reflect", Parameters.from_case(case))
+    notes = fit_case(backend, case, host.count)
     solver = Solver(case, backend, state=host)
     record = time_solver(solver, steps=steps, t_end=t_end, progress=progress)
     record["notes"] = notes

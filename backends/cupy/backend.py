@@ -392,7 +392,7 @@ class CupyBackend(Backend):
         extra = self._extra_bytes_per_particle()
         layout = {}
         if params is not None:
-            if not self._pair_list_chosen and expected_neighbours(params) > self.pair_list:
+            if self._list_outgrown(params):
                 extra = 0
             layout = {"per_particle": self.planned_bytes_per_particle(params), "cell_bytes": CELL_INDEX_BYTES}
         check = functools.partial(check_device_memory, count, grid, self.device.free_bytes(), self.dtype,
@@ -420,6 +420,11 @@ class CupyBackend(Backend):
         self._pairs_owner = None
         self._kernel_sets.clear()   # compiled with the list: the next allocate compiles without it
         self._graph_cache.clear()
+
+    def _list_outgrown(self, params: Parameters) -> bool:
+        """Whether ``allocate`` drops the pair list for ``params``: not chosen by the user, and a lattice's
+        neighbours (expected_neighbours) exceed its entries."""
+        return bool(self.pair_list) and not self._pair_list_chosen and expected_neighbours(params) > self.pair_list
 
     def planned_bytes_per_particle(self, params: Parameters) -> int:
         """Device bytes per fluid particle that ``upload`` and ``allocate`` hold for a case of ``params``,
@@ -469,7 +474,7 @@ class CupyBackend(Backend):
         # boundary particles' static table.
         capacity = self._fluid_capacity(count)
         check_index_range(count, grid.cell_count if has_boundary else capacity)
-        if self.pair_list and not self._pair_list_chosen and expected_neighbours(params) > self.pair_list:
+        if self._list_outgrown(params):
             # Every particle's neighbours would overflow the list (h = 2 dp: about 270): the density pass would
             # note them in vain and the forces pass walk the cells anyway. Without it, the memory is saved and,
             # with an evolved density, the density pass walks nothing.
