@@ -404,7 +404,8 @@ class ReferenceBackend(Backend):
         """The dynamic boundary particles b met as fixed fluid neighbours (v_b = 0, mass m, their own rho_b and
         P_b; Crespo et al. 2007): the pressure and viscous terms of ``forces`` for each fluid-boundary pair
         (physics.dynamic_boundary_forces), and d rho_b/dt (physics.dynamic_boundary_rate) into
-        ``workspace.boundary_rate``. The density diffusion acts between fluid particles only."""
+        ``workspace.boundary_rate``, with ``params.boundary_diffusion`` the diffusion's share in it
+        (physics.boundary_density_diffusion). The fluid's own diffusion acts between fluid particles only."""
         xp = self.xp
         R = self.dtype.type(params.support_radius)
         m = params.particle_mass
@@ -425,8 +426,13 @@ class ReferenceBackend(Backend):
         for axis, component in enumerate(physics.dynamic_boundary_forces(pressure_coeff, viscous_coeff, wi, wdx,
                                                                          velocity_i, n)):
             state.acceleration[:, axis] += component
-        workspace.boundary_rate = physics.dynamic_boundary_rate(m, wi, wb, wdx, velocity_i, grad,
-                                                                workspace.boundary_density.shape[0])
+        boundary_count = workspace.boundary_density.shape[0]
+        workspace.boundary_rate = physics.dynamic_boundary_rate(m, wi, wb, wdx, velocity_i, grad, boundary_count)
+        if params.boundary_diffusion:
+            workspace.boundary_rate = workspace.boundary_rate + physics.boundary_density_diffusion(
+                params.delta, params.smoothing_length, math.sqrt(params.stiffness), m, wb, wdx, rho_b, rho_i, wr,
+                grad, boundary_count, params.gravity, self.dtype.type(params.rest_density),
+                self.dtype.type(params.stiffness))
 
     def forces_and_move(self, state: ParticleState, params: Parameters, workspace: Workspace, terrain) -> None:
         """forces, then the time step. The paper's fixed-step Euler: move_particles, then with ``density =

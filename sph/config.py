@@ -298,6 +298,13 @@ class DomainConfig:
         doc="layers of boundary particles behind the walls and under the terrain (boundary = 'particles' or "
             "'dynamic'); default ceil(R / spacing), enough to fill a wall particle's whole support",
     )
+    boundary_diffusion: bool = spec(
+        False,
+        doc="boundary = 'dynamic' only: the density diffusion of fluid.delta also relaxes each boundary "
+            "particle's density towards its fluid neighbours', less the hydrostatic difference between them "
+            "(docs/method.md), so that a wall does not keep the density an impact gave it; false: rho_b follows "
+            "the continuity equation alone (Crespo et al. 2007, as DualSPHysics runs DBC)",
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -771,6 +778,9 @@ def _check_consistency(case: Case) -> None:
     if case.domain.boundary == "dynamic" and f.density != "continuity":
         raise CaseError("'domain.boundary' = 'dynamic' evolves the boundary particles' density by the continuity "
                         "equation, as the fluid's: set fluid.density = 'continuity'")
+    if case.domain.boundary_diffusion and (case.domain.boundary != "dynamic" or not f.delta):
+        raise CaseError("'domain.boundary_diffusion' = true relaxes the dynamic boundary's density by the fluid's "
+                        "density diffusion: it needs domain.boundary = 'dynamic' and fluid.delta > 0")
     if case.domain.layers is not None and case.domain.boundary == "reflect":
         raise CaseError("'domain.layers' counts boundary particle layers: set domain.boundary = 'particles' or "
                         "'dynamic', or remove it")

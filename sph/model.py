@@ -128,6 +128,7 @@ class Parameters:
     delta: float = 0.0          # delta of the density diffusion (unread by "summation")
     diffusion: str = "fourtakas"  # its form: "fourtakas" (less the hydrostatic part) or "molteni"
     dynamic_boundary: bool = False  # domain.boundary = "dynamic": boundary particles with evolved density (DBC)
+    boundary_diffusion: bool = False  # domain.boundary_diffusion: the diffusion relaxes rho_b too (DBC only)
     integrator: str = "euler"   # "euler" (semi-implicit, (7)-(8)) or "verlet" (sph/physics.py verlet_update)
     verlet_every: int = 40      # "verlet": steps k with k % verlet_every == 0 are Euler steps
     adaptive: bool = False      # time.dt = "auto": dt chosen every step (sph/physics.py time_step); then
@@ -152,7 +153,8 @@ class Parameters:
             viscosity_model=f.viscosity_model, alpha=f.alpha if f.alpha is not None else 0.0,
             density=f.density, delta=f.delta if f.delta is not None else 0.0,
             diffusion=f.diffusion if f.diffusion is not None else "fourtakas",
-            dynamic_boundary=case.domain.boundary == "dynamic", integrator=t.integrator,
+            dynamic_boundary=case.domain.boundary == "dynamic", boundary_diffusion=case.domain.boundary_diffusion,
+            integrator=t.integrator,
             verlet_every=t.verlet_every or 40, adaptive=t.adaptive, cfl=t.cfl or 0.2,
             dt_min=(t.dt_min if t.dt_min is not None else 0.01 * dt) if t.adaptive else 0.0,
         )

@@ -208,6 +208,29 @@ def dynamic_boundary_rate(mass: float, wall_i, wall_b, wall_dx, velocity_i, grad
     return scatter_sum(wall_b, term, boundary_count)
 
 
+def boundary_density_diffusion(delta: float, smoothing_length: float, sound_speed: float, mass: float, wall_b,
+                               wall_dx, rho_b, rho_i, wall_r, grad_factor, boundary_count: int, gravity,
+                               rest_density, stiffness):
+    """The density diffusion's share in d rho_b/dt of the dynamic boundary particles (``domain.boundary_diffusion``),
+    (boundary_count,) kg/(m^3 s): each boundary particle b takes :func:`density_diffusion_term` from its fluid
+    neighbours i as a fluid particle takes it from its own, with the hydrostatic part always taken out,
+
+        D_b = sum_i -2 delta h c0 m (rho_i - rho_b - rho^H_ib) r^2 F / ((r^2 + eta^2) rho_i),
+        rho^H_ib = (rho0 / c0^2) g . (x_i - x_b)   (:func:`hydrostatic_density_difference`),
+
+    so that rho_b relaxes towards the density its fluid neighbours extrapolate to the wall at rest: a wall under
+    resting water keeps its hydrostatic density, and a wall that an impact compressed gives the excess back once
+    the water has left it (continuity alone changes rho_b only while fluid moves towards or away from it). The
+    fluid's own rate takes nothing back: the boundary's density is not fluid mass. ``wall_b`` (Q,) the boundary
+    particle of each pair, ``wall_dx`` (Q, 3) = x_i - x_b, ``rho_b``, ``rho_i``, ``wall_r`` and ``grad_factor``
+    (Q,) per pair. Pass ``rest_density`` and ``stiffness`` in the arrays' float type to round as the CUDA kernels
+    do."""
+    hydrostatic = hydrostatic_density_difference(-wall_dx, gravity, rest_density, stiffness)
+    term = density_diffusion_term(delta, smoothing_length, sound_speed, mass, rho_b, rho_i, wall_r, grad_factor,
+                                  hydrostatic)
+    return scatter_sum(wall_b, term, boundary_count)
+
+
 def dynamic_boundary_density(density, rest_density: float):
     """max(rho_b, rho0): a dynamic boundary particle's density is kept at rest density or above, so that the
     wall never pulls fluid towards it (a boundary particle with rho_b < rho0 would have P_b < 0 with the

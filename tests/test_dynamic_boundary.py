@@ -135,3 +135,33 @@ def test_a_small_tank_stays_at_rest_in_its_corners_on_both_backends(cases_dir, m
     _, crept = run_tank(case, NumpyBackend("float64"), unprepared)
     assert (wall_distance(crept.position) - seeded).min() < -2e-4
     assert np.abs(crept.velocity).max() > 5e-3
+
+
+def test_boundary_diffusion_gives_back_a_walls_excess_density_on_both_backends(cases_dir, make_backend):
+    """The small tank at rest from its hydrostatic start, its wall x = 0 then 2 % denser than that start (as an
+    impact leaves it). Continuity alone takes the wall's first layer (x = -dp/2) down to 0.587 of its excess in
+    the 200 steps (0.04 s), the water it pushes away moving past it; with ``domain.boundary_diffusion`` that
+    layer's rate starts at -120 excess per second and it falls to 0.532, the next layer to 0.684 (0.770
+    without), while the water, pressed against the far wall in this closed tank, gets denser itself and so
+    slows the relaxation. The CUDA kernels follow the reference's boundary densities to rounding."""
+    document = corner_tank(cases_dir)
+    document["domain"]["boundary_diffusion"] = True
+    case = case_from_dict(document)
+    start = seed_particles(case)
+    walls = Solver(case, NumpyBackend("float64"), state=start).boundary.position
+    struck = (walls[:, 0] < 0) & (walls[:, 2] < DEPTH)
+    excess = 0.02 * REST
+    pressed = start.replace(boundary_density=start.boundary_density + np.where(struck, excess, 0.0))
+    layers = [struck & (np.abs(walls[:, 0] + (k + 0.5) * SPACING) < 1e-9) for k in (0, 1)]
+
+    def after_200_steps(case, backend):
+        solver, _ = run_tank(case, backend, pressed)
+        rho_b = solver.backend.boundary_density(solver.workspace)
+        return rho_b, [(rho_b - start.boundary_density)[layer].mean() / excess for layer in layers]
+
+    reference, diffused = after_200_steps(case, NumpyBackend("float64"))
+    _, kept = after_200_steps(case_from_dict(corner_tank(cases_dir)), NumpyBackend("float64"))
+    assert diffused[0] < kept[0] - 0.03 and diffused[1] < kept[1] - 0.05
+    assert 0.3 < diffused[0] < 0.7    # the excess is relaxed, not overshot below the water's density
+    kernels, _ = after_200_steps(case, make_backend("float64"))
+    np.testing.assert_allclose(kernels, reference, rtol=1e-11)

@@ -333,6 +333,58 @@ def test_dynamic_boundary_density_rate_is_the_brute_force_sum_and_rho_b_stays_at
         assert solver.host_state().boundary_density.min() >= REST
 
 
+def test_boundary_diffusion_adds_the_brute_force_diffusion_term_to_the_dynamic_boundary_rate():
+    """With ``domain.boundary_diffusion``: d rho_b/dt = sum_i m F v_i . x_ib - 2 delta h c0 m (rho_i - rho_b -
+    rho^H_ib) r^2 F / ((r^2 + eta^2) rho_i), rho^H_ib = (rho0 / c0^2) g . (x_i - x_b), by brute force for uneven
+    fluid and boundary densities; on a state whose densities follow the hydrostatic profile and at rest, the rate
+    is zero (the wall keeps the density of resting water), while Molteni's term without rho^H would not be."""
+    doc = dam_break()
+    doc["domain"]["boundary_diffusion"] = True
+    case = case_from_dict(doc)
+    seeded = seed_particles(case)
+    rng = np.random.default_rng(5)
+    velocity = rng.normal(scale=0.5, size=seeded.velocity.shape)
+    fluid_rho = REST * (1.0 + 0.01 * rng.random(seeded.count))
+    solver = Solver(case, NumpyBackend("float64"), state=seeded.replace(
+        velocity=velocity, density=fluid_rho, pressure=tait_pressure(fluid_rho), boundary_density=None))
+    walls = solver.boundary.position
+    wall_rho = REST * (1.0 + 0.02 * rng.random(len(walls)))
+    solver.backend.set_boundary_density(solver.workspace, wall_rho)
+    run_stages(solver)
+    state = solver.host_state()
+    rho, rho_b = state.density, solver.backend.boundary_density(solver.workspace)
+    np.testing.assert_array_equal(rho_b, wall_rho)
+    i, b, r, dx = wall_pairs(state.position, walls)
+    m, delta = solver.params.particle_mass, solver.params.delta
+    assert delta == 0.1
+    grad = get_kernel("wendland").grad_factor(r, SUPPORT)
+    continuity = m * grad * np.sum(state.velocity[i] * dx, axis=1)
+
+    def diffusion(rho_i, rho_w):
+        hydrostatic = REST / SOUND**2 * (dx @ np.array(G))
+        return (-2.0 * delta * SMOOTHING * SOUND * m * (rho_i - rho_w - hydrostatic) * r * r * grad
+                / ((r * r + ETA2) * rho_i))
+
+    expected = np.bincount(b, weights=continuity + diffusion(rho[i], rho_b[b]), minlength=len(walls))
+    diffusion_only = np.bincount(b, weights=diffusion(rho[i], rho_b[b]), minlength=len(walls))
+    assert np.abs(diffusion_only).max() > 0.1 * np.abs(expected).max()   # the term is not negligible here
+    rate = np.array(solver.workspace.boundary_rate)
+    np.testing.assert_allclose(rate, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+
+    # At rest on the hydrostatic profile rho(z) = rho0 (1 - g_z (z - z0) / c0^2) the diffusion vanishes.
+    profile = lambda z: REST * (1.0 + 9.81 * (0.08 - z) / SOUND**2)   # noqa: E731
+    at_rest = seeded.replace(velocity=np.zeros_like(velocity), density=profile(seeded.position[:, 2]),
+                             pressure=tait_pressure(profile(seeded.position[:, 2])), boundary_density=None)
+    solver = Solver(case, NumpyBackend("float64"), state=at_rest)
+    solver.backend.set_boundary_density(solver.workspace, profile(walls[:, 2]))
+    run_stages(solver)
+    rate = np.array(solver.workspace.boundary_rate)
+    molteni = np.bincount(b, weights=-2.0 * delta * SMOOTHING * SOUND * m * (
+        profile(state.position[i, 2]) - profile(walls[b, 2])) * r * r * grad / ((r * r + ETA2) * profile(
+        state.position[i, 2])), minlength=len(walls))
+    assert np.abs(rate).max() < 1e-9 * np.abs(molteni).max()
+
+
 def brute_force_acceleration(x, v, rho, walls, rho_b, viscosity_model, mu_laminar=0.0):
     """a_i = g + sum_j [-m (P_i/rho_i^2 + P_j/rho_j^2) F x_ij + viscous] + sum_b [-m (P_i/rho_i^2 + P_b/rho_b^2)
     F x_ib + viscous], the viscous term Monaghan's -m Pi_ij F x_ij (Pi_ij = -alpha c0 mu_ij / rho_bar, approaching

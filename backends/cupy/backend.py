@@ -728,6 +728,7 @@ class CupyBackend(Backend):
             "smoothing_length": params.smoothing_length,
             "diffusion": 2.0 * params.delta * params.smoothing_length * math.sqrt(params.stiffness) * params.particle_mass,
             "fourtakas": int(params.diffusion == "fourtakas"),
+            "boundary_diffusion": int(params.boundary_diffusion),
             "gravity": tuple(params.gravity),
             "dt": params.dt,
             "clamp": int(params.clamp_negative_pressure),
@@ -886,8 +887,8 @@ class CupyBackend(Backend):
               step)
             k("choose_step", 1, w.maxima, w.clock, step)
             if params.dynamic_boundary and w.boundary_count:
-                k("boundary_update", w.boundary_count, state.position, state.velocity, w.cell_start, w.grid_box,
-                  w.drift, w.boundary_position, w.boundary_density, w.clock, step)
+                k("boundary_update", w.boundary_count, state.position, state.velocity, state.density, w.cell_start,
+                  w.grid_box, w.drift, w.boundary_position, w.boundary_density, w.clock, step)
             k("advance_particles", state.count, state.position, state.velocity, state.acceleration, state.density,
               w.density_rate, state.previous_velocity if state.previous_velocity is not None else placeholder,
               state.previous_density if state.previous_density is not None else placeholder,

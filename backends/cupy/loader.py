@@ -53,7 +53,7 @@ SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "carry_from_id": ("sph.cu", ("T",), ("T*", "i*", "i", "i", "T*")),
     "boundary_pressure": ("sph.cu", ("T",), ("T*", "T*", "P")),
     "choose_step": ("sph.cu", ("T",), ("i*", "d*", "P")),
-    "boundary_update": ("sph.cu", ("T", "K"), ("T*", "T*", "i*", "T*", "i*", "T*", "T*", "d*", "P")),
+    "boundary_update": ("sph.cu", ("T", "K"), ("T*", "T*", "T*", "i*", "T*", "i*", "T*", "T*", "d*", "P")),
     "advance_particles": ("sph.cu", ("T",), ("T*", "T*", "T*", "T*", "T*", "T*", "T*", "T*", "T*", "d*", "P")),
     "integrate": ("sph.cu", ("T",), ("T*", "T*", "T*", "P")),
     "collide_box": ("sph.cu", ("T",), ("T*", "T*", "P")),
