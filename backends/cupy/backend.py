@@ -661,6 +661,8 @@ class CupyBackend(Backend):
             defines["SPH_DENSITY_CONTINUITY"] = 1
         if params is not None and params.dynamic_boundary:
             defines["SPH_DYNAMIC_BOUNDARY"] = 1
+        if params is not None and params.boundary_diffusion:
+            defines["SPH_BOUNDARY_DIFFUSION"] = 1
         if params is not None and params.adaptive:
             defines["SPH_ADAPTIVE_STEP"] = 1
         return defines
@@ -728,7 +730,6 @@ class CupyBackend(Backend):
             "smoothing_length": params.smoothing_length,
             "diffusion": 2.0 * params.delta * params.smoothing_length * math.sqrt(params.stiffness) * params.particle_mass,
             "fourtakas": int(params.diffusion == "fourtakas"),
-            "boundary_diffusion": int(params.boundary_diffusion),
             "gravity": tuple(params.gravity),
             "dt": params.dt,
             "clamp": int(params.clamp_negative_pressure),

@@ -70,7 +70,6 @@ struct StepParams {
     T smoothing_length;         // h = R / the kernel's support ratio (m): the artificial viscosity's
     T diffusion;                // 2 delta h c0 m (kg m^2 / s) of the density diffusion (SPH_DENSITY_CONTINUITY)
     int fourtakas;              // 1: the diffusion less its hydrostatic part (Fourtakas et al. 2019), 0: Molteni's
-    int boundary_diffusion;     // boundary_update: 1 to add the diffusion's share to d rho_b/dt (always Fourtakas')
     T gravity[3];               // g (m / s^2)
     T dt;                       // s
     int clamp;                  // 1: P = max(0, k (rho - rho0))
@@ -119,6 +118,12 @@ struct StepParams {
 // + sum_b Psi_b F v_i.x_ib and writes rho + dt d rho/dt to density_out. 0 (default): the summation (2).
 #ifndef SPH_DENSITY_CONTINUITY
 #define SPH_DENSITY_CONTINUITY 0
+#endif
+
+// SPH_BOUNDARY_DIFFUSION 1 (domain.boundary_diffusion): boundary_update adds the density diffusion's share to
+// the dynamic boundary's d rho_b/dt; 0 (default): continuity alone, the published DBC, which so pays nothing.
+#ifndef SPH_BOUNDARY_DIFFUSION
+#define SPH_BOUNDARY_DIFFUSION 0
 #endif
 #ifndef SPH_TAIT_WHOLE_GAMMA
 #define SPH_TAIT_WHOLE_GAMMA 0
@@ -781,7 +786,7 @@ __global__ void choose_step(int* SPH_RESTRICT maxima, double* SPH_RESTRICT clock
 }
 
 // The dynamic boundary's density (SPH_DYNAMIC_BOUNDARY): rho_b += dt d rho_b/dt, d rho_b/dt = sum_j m F(r_bj)
-// v_j . (x_j - x_b) over the fluid neighbours j (sph/physics.py dynamic_boundary_rate), with step.boundary_diffusion
+// v_j . (x_j - x_b) over the fluid neighbours j (sph/physics.py dynamic_boundary_rate), with SPH_BOUNDARY_DIFFUSION
 // also the density diffusion's D_bj less its hydrostatic part (boundary_density_diffusion), kept >= rho0
 // (dynamic_boundary_density): forward Euler in both integrators. Before advance_particles moves the fluid.
 template <typename T, int K>
@@ -814,21 +819,24 @@ __global__ void boundary_update(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT
     if (outside2 >= reach * reach) return;
     T rate = T(0);
     const T rho_b = bdensity[b];
-    const int diffuse = step.boundary_diffusion;  // the same for every thread of the launch: no divergence
+#if SPH_BOUNDARY_DIFFUSION
     const T diffusion = step.diffusion;
     const T diffusion_eta2 = T(0.01) * step.smoothing_length * step.smoothing_length;  // DENSITY_DIFFUSION_ETA2
     const T hydrostatic_scale = step.rest_density / step.stiffness;  // rho0 / c0^2
     const T gx = step.gravity[0], gy = step.gravity[1], gz = step.gravity[2];
+#else
+    (void)density;
+#endif
     auto add = [&](int j, T dx, T dy, T dz, T r2) {  // dx = x_b - x_j
         const T grad_factor = kernel_grad_factor<K>(sph_distance(r2), support_radius);
         rate -= mass * grad_factor * (vel[3 * j] * dx + vel[3 * j + 1] * dy + vel[3 * j + 2] * dz);
-        if (diffuse) {
-            // D_bj with rho^H_jb = (rho0 / c0^2) g . (x_j - x_b), as the fluid's pair term with i = b
-            const T rho_j = density[j];
-            const T hydrostatic = hydrostatic_scale * -(gx * dx + gy * dy + gz * dz);
-            rate += sph_div(-diffusion * (rho_j - rho_b - hydrostatic) * r2 * grad_factor,
-                            (r2 + diffusion_eta2) * rho_j);
-        }
+#if SPH_BOUNDARY_DIFFUSION
+        // D_bj with rho^H_jb = (rho0 / c0^2) g . (x_j - x_b), as the fluid's pair term with i = b
+        const T rho_j = density[j];
+        const T hydrostatic = hydrostatic_scale * -(gx * dx + gy * dy + gz * dz);
+        rate += sph_div(-diffusion * (rho_j - rho_b - hydrostatic) * r2 * grad_factor,
+                        (r2 + diffusion_eta2) * rho_j);
+#endif
     };
     for_each_neighbour_pruned<Visit::each>(pos, start, grid, xb, yb, zb, step.radius2, margin, add);
     const T rho = rho_b + T(dt) * rate;
