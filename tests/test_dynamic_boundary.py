@@ -25,7 +25,7 @@ from backends.numpy_ref import NumpyBackend
 from sph import physics
 from sph.config import case_from_dict
 from sph.model import Parameters
-from sph.seeding import near_cells, seed_particles
+from sph.seeding import column_order, near_cells, seed_particles
 from sph.solver import Solver
 
 SPACING = 0.005       # m
@@ -110,6 +110,24 @@ def wall_distance(position) -> np.ndarray:
     """(N,) the distance of each particle to the nearest of the tank's side walls and floor (m)."""
     upper = np.array([WIDTH, WIDTH, np.inf])
     return np.minimum(position, upper - position).min(axis=1)
+
+
+def test_column_order_is_lexsorts_permutation():
+    """resting_depths' sort by lattice site, then height, then index: exactly np.lexsort((height, site)) for
+    heights on a lattice (the fast path: one integer sort) and for arbitrary heights with ties (where the
+    fast path's check sends it to the lexsort)."""
+    rng = np.random.default_rng(0)
+    fast = 0
+    for trial in range(200):
+        n = int(rng.integers(1, 400))
+        site = rng.integers(0, int(rng.integers(1, 30)), n)
+        height = (rng.integers(0, 20, n) * SPACING + 0.003) if trial % 2 else rng.random(n) * 0.2
+        height[rng.random(n) < 0.2] = height[0]
+        expected = np.lexsort((height, site))
+        np.testing.assert_array_equal(column_order(site, height, SPACING), expected)
+        layer = np.floor((height - height.min()) * (4.0 / SPACING)).astype(np.int64)
+        fast += np.array_equal(np.argsort(site * (layer.max() + 1) + layer, kind="stable"), expected)
+    assert fast >= 100   # every lattice trial takes the fast path
 
 
 def test_a_small_tank_stays_at_rest_in_its_corners_on_both_backends(cases_dir, make_backend):
