@@ -418,6 +418,9 @@ def format_case_timing(result: dict) -> str:
               f"{r['particles']:,}; {r['held_bytes'] / 2**20:.1f} MiB held, {r['bytes_per_particle']:.1f} "
               "bytes per particle"),
              format_table([r])]
+    if result.get("setup_seconds"):
+        lines.insert(3, "host set-up: " + ", ".join(f"{name.replace('_', ' ')} {seconds:.3g} s"
+                                                    for name, seconds in result["setup_seconds"].items()))
     return "\n".join(lines)
 
 def plot(records: list[dict], path: Path, title: str = "") -> None:
@@ -641,18 +644,35 @@ def fit_case(backend, case: Case, count: int, boundary=None) -> list[str]:
 
 
 def time_case(backend, case_path: Path, steps: int | None = None, t_end: float | None = None,
-              overrides: dict | None = None, progress=None) -> dict:
+              overrides: dict | None = None, progress=None, setup_progress=None) -> dict:
     """The case file at ``case_path`` (with ``overrides``, as ``sph run --set`` sets them) timed at its own
     steps on ``backend`` (:func:`time_solver`). The result records what was run: the case file, the
-    overrides, the steps or end time asked for, and the record (device, dtype, backend options, figures)."""
+    overrides, the steps or end time asked for, the record (device, dtype, backend options, figures), and
+    the host set-up's wall time by phase (``setup_seconds``: the boundary particles, the seeding, the memory
+    check, the solver's upload and allocation), each also handed to ``setup_progress(phase, seconds)`` as it
+    ends: at 10^8 particles and more the set-up takes minutes (docs/performance.md)."""
     check_span(steps, t_end)
     case_path = Path(case_path)
     case = load_case(case_path, overrides=overrides)
+    setup: dict[str, float] = {}
+
+    def phase(name, started):
+        setup[name] = time.perf_counter() - started
+        if setup_progress is not None:
+            setup_progress(name, setup[name])
+        return time.perf_counter()
+
+    started = time.perf_counter()
     terrain, boundary = terrain_and_boundary(case)
+    started = phase("boundary", started)
     host = seed_particles(case, boundary)
+    started = phase("seeding", started)
     notes = fit_case(backend, case, host.count, boundary)
+    started = phase("memory_check", started)
     solver = Solver(case, backend, state=host, terrain=terrain, boundary=boundary)
+    del host
+    phase("solver", started)
     record = time_solver(solver, steps=steps, t_end=t_end, progress=progress)
     record["notes"] = notes
     return {"case_file": str(case_path), "overrides": dict(overrides or {}), "steps": steps, "t_end": t_end,
-            "records": [record]}
+            "setup_seconds": setup, "records": [record]}

@@ -451,8 +451,9 @@ def test_case_timing_counts_the_boundary_particles(cases_dir):
 
 def test_bench_command_times_a_case_and_records_what_was_run(cases_dir, tmp_path, capsys):
     """`sph bench --case CASE --set KEY=VALUE --steps N --json FILE`: the JSON holds the case file, the
-    overrides (which the run used: the time reached is N times the dt set), the span asked for, and one
-    record with the device, dtype, options and figures; the table prints."""
+    overrides (which the run used: the time reached is N times the dt set), the span asked for, the host
+    set-up's phases, and one record with the device, dtype, options and figures; the table prints, and each
+    set-up phase is reported on stderr as it ends."""
     out = tmp_path / "case.json"
     case_path = cases_dir / "hydrostatic.toml"
     assert main(["bench", "--backend", "numpy", "--dtype", "float32", "--case", str(case_path),
@@ -467,8 +468,12 @@ def test_bench_command_times_a_case_and_records_what_was_run(cases_dir, tmp_path
     assert record["steps"] == 3 and record["simulated_time"] == pytest.approx(3e-4, rel=1e-12)
     assert record["dtype"] == "float32" and record["backend"] == "numpy" and record["options"] == {}
     assert record["device"] == NumpyBackend("float32").device_name()
-    printed = capsys.readouterr().out
+    assert list(result["setup_seconds"]) == ["boundary", "seeding", "memory_check", "solver"]
+    assert all(seconds >= 0.0 for seconds in result["setup_seconds"].values())
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "3 steps to t = 0.0003 s" in printed and "boundary" in printed and "steps/s" in printed
+    assert "host set-up: boundary " in printed and "set-up: seeding " in captured.err   # as each phase ends
 
     assert main(["bench", "--backend", "numpy", "--case", str(case_path), "--t-end", "2.6e-4",
                  "--json", str(out)]) == 0

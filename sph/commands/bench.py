@@ -152,8 +152,11 @@ def _time_case(args, backend) -> int:
             print(f"  step {steps:,}, t = {sim_time:.5g} s, {seconds / steps * 1e3:.4g} ms per step",
                   file=sys.stderr, flush=True)
 
+    def setup_progress(phase, seconds):
+        print(f"  set-up: {phase.replace('_', ' ')} {seconds:.3g} s", file=sys.stderr, flush=True)
+
     result = time_case(backend, args.case, steps=args.steps, t_end=args.t_end,
-                       overrides=parse_overrides(args.overrides), progress=progress)
+                       overrides=parse_overrides(args.overrides), progress=progress, setup_progress=setup_progress)
     print(f"sph bench: {format_case_timing(result)}")
     _write_json(args.json, result)
     return 0
