@@ -300,8 +300,8 @@ class DomainConfig:
     )
     boundary_diffusion: bool = spec(
         False,
-        doc="boundary = 'dynamic' only: the density diffusion of fluid.delta also relaxes each boundary "
-            "particle's density towards its fluid neighbours', less the hydrostatic difference between them "
+        doc="boundary = 'dynamic' and fluid.delta > 0 only: the density diffusion of fluid.delta also relaxes "
+            "each boundary particle's density towards its fluid neighbours', less the hydrostatic difference between them "
             "(docs/method.md), so that a wall does not keep the density an impact gave it; false: rho_b follows "
             "the continuity equation alone (Crespo et al. 2007, as DualSPHysics runs DBC)",
     )
@@ -779,8 +779,10 @@ def _check_consistency(case: Case) -> None:
         raise CaseError("'domain.boundary' = 'dynamic' evolves the boundary particles' density by the continuity "
                         "equation, as the fluid's: set fluid.density = 'continuity'")
     if case.domain.boundary_diffusion and (case.domain.boundary != "dynamic" or not f.delta):
+        found = (f"domain.boundary is '{case.domain.boundary}'" if case.domain.boundary != "dynamic"
+                 else f"fluid.delta is {f.delta}")
         raise CaseError("'domain.boundary_diffusion' = true relaxes the dynamic boundary's density by the fluid's "
-                        "density diffusion: it needs domain.boundary = 'dynamic' and fluid.delta > 0")
+                        f"density diffusion: it needs domain.boundary = 'dynamic' and fluid.delta > 0 ({found})")
     if case.domain.layers is not None and case.domain.boundary == "reflect":
         raise CaseError("'domain.layers' counts boundary particle layers: set domain.boundary = 'particles' or "
                         "'dynamic', or remove it")

@@ -20,6 +20,7 @@ import tomllib
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from backends.numpy_ref import NumpyBackend
 from sph import physics
@@ -157,11 +158,12 @@ def test_a_small_tank_stays_at_rest_in_its_corners_on_both_backends(cases_dir, m
 
 def test_boundary_diffusion_gives_back_a_walls_excess_density_on_both_backends(cases_dir, make_backend):
     """The small tank at rest from its hydrostatic start, its wall x = 0 then 2 % denser than that start (as an
-    impact leaves it). Continuity alone takes the wall's first layer (x = -dp/2) down to 0.587 of its excess in
-    the 200 steps (0.04 s), the water it pushes away moving past it; with ``domain.boundary_diffusion`` that
-    layer's rate starts at -120 excess per second and it falls to 0.532, the next layer to 0.684 (0.770
-    without), while the water, pressed against the far wall in this closed tank, gets denser itself and so
-    slows the relaxation. The CUDA kernels follow the reference's boundary densities to rounding."""
+    impact leaves it). Over the wall's particles with water within R, continuity alone takes the first layer
+    (x = -dp/2) down to 0.450 of its excess in 200 steps (0.04 s), the second to 0.681, the water it pushes
+    away moving past them; with ``domain.boundary_diffusion`` (the first layer's particles across the tank's
+    width start at -120 excess per second) to 0.376 and 0.563, while the water, pressed against the far wall
+    in this closed tank, gets denser itself and so slows the relaxation. The CUDA kernels follow the
+    reference's boundary densities to rounding."""
     document = corner_tank(cases_dir)
     document["domain"]["boundary_diffusion"] = True
     case = case_from_dict(document)
@@ -170,7 +172,10 @@ def test_boundary_diffusion_gives_back_a_walls_excess_density_on_both_backends(c
     struck = (walls[:, 0] < 0) & (walls[:, 2] < DEPTH)
     excess = 0.02 * REST
     pressed = start.replace(boundary_density=start.boundary_density + np.where(struck, excess, 0.0))
-    layers = [struck & (np.abs(walls[:, 0] + (k + 0.5) * SPACING) < 1e-9) for k in (0, 1)]
+    # The wall's first two layers, of the particles with water in reach (R = 4 dp; a third of the layer lies
+    # beyond the tank's width and keeps its excess either way).
+    wet = cKDTree(start.position).query(walls, distance_upper_bound=case.fluid.support_radius)[0] < np.inf
+    layers = [struck & wet & (np.abs(walls[:, 0] + (k + 0.5) * SPACING) < 1e-9) for k in (0, 1)]
 
     def after_200_steps(case, backend):
         solver, _ = run_tank(case, backend, pressed)
@@ -179,7 +184,7 @@ def test_boundary_diffusion_gives_back_a_walls_excess_density_on_both_backends(c
 
     reference, diffused = after_200_steps(case, NumpyBackend("float64"))
     _, kept = after_200_steps(case_from_dict(corner_tank(cases_dir)), NumpyBackend("float64"))
-    assert diffused[0] < kept[0] - 0.03 and diffused[1] < kept[1] - 0.05
-    assert 0.3 < diffused[0] < 0.7    # the excess is relaxed, not overshot below the water's density
+    assert diffused[0] < kept[0] - 0.04 and diffused[1] < kept[1] - 0.06
+    assert diffused[0] > 0.2    # the excess is relaxed, not overshot below the water's density
     kernels, _ = after_200_steps(case, make_backend("float64"))
     np.testing.assert_allclose(kernels, reference, rtol=1e-11)

@@ -682,6 +682,26 @@ def test_compile_defines_select_an_option_only_when_asked(variant, define):
     assert backend._variant(chosen) != backend._variant(plain)
 
 
+def test_boundary_diffusion_is_a_compile_time_choice_of_its_own_program(cases_dir):
+    """domain.boundary_diffusion adds SPH_BOUNDARY_DIFFUSION and nothing else to a dynamic-boundary case's
+    defines, and keys a program of its own: one backend running the case with and then without it (or the
+    other way round) must not reuse the other's compiled kernels."""
+    from backends.cupy import CupyBackend
+    from sph.config import load_case
+    from sph.model import Parameters
+
+    class NoDevice:
+        xp = np
+
+    backend = CupyBackend("float32", device=NoDevice())
+    path = cases_dir / "dam_break_obstacle.toml"
+    on = Parameters.from_case(load_case(path, overrides={"domain.boundary_diffusion": True}))
+    off = Parameters.from_case(load_case(path, overrides={"domain.boundary_diffusion": False}))
+    assert backend.compile_defines(on) == {**backend.compile_defines(off), "SPH_BOUNDARY_DIFFUSION": 1}
+    assert backend._variant(on) != backend._variant(off)
+    assert len(backend._variant(off)) == len(backend._kernel_key)
+
+
 @pytest.mark.parametrize("dtype, boundary, diffusion", [
     ("float32", "reflect", "fourtakas"), ("float64", "reflect", "fourtakas"), ("float32", "particles", "fourtakas"),
     ("float64", "particles", "fourtakas"), ("float64", "particles", "molteni")])

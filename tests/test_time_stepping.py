@@ -337,7 +337,8 @@ def test_boundary_diffusion_adds_the_brute_force_diffusion_term_to_the_dynamic_b
     """With ``domain.boundary_diffusion``: d rho_b/dt = sum_i m F v_i . x_ib - 2 delta h c0 m (rho_i - rho_b -
     rho^H_ib) r^2 F / ((r^2 + eta^2) rho_i), rho^H_ib = (rho0 / c0^2) g . (x_i - x_b), by brute force for uneven
     fluid and boundary densities; on a state whose densities follow the hydrostatic profile and at rest, the rate
-    is zero (the wall keeps the density of resting water), while Molteni's term without rho^H would not be."""
+    is zero (the wall keeps the density of resting water), while Molteni's term without rho^H would not be.
+    The fluid's own density rate and acceleration are unchanged by the option."""
     doc = dam_break()
     doc["domain"]["boundary_diffusion"] = True
     case = case_from_dict(doc)
@@ -370,6 +371,18 @@ def test_boundary_diffusion_adds_the_brute_force_diffusion_term_to_the_dynamic_b
     assert np.abs(diffusion_only).max() > 0.1 * np.abs(expected).max()   # the term is not negligible here
     rate = np.array(solver.workspace.boundary_rate)
     np.testing.assert_allclose(rate, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+
+    # One-way: the fluid's own rate and forces are those of the same state without the option.
+    doc["domain"]["boundary_diffusion"] = False
+    without = Solver(case_from_dict(doc), NumpyBackend("float64"), state=seeded.replace(
+        velocity=velocity, density=fluid_rho, pressure=tait_pressure(fluid_rho), boundary_density=None))
+    without.backend.set_boundary_density(without.workspace, wall_rho)
+    run_stages(without)
+    np.testing.assert_array_equal(without.workspace.density_rate, solver.workspace.density_rate)
+    np.testing.assert_array_equal(without.state.acceleration, solver.state.acceleration)
+    np.testing.assert_allclose(without.workspace.boundary_rate,
+                               np.bincount(b, weights=continuity, minlength=len(walls)), rtol=1e-12,
+                               atol=1e-12 * np.abs(expected).max())
 
     # At rest on the hydrostatic profile rho(z) = rho0 (1 - g_z (z - z0) / c0^2) the diffusion vanishes.
     profile = lambda z: REST * (1.0 + 9.81 * (0.08 - z) / SOUND**2)   # noqa: E731
@@ -588,6 +601,11 @@ def test_run_stopped_and_resumed_with_the_adaptive_step_equals_the_straight_run(
     ({"domain": {"layers": 0}}, r"'domain\.layers' must be an integer > 0"),
     ({"time": {"cfl": 0.0}}, r"'time\.cfl' must be a finite number > 0"),
     ({"time": {"dt_min": -1.0}}, r"'time\.dt_min' must be a finite number > 0"),
+    ({"domain": {"boundary": "particles", "boundary_diffusion": True}},
+     r"'domain\.boundary_diffusion'.*needs domain\.boundary = 'dynamic'.*\(domain\.boundary is 'particles'\)"),
+    ({"domain": {"boundary_diffusion": True}, "fluid": {"delta": 0.0}},
+     r"'domain\.boundary_diffusion'.*fluid\.delta > 0 \(fluid\.delta is 0\.0\)"),
+    ({"domain": {"boundary_diffusion": "yes"}}, r"'domain\.boundary_diffusion'"),
 ])
 def test_bad_combinations_of_the_keys_get_one_message(change, message):
     doc = dam_break(layers=2)

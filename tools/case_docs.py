@@ -36,6 +36,7 @@ Across keys:
   frames land on multiples of `output.interval` and the run on `time.end` exactly; `time.cfl` and
   `time.dt_min` belong to this mode only, `time.verlet_every` to `time.integrator = "verlet"` only;
 - `domain.boundary = "dynamic"` needs `fluid.density = "continuity"`; `domain.layers` needs boundary particles;
+  `domain.boundary_diffusion = true` needs `domain.boundary = "dynamic"` and `fluid.delta` > 0;
 - with a terrain, no body may start under its surface;
 - a fixed `time.dt` must not exceed the stability limits below unless `time.ignore_stability_limits = true`:
   with h_s = support_radius / r (r = 2 for `wendland`, `cubic_spline` and `muller`, 3 for `gaussian`),

@@ -334,7 +334,7 @@ class CupyBackend(Backend):
         self._graph_cache: dict[tuple, list[_GraphEntry]] = {}
         self._recording: _CaptureRecord | None = None
         self._terrains: dict[int, tuple[Any, dict]] = {}
-        self._kernel_key = (0, "linear", None, "laminar", "summation", False, False)  # the last allocate's _variant
+        self._kernel_key = (0, "linear", None, "laminar", "summation", False, False, False)  # the last allocate's _variant
         # (workspace, position buffer) of the last density pass, until a stage moves the rows or positions:
         # then forces may read that pass's pair list.
         self._pairs_owner: tuple | None = None
@@ -680,10 +680,12 @@ class CupyBackend(Backend):
 
     @staticmethod
     def _variant(params: Parameters) -> tuple:
-        """(kernel id, eos, gamma, viscosity model, density method, dynamic boundary, adaptive step): what a
-        compiled program depends on among the parameters."""
+        """(kernel id, eos, gamma, viscosity model, density method, dynamic boundary, adaptive step, boundary
+        diffusion): what a compiled program depends on among the parameters (each of compile_defines' choices),
+        the key of the backend's compiled programs."""
         return (loader.KERNEL_IDS[params.kernel], params.eos, params.gamma if params.eos == "tait" else None,
-                params.viscosity_model, params.density, params.dynamic_boundary, params.adaptive)
+                params.viscosity_model, params.density, params.dynamic_boundary, params.adaptive,
+                params.boundary_diffusion)
 
     def observe_launches(self, observer) -> None:
         """Call ``observer(kernel_name)`` right after every kernel launch (None: stop). sph bench uses it to

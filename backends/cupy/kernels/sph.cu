@@ -26,8 +26,9 @@
 //   The clocked step (adaptive dt, Verlet, dynamic boundaries; sph.model.Clock): forces, then
 //   choose_step      dt from the forces pass's maxima (SPH_ADAPTIVE_STEP; sph/physics.py time_step,
 //                    step_toward) or the fixed one, into the device clock, with no host round trip
-//   boundary_update  the dynamic boundary's rho_b += dt sum_j m v_j . (x_j - x_b) F, kept >= rho0
-//                    (SPH_DYNAMIC_BOUNDARY; boundary_pressure gives P_b = EOS(rho_b) before the forces)
+//   boundary_update  the dynamic boundary's rho_b += dt sum_j m v_j . (x_j - x_b) F (+ the density diffusion's
+//                    D_bj with SPH_BOUNDARY_DIFFUSION), kept >= rho0 (SPH_DYNAMIC_BOUNDARY; boundary_pressure
+//                    gives P_b = EOS(rho_b) before the forces)
 //   advance_particles semi-implicit Euler or Verlet of x, v (and an evolved rho) by the clock's dt, then the
 //                    terrain and the walls, in place
 //
