@@ -129,7 +129,7 @@ def resting_depths(position, velocity, spacing: float, up, boundary_position):
     across = np.linalg.svd(up[None, :])[2][1:]            # two unit vectors normal to up
     x = position if len(resting) == len(position) else position[resting]
     height = x @ up
-    site = np.floor(x @ across.T / spacing + 0.5).astype(np.int64)
+    site = np.floor(along(x, across) / spacing + 0.5).astype(np.int64)
     site -= site.min(axis=0)
     site = site[:, 0] * (int(site[:, 1].max()) + 1) + site[:, 1]    # one number per lattice site
     order = column_order(site, height, spacing)
@@ -145,6 +145,17 @@ def resting_depths(position, velocity, spacing: float, up, boundary_position):
     depth_sorted = np.where(supported[run], top[run] - height + 0.5 * spacing, np.nan)
     depth[resting[order]] = depth_sorted
     return depth
+
+
+def along(x, axes) -> np.ndarray:
+    """(N, A) x @ axes.T, the coordinates of the points ``x`` (N, 3) along the unit vectors ``axes`` (A, 3);
+    for axes that are coordinate axes (one entry +-1, the others 0: gravity along an axis) the columns of x
+    themselves, signed, which is the product's exact value at a fraction of its cost."""
+    axes = np.asarray(axes, dtype=np.float64)
+    picked = np.argmax(np.abs(axes), axis=1)
+    if np.all(np.count_nonzero(axes, axis=1) == 1) and np.all(np.abs(axes[np.arange(len(axes)), picked]) == 1.0):
+        return np.stack([x[:, a] * axes[k, a] for k, a in enumerate(picked)], axis=1)
+    return x @ axes.T
 
 
 def column_order(site, height, spacing: float) -> np.ndarray:
@@ -233,22 +244,21 @@ def hydrostatic_start(state: ParticleState, params: Parameters, spacing: float, 
         return state.replace(boundary_density=boundary_density)
     R = params.support_radius
     depth = resting_depths(state.position, state.velocity, spacing, -gravity / g, boundary_position)
-    resting = np.isfinite(depth)
-    pressure = rho0 * g * np.where(resting, depth, 0.0)            # P_f, Pa (0 where not resting: unused)
-    density = np.asarray(physics.density_at_pressure(pressure, rho0, params.stiffness, params.eos, params.gamma))
-    # Only the resting fluid next to the boundary contributes: the tree holds those particles alone (a thin
-    # shell of a large tank's water).
-    fluid = np.flatnonzero(resting)
+    # Only the resting fluid next to the boundary contributes: its pressure and density are computed, and the
+    # tree holds those particles, alone (a thin shell of a large tank's water).
+    fluid = np.flatnonzero(np.isfinite(depth))
     fluid = fluid[near_cells(state.position[fluid], boundary_position, R)]
     if len(fluid):
         kernel = get_kernel(params.kernel)
         position = state.position[fluid]
         fluid_tree = cKDTree(position)
+        pressure = rho0 * g * depth[fluid]                            # P_f, Pa
+        fluid_density = np.asarray(physics.density_at_pressure(pressure, rho0, params.stiffness, params.eos,
+                                                               params.gamma))
         # P_f + rho_f g . (x_b - x_f) = (P_f - rho_f g . x_f) + rho_f (g . x_b): the sum over f splits into
         # sum W (P_f - rho_f g . x_f) and (g . x_b) sum W rho_f, so the pairs gather two numbers per fluid
         # particle instead of its position.
-        fluid_density = density[fluid]
-        fluid_offset = pressure[fluid] - fluid_density * (position @ gravity)
+        fluid_offset = pressure - fluid_density * (position @ gravity)
         weight = np.zeros(len(boundary_position))
         weighted_pressure = np.zeros(len(boundary_position))
         # Most of a tank's boundary is far from its water: the pairs are gathered for the boundary particles
