@@ -123,15 +123,20 @@ def resting_depths(position, velocity, spacing: float, up, boundary_position):
 
     up = np.asarray(up, dtype=np.float64)
     depth = np.full(len(position), np.nan)
-    resting = np.flatnonzero(~np.any(velocity != 0.0, axis=1))
+    # Column by column throughout: NumPy's reductions and comparisons along axis 1 of an (N, 3) array are
+    # several times slower than on its columns.
+    still = (velocity[:, 0] == 0.0) & (velocity[:, 1] == 0.0) & (velocity[:, 2] == 0.0)
+    resting = np.flatnonzero(still)
     if len(resting) == 0 or len(boundary_position) == 0:
         return depth
     across = np.linalg.svd(up[None, :])[2][1:]            # two unit vectors normal to up
     x = position if len(resting) == len(position) else position[resting]
-    height = x @ up
-    site = np.floor(along(x, across) / spacing + 0.5).astype(np.int64)
-    site -= site.min(axis=0)
-    site = site[:, 0] * (int(site[:, 1].max()) + 1) + site[:, 1]    # one number per lattice site
+    height = along(x, up[None, :])[:, 0]
+    site_a, site_b = (np.floor(along(x, axis[None, :])[:, 0] / spacing + 0.5).astype(np.int64) for axis in across)
+    site_a -= site_a.min()
+    site_b -= site_b.min()
+    site = site_a * (int(site_b.max()) + 1) + site_b    # one number per lattice site
+    del site_a, site_b
     order = column_order(site, height, spacing)
     site, height = site[order], height[order]
     new_run = np.ones(len(order), dtype=bool)
@@ -140,8 +145,17 @@ def resting_depths(position, velocity, spacing: float, up, boundary_position):
     first = np.flatnonzero(new_run)
     top = np.maximum.reduceat(height, first)
     under = x[order[first]] - spacing * up
-    nearest, _ = cKDTree(boundary_position).query(under, distance_upper_bound=SUPPORT_REACH * spacing)
-    supported = np.isfinite(nearest)
+    # Only the boundary particles within reach of the runs' box can support one: the tree holds those.
+    reach = SUPPORT_REACH * spacing
+    boundary_position = np.asarray(boundary_position, dtype=np.float64)
+    inside = np.ones(len(boundary_position), dtype=bool)
+    for a in range(3):
+        inside &= (boundary_position[:, a] >= under[:, a].min() - reach) & (
+            boundary_position[:, a] <= under[:, a].max() + reach)
+    supported = np.zeros(len(first), dtype=bool)
+    if inside.any():
+        nearest, _ = cKDTree(boundary_position[inside]).query(under, distance_upper_bound=reach)
+        supported = np.isfinite(nearest)
     depth_sorted = np.where(supported[run], top[run] - height + 0.5 * spacing, np.nan)
     depth[resting[order]] = depth_sorted
     return depth
