@@ -302,6 +302,19 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
 #define FORCE_ARGS pos, vel, density, pressure, start, grid_box, bpos, bpsi, bstart, bdensity, bpressure, pairs, \
     pair_count, drift
 
+// The density diffusion's share D_ij of particle i's d rho_i/dt from neighbour j at squared distance r2
+// (sph/physics.py density_diffusion_term, in its operation order): -2 delta h c0 m (rho_j - rho_i - rho^H_ji)
+// r^2 F / ((r^2 + eta^2) rho_j), with `diffusion` = 2 delta h c0 m, `eta2` = eta^2 and dx = x_i - x_j, of
+// which rho^H_ji = hydrostatic_scale (-g . dx) (hydrostatic_density_difference; hydrostatic_scale rho0 / c0^2,
+// or 0 for Molteni's term as it is). For a fluid pair (forces) and for a dynamic boundary particle i = b
+// (boundary_update).
+template <typename T>
+SPH_INLINE T diffusion_pair_term(T diffusion, T eta2, T hydrostatic_scale, const T gravity[3], T rho_i, T rho_j,
+                                 T dx, T dy, T dz, T r2, T grad_factor) {
+    const T hydrostatic = hydrostatic_scale * -(gravity[0] * dx + gravity[1] * dy + gravity[2] * dz);
+    return sph_div(-diffusion * (rho_j - rho_i - hydrostatic) * r2 * grad_factor, (r2 + eta2) * rho_j);
+}
+
 // a = the acceleration (6) of particle row i, gravity included; *density_rate its d rho_i/dt
 // (SPH_DENSITY_CONTINUITY); *approach max_j |h v_ij . x_ij / (r^2 + 0.01 h^2)| over its fluid and boundary
 // neighbours (SPH_ADAPTIVE_STEP; sph/physics.py max_approach_rate).
@@ -340,7 +353,7 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
     // rho0 / c0^2 of the hydrostatic density difference rho^H_ji = (rho0 / c0^2) g . x_ji
     // (sph/physics.py hydrostatic_density_difference), which the diffusion leaves alone (Fourtakas et al. 2019)
     const T hydrostatic_scale = step.fourtakas ? step.rest_density / step.stiffness : T(0);
-    const T gx = step.gravity[0], gy = step.gravity[1], gz = step.gravity[2];
+    const T gravity[3] = {step.gravity[0], step.gravity[1], step.gravity[2]};
 #endif
     // The branch on `monaghan` is the same for every thread of the launch: no divergence.
     auto add = [&](int j, T dx, T dy, T dz, T r2) {
@@ -361,9 +374,8 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
 #if SPH_DENSITY_CONTINUITY
                            // m v_ij . grad_i W_ij, then D_ij (physics.density_diffusion_term)
                            rate += minus_mass * grad_factor * ((vxj - vxi) * dx + (vyj - vyi) * dy + (vzj - vzi) * dz);
-                           const T hydrostatic = hydrostatic_scale * -(gx * dx + gy * dy + gz * dz);
-                           rate += sph_div(-diffusion * (rho_j - rho_i - hydrostatic) * r2 * grad_factor,
-                                           (r2 + diffusion_eta2) * rho_j);
+                           rate += diffusion_pair_term(diffusion, diffusion_eta2, hydrostatic_scale, gravity, rho_i,
+                                                       rho_j, dx, dy, dz, r2, grad_factor);
 #endif
 #if SPH_FAST_MATH
                            // One approximate division per pair: 1 / rho_j, or 1 / (rho_i rho_j).
@@ -823,8 +835,8 @@ __global__ void boundary_update(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT
 #if SPH_BOUNDARY_DIFFUSION
     const T diffusion = step.diffusion;
     const T diffusion_eta2 = T(0.01) * step.smoothing_length * step.smoothing_length;  // DENSITY_DIFFUSION_ETA2
-    const T hydrostatic_scale = step.rest_density / step.stiffness;  // rho0 / c0^2
-    const T gx = step.gravity[0], gy = step.gravity[1], gz = step.gravity[2];
+    const T hydrostatic_scale = step.rest_density / step.stiffness;  // rho0 / c0^2, always (physics.py)
+    const T gravity[3] = {step.gravity[0], step.gravity[1], step.gravity[2]};
 #else
     (void)density;
 #endif
@@ -832,11 +844,8 @@ __global__ void boundary_update(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT
         const T grad_factor = kernel_grad_factor<K>(sph_distance(r2), support_radius);
         rate -= mass * grad_factor * (vel[3 * j] * dx + vel[3 * j + 1] * dy + vel[3 * j + 2] * dz);
 #if SPH_BOUNDARY_DIFFUSION
-        // D_bj with rho^H_jb = (rho0 / c0^2) g . (x_j - x_b), as the fluid's pair term with i = b
-        const T rho_j = density[j];
-        const T hydrostatic = hydrostatic_scale * -(gx * dx + gy * dy + gz * dz);
-        rate += sph_div(-diffusion * (rho_j - rho_b - hydrostatic) * r2 * grad_factor,
-                        (r2 + diffusion_eta2) * rho_j);
+        rate += diffusion_pair_term(diffusion, diffusion_eta2, hydrostatic_scale, gravity, rho_b, density[j], dx, dy,
+                                    dz, r2, grad_factor);
 #endif
     };
     for_each_neighbour_pruned<Visit::each>(pos, start, grid, xb, yb, zb, step.radius2, margin, add);
