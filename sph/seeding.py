@@ -131,8 +131,8 @@ def resting_depths(position, velocity, spacing: float, up, boundary_position):
         return depth
     across = np.linalg.svd(up[None, :])[2][1:]            # two unit vectors normal to up
     x = position if len(resting) == len(position) else position[resting]
-    height = along(x, up[None, :])[:, 0]
-    site_a, site_b = (np.floor(along(x, axis[None, :])[:, 0] / spacing + 0.5).astype(np.int64) for axis in across)
+    height = along(x, up)
+    site_a, site_b = (np.floor(along(x, axis) / spacing + 0.5).astype(np.int64) for axis in across)
     site_a -= site_a.min()
     site_b -= site_b.min()
     site = site_a * (int(site_b.max()) + 1) + site_b    # one number per lattice site
@@ -161,15 +161,15 @@ def resting_depths(position, velocity, spacing: float, up, boundary_position):
     return depth
 
 
-def along(x, axes) -> np.ndarray:
-    """(N, A) x @ axes.T, the coordinates of the points ``x`` (N, 3) along the unit vectors ``axes`` (A, 3);
-    for axes that are coordinate axes (one entry +-1, the others 0: gravity along an axis) the columns of x
-    themselves, signed, which is the product's exact value at a fraction of its cost."""
-    axes = np.asarray(axes, dtype=np.float64)
-    picked = np.argmax(np.abs(axes), axis=1)
-    if np.all(np.count_nonzero(axes, axis=1) == 1) and np.all(np.abs(axes[np.arange(len(axes)), picked]) == 1.0):
-        return np.stack([x[:, a] * axes[k, a] for k, a in enumerate(picked)], axis=1)
-    return x @ axes.T
+def along(x, axis) -> np.ndarray:
+    """(N,) x @ axis, the coordinates of the points ``x`` (N, 3) along the unit vector ``axis`` (3,); for a
+    coordinate axis (one entry +-1, the others 0: gravity along an axis) the column of x itself, signed, which
+    is the product's exact value at a fraction of its cost."""
+    axis = np.asarray(axis, dtype=np.float64)
+    if np.count_nonzero(axis) == 1 and np.abs(axis).max() == 1.0:
+        a = int(np.argmax(np.abs(axis)))
+        return x[:, a] * axis[a]
+    return x @ axis
 
 
 def column_order(site, height, spacing: float) -> np.ndarray:
