@@ -81,8 +81,8 @@ class Workspace:
                  (n,) with ``continuity``, which forces_move writes the integrated density into and the
                  reorder passes it through by id ((1,) placeholder otherwise)
     continuity:  fluid.density = "continuity": the density is evolved, so it follows the reorder
-    carried:     names of the state's arrays that follow the reorder by id (sph.cu carry_by_id): the evolved
-                 density, Verlet's previous velocity and density
+    carried:     names of the state's arrays that follow the reorder to the rows it noted (sph.cu carry_moved):
+                 the evolved density, Verlet's previous velocity and density
     carry:       (N x widest carried row,) scratch of that carrying ((1,) placeholder without any)
     clock:       (8,) float64, the device clock of the clocked step (sph.cu SPH_CLOCK_*; sph.model.Clock)
     maxima:      (2 SPH_MAXIMA_WORDS,) int32, the adaptive step's maxima of the forces pass (sph.cu note_max)
@@ -799,16 +799,17 @@ class CupyBackend(Backend):
             self._exclusive_scan(k, table, table, w.tile_sums, w.table_used)
             k("scatter_to_cells", n, x, n, g, table, w.slots)
             k("reorder_by_cell", n, w.slots, table, n, g, x, v, state.id, w.spare_position, w.spare_velocity,
-              w.spare_id)
+              w.spare_id, int(bool(w.carried)))
             self._swap_moved(state, w)
             state.id, w.spare_id = w.spare_id, state.id
             # The carried arrays (the evolved density, Verlet's previous values) follow their particles into
-            # their new rows: by the old ids (now the spare ones) into the scratch, back by the new ids.
+            # their new rows, which the reorder noted in the old ids' buffer (now the spare one): into the
+            # scratch in the new order, then back.
             for name in w.carried:
                 rows = getattr(state, name)
                 width = 3 if rows.ndim == 2 else 1
-                k("carry_by_id", n, rows, w.spare_id, n, width, w.carry)
-                k("carry_from_id", n, w.carry, state.id, n, width, rows)
+                k("carry_moved", n, rows, w.spare_id, n, width, w.carry)
+                k("copy_values", n * width, w.carry, n * width, rows)
 
     @staticmethod
     def _exclusive_scan(k: KernelSet, count, start, tile_sums, used) -> None:

@@ -150,12 +150,14 @@ __global__ void scatter_to_cells(const T* SPH_RESTRICT pos, int n, const T* SPH_
 }
 
 // Each particle's final slot d = start[c] + (particles of its cell with a smaller row): pos/vel/id gathered
-// into pos_out/vel_out/id_out in that order.
+// into pos_out/vel_out/id_out in that order. With note_moves, row i's entry of `id` is overwritten by its
+// new row d once read (each row is read by one thread only): the map the carried arrays follow (sph.cu
+// carry_moved), in place of the ids the reorder no longer needs.
 template <typename T>
 __global__ void reorder_by_cell(const int* SPH_RESTRICT slots, const int* SPH_RESTRICT start, int n,
                                 const T* SPH_RESTRICT grid_box, const T* SPH_RESTRICT pos,
-                                const T* SPH_RESTRICT vel, const int* SPH_RESTRICT id, T* SPH_RESTRICT pos_out,
-                                T* SPH_RESTRICT vel_out, int* SPH_RESTRICT id_out) {
+                                const T* SPH_RESTRICT vel, int* SPH_RESTRICT id, T* SPH_RESTRICT pos_out,
+                                T* SPH_RESTRICT vel_out, int* SPH_RESTRICT id_out, int note_moves) {
     const long long s = SPH_THREAD_INDEX;
     if (s >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);
@@ -174,6 +176,7 @@ __global__ void reorder_by_cell(const int* SPH_RESTRICT slots, const int* SPH_RE
     vel_out[3 * d + 1] = vel[3 * i + 1];
     vel_out[3 * d + 2] = vel[3 * i + 2];
     id_out[d] = id[i];
+    if (note_moves) id[i] = d;
 }
 
 // Neighbours of each particle (itself included) within `radius2`: their count, and up to `capacity` of

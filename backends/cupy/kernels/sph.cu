@@ -701,22 +701,23 @@ __global__ void SPH_FORCES_BOUNDS forces_move(FORCE_PARAMS(T), T* SPH_RESTRICT a
 }
 
 // Arrays that the step carries (the evolved density, Verlet's previous velocity and density) follow the
-// reorder of build_grid (which gathers position, velocity and id) through the particles' ids, a permutation of
-// 0..n-1: carry_by_id with the ids before it, carry_from_id with the ids after. `width` values per row.
+// reorder of build_grid (which gathers position, velocity and id) to the rows it noted (neighbours.cu
+// reorder_by_cell, note_moves): carry_moved writes row i's `width` values to row moved[i] of a scratch, and
+// copy_values brings them back. The rows move only a few places in the sorted order, so both passes are
+// close to coalesced (an earlier scatter and gather through the particles' ids touched memory at random).
 template <typename T>
-__global__ void carry_by_id(const T* SPH_RESTRICT rows, const int* SPH_RESTRICT id, int n, int width,
-                            T* SPH_RESTRICT by_id) {
+__global__ void carry_moved(const T* SPH_RESTRICT rows, const int* SPH_RESTRICT moved, int n, int width,
+                            T* SPH_RESTRICT out) {
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
-    for (int c = 0; c < width; ++c) by_id[static_cast<long long>(id[i]) * width + c] = rows[i * width + c];
+    const long long d = moved[i];
+    for (int c = 0; c < width; ++c) out[d * width + c] = rows[i * width + c];
 }
 
 template <typename T>
-__global__ void carry_from_id(const T* SPH_RESTRICT by_id, const int* SPH_RESTRICT id, int n, int width,
-                              T* SPH_RESTRICT rows) {
-    const long long i = SPH_THREAD_INDEX;
-    if (i >= n) return;
-    for (int c = 0; c < width; ++c) rows[i * width + c] = by_id[static_cast<long long>(id[i]) * width + c];
+__global__ void copy_values(const T* SPH_RESTRICT from, int count, T* SPH_RESTRICT to) {
+    const long long k = SPH_THREAD_INDEX;
+    if (k < count) to[k] = from[k];
 }
 
 // ---- The clocked step.
