@@ -627,17 +627,23 @@ def fast_cloud(speed: float, seed: int = 41):
     return grid, params, ParticleState.at_rest(position, velocity, 1000.0)
 
 
+@pytest.mark.parametrize("integrator", ["euler", "verlet"])
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_kept_table_finds_every_neighbour_after_the_particles_moved(make_backend, dtype):
+def test_kept_table_finds_every_neighbour_after_the_particles_moved(make_backend, dtype, integrator):
     """rebuild_every = 3: the table built at the first step serves two more, its walks reaching as far as
-    forces_move measured the particles to have moved. After each kept step every particle's neighbours
-    (within R, itself included) are exactly a KD-tree's at the current positions; the particles moved by a
-    fifth of R per step, so the same walk without the margin misses some (shown), and the third step builds
-    the table again."""
+    the moving stage measured the particles to have moved (forces_move, or with Verlet the clocked step's
+    advance_particles). After each kept step every particle's neighbours (within R, itself included) are
+    exactly a KD-tree's at the current positions; the particles moved by a fifth of R per step, so the same
+    walk without the margin misses some (shown), and the third step builds the table again."""
+    from sph.solver import with_carried_arrays
+
     grid, params, host = fast_cloud(speed=6.0)
+    params = dataclasses.replace(params, integrator=integrator)
+    assert params.clocked == (integrator == "verlet")
     backend = make_backend(dtype, rebuild_every=3)
-    state = backend.upload(host)
+    state = backend.upload(with_carried_arrays(host, params, None))
     workspace = backend.allocate(state.count, grid, params)
+    backend.start_clock(workspace, 0.0, 0)
     R = params.support_radius
 
     def neighbour_sets():
@@ -701,6 +707,44 @@ def test_kept_table_steps_within_rounding_of_a_table_built_every_step(make_backe
         scale = np.max(np.abs(getattr(every_step, name)))
         np.testing.assert_allclose(getattr(kept, name), getattr(every_step, name), rtol=0, atol=1e-10 * scale,
                                    err_msg=name)
+    assert not np.array_equal(kept.density, every_step.density)  # another order of the sums, not the same run
+
+
+@pytest.mark.parametrize("rebuild_every", [2, 4])
+def test_kept_table_in_the_clocked_step_within_rounding_of_a_table_built_every_step(make_backend, cases_dir,
+                                                                                     rebuild_every):
+    """The WCSPH dam break (the clocked step: adaptive dt, Verlet, evolved density, dynamic boundary), stirred,
+    in float64 for 9 steps: advance_particles notes how far the particles moved, as forces_move does, so the
+    forces pass and the boundary's update walk a kept table to R + D and find the same neighbours. The state,
+    the boundary's density and the clock agree to rounding with a table built every step; graph replay equals
+    direct steps bit for bit."""
+    case = small_case(cases_dir, "dam_break_wcsph.toml")
+    host = stirred(case, seed=44)
+    finals = []
+    for options in ({"rebuild_every": 1}, {"rebuild_every": rebuild_every},
+                    {"rebuild_every": rebuild_every, "graphs": False}):
+        backend = make_backend("float64", **options)
+        solver = Solver(case, backend, state=host)
+        solver.refresh_fields()
+        for piece in (3, 1, 5):  # runs that start graphs in every phase, and direct steps between
+            solver.advance(piece)
+        assert backend.search_settings(solver.workspace) == {"table_schedule": rebuild_every if len(finals) else 1}
+        assert not backend.search_overrun(solver.workspace)
+        finals.append((by_id(backend, solver.state), backend.boundary_density(solver.workspace),
+                       backend.clock(solver.workspace)))
+    (every_step, walls_every, clock_every), (kept, walls_kept, clock_kept), (direct, walls_direct, clock_direct) = finals
+    assert_bit_for_bit(kept, direct)
+    np.testing.assert_array_equal(walls_kept, walls_direct)
+    assert clock_kept == clock_direct
+    assert clock_kept.step == clock_every.step == 9
+    assert clock_kept.time == pytest.approx(clock_every.time, rel=1e-12)
+    for name in ("position", "velocity", "previous_velocity"):
+        np.testing.assert_allclose(getattr(kept, name), getattr(every_step, name), rtol=0, atol=1e-11, err_msg=name)
+    for name in ("density", "previous_density", "pressure", "acceleration"):
+        scale = np.max(np.abs(getattr(every_step, name)))
+        np.testing.assert_allclose(getattr(kept, name), getattr(every_step, name), rtol=0, atol=1e-10 * scale,
+                                   err_msg=name)
+    np.testing.assert_allclose(walls_kept, walls_every, rtol=1e-12)
     assert not np.array_equal(kept.density, every_step.density)  # another order of the sums, not the same run
 
 

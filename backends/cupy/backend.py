@@ -712,7 +712,8 @@ class CupyBackend(Backend):
         """The StepParams<T> argument of the SPH kernels (sph.cu): every field by name, in the state's float
         type (``loader.step_params_dtype``). ``w`` the workspace (None for the stages that move particles in
         place, which read no grid), ``terrain`` one that upload_terrain returned (None: none; its fields then
-        hold placeholders the kernels never read), ``note_group`` forces_move's drift group (-1: none)."""
+        hold placeholders the kernels never read), ``note_group`` the drift group of the stage that moves the
+        particles (forces_move, advance_particles; -1: none)."""
         grid = w.grid if w is not None else None
         terrain_scalars = self._terrain_scalars(terrain) if terrain is not None else _NO_TERRAIN
         values = {
@@ -763,7 +764,7 @@ class CupyBackend(Backend):
 
     def _table_kept(self, state: ParticleState, workspace: Workspace) -> bool:
         """True when build_grid may keep the fluid's cell table (rebuild_every): it lists this state's rows,
-        fewer than _table_schedule steps ago, and only forces_move, which measures how far, has moved them."""
+        fewer than _table_schedule steps ago, and only the stages that measure how far (forces_move, advance_particles) have moved them."""
         return self._table_schedule > 1 and workspace.table_state == id(state) and self._keeps_table(workspace)
 
     def _keeps_table(self, workspace: Workspace) -> bool:
@@ -858,13 +859,7 @@ class CupyBackend(Backend):
             return
         k = self._kernels(params)
         w = workspace
-        # A walk after this step may use the same table (rebuild_every): this step's drift goes to its group.
-        # Noted even on the schedule's last step, whose next build_grid builds anew: a walk called without
-        # that build (neighbour_lists, a stage called directly) still needs it.
-        # Noted on every schedule of a program that keeps tables (_table_schedule 1 too), so that walks over
-        # the last table stay right whatever the schedule.
-        age = w.table_age if self.rebuild_every > 1 and w.table_state == id(state) else None
-        note_group = age if age is not None and age < DRIFT_GROUPS else -1
+        age, note_group = self._drift_group(state, w)
         self._fit_spares(state, w)
         with self.device.context():
             k("forces_move", state.count, *self._force_arrays(state, w), state.acceleration,
@@ -872,19 +867,37 @@ class CupyBackend(Backend):
               w.spare_density,
               self._step_params(state, params, w, terrain, note_group))
         self._pairs_owner = None  # the particles moved
-        if age is not None:
-            w.table_age = age + 1
+        self._table_aged(w, age)
         self._swap_moved(state, w)
         if w.continuity:  # forces_move wrote rho + dt d rho/dt there
             state.density, w.spare_density = w.spare_density, state.density
 
+    def _drift_group(self, state: ParticleState, w: Workspace) -> tuple:
+        """(steps since the fluid's table was built or None, the drift group this step's displacement goes
+        to or -1): the stage that moves the particles (forces_move, advance_particles) notes how far they went
+        in that group, so that a walk after this step may use the same table (rebuild_every). Noted even on
+        the schedule's last step, whose next build_grid builds anew: a walk called without that build
+        (neighbour_lists, a stage called directly) still needs it; and on every schedule of a program that
+        keeps tables (_table_schedule 1 too), so that walks over the last table stay right whatever the
+        schedule."""
+        age = w.table_age if self.rebuild_every > 1 and w.table_state == id(state) else None
+        return age, (age if age is not None and age < DRIFT_GROUPS else -1)
+
+    @staticmethod
+    def _table_aged(w: Workspace, age) -> None:
+        """One more step since the table was built, if the host knows how many (_drift_group)."""
+        if age is not None:
+            w.table_age = age + 1
+
     def _clocked_step(self, state: ParticleState, params: Parameters, w: Workspace, terrain) -> None:
         """The step after density_pressure with the device clock (the reference's ``_clocked_step``): the forces
         pass (and the adaptive step's maxima), choose_step (dt into the clock), the dynamic boundary's density
-        (boundary_update, before the fluid moves), then advance_particles in place. No host transfer: a graph
-        replays it. The next build_grid builds the table anew (advance_particles measures no drift)."""
+        (boundary_update, before the fluid moves), then advance_particles in place, which notes how far the
+        particles moved as forces_move does (so the table may serve the next step: rebuild_every). No host
+        transfer: a graph replays it."""
         k = self._kernels(params)
-        step = self._step_params(state, params, w, terrain)
+        age, note_group = self._drift_group(state, w)
+        step = self._step_params(state, params, w, terrain, note_group)
         placeholder = state.acceleration
         with self.device.context():
             k("forces", state.count, *self._force_arrays(state, w), state.acceleration, w.density_rate, w.maxima,
@@ -896,9 +909,9 @@ class CupyBackend(Backend):
             k("advance_particles", state.count, state.position, state.velocity, state.acceleration, state.density,
               w.density_rate, state.previous_velocity if state.previous_velocity is not None else placeholder,
               state.previous_density if state.previous_density is not None else placeholder,
-              *self._terrain_maps_or_placeholders(terrain, state), w.clock, step)
+              *self._terrain_maps_or_placeholders(terrain, state), w.drift, w.clock, step)
         self._pairs_owner = None  # the particles moved
-        w.table_age = None
+        self._table_aged(w, age)
 
     @staticmethod
     def _swap_moved(state: ParticleState, w: Workspace) -> None:
@@ -1097,18 +1110,23 @@ class CupyBackend(Backend):
         saves costs the same: measured, the kept table gains in a falling sphere and loses in its splash
         (docs/performance.md)."""
         self._forget_tables()
-        keep = not params.clocked and self._step_over_radius(state, params) < self.keep_table_below
+        keep = self._step_over_radius(state, params, workspace) < self.keep_table_below
         self._set_table_schedule(self.rebuild_every if keep else 1)
 
-    def _step_over_radius(self, state: ParticleState, params: Parameters) -> float:
+    def _step_over_radius(self, state: ParticleState, params: Parameters, workspace: Workspace) -> float:
         """|v|_max dt / R: how far the fastest particle moves in one step, in support radii (one reduction on
-        the device, one number to the host; 0 without particles)."""
+        the device, one number to the host; 0 without particles). With ``time.dt = "auto"`` dt is the clock's
+        last step (the rest time step before the first)."""
         v = state.velocity
         if v.shape[0] == 0:
             return 0.0
+        dt = params.dt
+        if params.adaptive:
+            last = self.clock(workspace).dt
+            dt = last if last > 0.0 else dt
         with self.device.context():
             fastest = float(((v * v).sum(axis=1)).max())
-        return fastest ** 0.5 * params.dt / params.support_radius
+        return fastest ** 0.5 * dt / params.support_radius
 
     def _set_table_schedule(self, steps: int) -> int:
         """Build the cell table every ``steps`` steps from the next step on (1 to rebuild_every; more is taken
@@ -1139,7 +1157,7 @@ class CupyBackend(Backend):
 
     def state_written(self, state: ParticleState) -> None:
         """The positions were written outside the stages: the next build_grid builds the cell table anew
-        (only forces_move measures how far the particles move)."""
+        (only forces_move and advance_particles measure how far the particles move)."""
         self._forget_tables()
 
     def _forget_tables(self) -> None:

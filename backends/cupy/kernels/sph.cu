@@ -857,51 +857,62 @@ __global__ void boundary_update(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT
 // The clocked step's move, particle by particle and in place (the forces pass is over): by the clock's dt
 // (nothing when it is 0), semi-implicit Euler v += dt a, x += dt v, rho += dt d rho/dt, or Verlet
 // (sph/physics.py verlet_position, verlet_update): x += dt v + dt^2 a / 2, v = v_prev + 2 dt a (v + dt a on
-// an Euler step), v_prev = the old v, rho likewise; then the terrain (step.terrain) and the walls.
+// an Euler step), v_prev = the old v, rho likewise; then the terrain (step.terrain) and the walls. With
+// step.note_group >= 0 it notes how far the particles moved in that drift group (cells.cuh note_drift), as
+// forces_move does, so that the next step's walks may use this step's cell table.
 // density_rate, previous_velocity and previous_density are placeholders where the case has none of them.
 template <typename T>
 __global__ void advance_particles(T* SPH_RESTRICT pos, T* SPH_RESTRICT vel, const T* SPH_RESTRICT acceleration,
                                   T* SPH_RESTRICT density, const T* SPH_RESTRICT density_rate,
                                   T* SPH_RESTRICT previous_velocity, T* SPH_RESTRICT previous_density,
                                   const T* SPH_RESTRICT heights, const T* SPH_RESTRICT normals,
-                                  const double* SPH_RESTRICT clock, StepParams<T> step) {
+                                  int* SPH_RESTRICT drift, const double* SPH_RESTRICT clock, StepParams<T> step) {
     const long long i = SPH_THREAD_INDEX;
-    if (i >= step.n) return;
+    const int note_group = step.note_group;
     const double step_dt = clock[SPH_CLOCK_DT];
-    if (step_dt == 0.0) return;
-    const T dt = T(step_dt);
-    if (step.verlet) {
-        const bool euler = clock[SPH_CLOCK_EULER] != 0.0;
-        const T half_dt2 = T(0.5) * dt * dt;
-        const T two_dt = T(2) * dt;
+    float moved = 0.0f;  // m, |x_new - x_old| of this thread's particle when note_group >= 0
+    // Every thread of a warp takes part in the drift's reduction: none returns early.
+    if (i < step.n && step_dt != 0.0) {
+        const T dt = T(step_dt);
+        const T old_x = pos[3 * i], old_y = pos[3 * i + 1], old_z = pos[3 * i + 2];
+        if (step.verlet) {
+            const bool euler = clock[SPH_CLOCK_EULER] != 0.0;
+            const T half_dt2 = T(0.5) * dt * dt;
+            const T two_dt = T(2) * dt;
 #pragma unroll
-        for (int c = 0; c < 3; ++c) {
-            const T v = vel[3 * i + c], a = acceleration[3 * i + c];
-            pos[3 * i + c] = pos[3 * i + c] + dt * v + half_dt2 * a;
-            vel[3 * i + c] = euler ? v + dt * a : previous_velocity[3 * i + c] + two_dt * a;
-            previous_velocity[3 * i + c] = v;
-        }
+            for (int c = 0; c < 3; ++c) {
+                const T v = vel[3 * i + c], a = acceleration[3 * i + c];
+                pos[3 * i + c] = pos[3 * i + c] + dt * v + half_dt2 * a;
+                vel[3 * i + c] = euler ? v + dt * a : previous_velocity[3 * i + c] + two_dt * a;
+                previous_velocity[3 * i + c] = v;
+            }
 #if SPH_DENSITY_CONTINUITY
-        const T rho = density[i];
-        density[i] = euler ? rho + dt * density_rate[i] : previous_density[i] + two_dt * density_rate[i];
-        previous_density[i] = rho;
+            const T rho = density[i];
+            density[i] = euler ? rho + dt * density_rate[i] : previous_density[i] + two_dt * density_rate[i];
+            previous_density[i] = rho;
 #endif
-    } else {
+        } else {
 #pragma unroll
-        for (int c = 0; c < 3; ++c) {
-            const T v = vel[3 * i + c] + dt * acceleration[3 * i + c];
-            vel[3 * i + c] = v;
-            pos[3 * i + c] = pos[3 * i + c] + dt * v;
-        }
+            for (int c = 0; c < 3; ++c) {
+                const T v = vel[3 * i + c] + dt * acceleration[3 * i + c];
+                vel[3 * i + c] = v;
+                pos[3 * i + c] = pos[3 * i + c] + dt * v;
+            }
 #if SPH_DENSITY_CONTINUITY
-        density[i] = density[i] + dt * density_rate[i];
+            density[i] = density[i] + dt * density_rate[i];
 #endif
+        }
+        if (step.terrain) terrain_contact(pos, vel, heights, normals, i, step);
+        box_walls(pos, vel, i, step);
+        if (SPH_KEEP_TABLE && note_group >= 0) {
+            const T dx = pos[3 * i] - old_x, dy = pos[3 * i + 1] - old_y, dz = pos[3 * i + 2] - old_z;
+            moved = static_cast<float>(sph_sqrt(dx * dx + dy * dy + dz * dz));
+        }
     }
 #if !SPH_DENSITY_CONTINUITY
     (void)density;
     (void)density_rate;
     (void)previous_density;
 #endif
-    if (step.terrain) terrain_contact(pos, vel, heights, normals, i, step);
-    box_walls(pos, vel, i, step);
+    if (note_group >= 0) note_drift(drift, note_group, moved);  // the same for every thread of the launch
 }
