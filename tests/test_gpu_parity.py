@@ -200,13 +200,14 @@ def test_program_text_inlines_each_header_once():
 # The neighbour search against brute force.
 
 
-@pytest.mark.parametrize("options", [{}, {"table_cells": 0.5}, {"fast_math": False}],
-                         ids=["defaults", "small-table", "exact-row-widths"])
+@pytest.mark.parametrize("options", [{}, {"table_cells": 0.5}, {"fast_math": False}, {"x_subdivision": 2},
+                                     {"x_subdivision": 3, "table_cells": 0.5}],
+                         ids=["defaults", "small-table", "exact-row-widths", "x-halves", "x-thirds-small-table"])
 def test_neighbour_lists_equal_brute_force(make_backend, options):
     """Random points with clusters, points on cell faces and on the far corner: every row's neighbour set
     (itself included) equals an O(N^2)-free exact KD-tree query, in float64 so that no distance ties R, on
-    the fluid's grid (cells of R / 2 over the particles' box, coarser when the table is small), also at radii
-    that are not a multiple of the cell size."""
+    the fluid's grid (cells of R / 2 over the particles' box, x_subdivision times finer along x, coarser when
+    the table is small), also at radii that are not a multiple of the cell size."""
     rng = np.random.default_rng(1)
     lower, upper, radius = np.zeros(3), np.array([0.2, 0.13, 0.1]), 0.02
     n = 3000
@@ -243,15 +244,18 @@ def test_neighbour_lists_equal_brute_force(make_backend, options):
     # cells are too few: then coarser, and within the table.
     assert table.cell_count <= workspace.capacity
     np.testing.assert_allclose(table.origin, x.min(axis=0), rtol=0, atol=1e-6)
-    cells_needed = np.prod(np.floor((x.max(axis=0) - x.min(axis=0)) / (radius / 2)) + 1)
+    along = np.array([1.0 / options.get("x_subdivision", 1), 1.0, 1.0])  # each axis's cell per cell_size
+    cells_needed = np.prod(np.floor((x.max(axis=0) - x.min(axis=0)) / (radius / 2 * along)) + 1)
     if cells_needed <= workspace.capacity:
         assert table.cell_size == pytest.approx(radius / 2, rel=1e-12)
         # The box's upper corner too (bounding_box keeps it as float32): the grid ends at its cell.
         lo, hi = x.min(axis=0).astype(np.float32), x.max(axis=0).astype(np.float32)
-        expected = np.floor((hi.astype(float) - lo.astype(float)) / table.cell_size) + 1
+        expected = np.floor((hi.astype(float) - lo.astype(float)) / (table.cell_size * along)) + 1
         assert tuple(table.dims) == tuple(expected.astype(int))
     else:
         assert options.get("table_cells") == 0.5 and table.cell_size > radius / 2
+    assert backend.report(state, workspace)["neighbour_grid"]["cell_size_x"] == pytest.approx(
+        table.cell_size * along[0], rel=1e-12)
 
 
 @pytest.mark.parametrize("n", [1, 3, 4, 4001, 4002, 4003, 70_001])
@@ -710,19 +714,19 @@ def test_kept_table_steps_within_rounding_of_a_table_built_every_step(make_backe
     assert not np.array_equal(kept.density, every_step.density)  # another order of the sums, not the same run
 
 
-@pytest.mark.parametrize("rebuild_every", [2, 4])
+@pytest.mark.parametrize("rebuild_every, x_subdivision", [(2, 1), (4, 1), (2, 2)])
 def test_kept_table_in_the_clocked_step_within_rounding_of_a_table_built_every_step(make_backend, cases_dir,
-                                                                                     rebuild_every):
+                                                                                     rebuild_every, x_subdivision):
     """The WCSPH dam break (the clocked step: adaptive dt, Verlet, evolved density, dynamic boundary), stirred,
     in float64 for 9 steps: advance_particles notes how far the particles moved, as forces_move does, so the
-    forces pass and the boundary's update walk a kept table to R + D and find the same neighbours. The state,
-    the boundary's density and the clock agree to rounding with a table built every step; graph replay equals
-    direct steps bit for bit."""
+    forces pass and the boundary's update walk a kept table to R + D and find the same neighbours (on a grid
+    of finer cells along x too). The state, the boundary's density and the clock agree to rounding with a
+    table built every step on cells of R / 2; graph replay equals direct steps bit for bit."""
     case = small_case(cases_dir, "dam_break_wcsph.toml")
     host = stirred(case, seed=44)
     finals = []
-    for options in ({"rebuild_every": 1}, {"rebuild_every": rebuild_every},
-                    {"rebuild_every": rebuild_every, "graphs": False}):
+    kept_options = {"rebuild_every": rebuild_every, "x_subdivision": x_subdivision}
+    for options in ({"rebuild_every": 1}, kept_options, {**kept_options, "graphs": False}):
         backend = make_backend("float64", **options)
         solver = Solver(case, backend, state=host)
         solver.refresh_fields()
@@ -1229,7 +1233,8 @@ def test_backend_implements_the_protocol(make_backend, cases_dir):
     report = backend.report(solver.state, solver.workspace)
     grid = backend.table_grid(solver.workspace)
     R = case.fluid.support_radius
-    assert report["neighbour_grid"] == {"cell_size": grid.cell_size, "dims": list(grid.dims), "support_radius": R}
+    assert report["neighbour_grid"] == {"cell_size": grid.cell_size, "cell_size_x": grid.cell_size,
+                                        "dims": list(grid.dims), "support_radius": R}
     assert report["neighbour_grid"]["cell_size"] == pytest.approx(R / 2, rel=1e-6)
     assert report["pair_list"]["entries"] == 36 and report["pair_list"]["overflowed_fraction"] < 0.05
     assert sum(report["steps_by_table_schedule"].values()) == 5

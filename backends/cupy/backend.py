@@ -98,7 +98,8 @@ class Workspace:
     boundary_count:    B (0 without boundary particles: the three arrays are then one-element placeholders
                        that the kernels never read)
     grid_box:    (7,) the fluid's grid as the kernels read it (cells.cuh load_grid): origin (m), cell size
-                 (m), nx, ny, nz; rewritten on the device every step by fit_grid
+                 along y and z (m; x_subdivision times finer along x), nx, ny, nz; rewritten on the device
+                 every step by fit_grid
     bounds:      (6,) int32, the particles' box as float keys (neighbours.cu bounding_box)
     table_used:  (1,) int32, the entries of cell_start this step's grid uses (nx ny nz + 1): written by fit_grid;
                  clear_table and the scan stop there
@@ -291,7 +292,7 @@ class CupyBackend(Backend):
 
     def __init__(self, dtype: str = "float32", *, graphs: bool = True, fast_math: bool = True,
                  pair_list: int | None = None, table_cells: float = 4.0, rebuild_every: int = 2,
-                 keep_table_below: float = 0.07, device=None):
+                 keep_table_below: float = 0.07, x_subdivision: int = 1, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -325,6 +326,11 @@ class CupyBackend(Backend):
             raise ValueError(f"keep_table_below must be a fraction of the support radius, 0 or more, got "
                              f"{keep_table_below}")
         self.keep_table_below = float(keep_table_below)
+        # The fluid grid's cells along x are R / SUBDIVISION / x_subdivision: each row's run of cells then ends
+        # closer to the sphere of R, for more cells in the table (docs/performance.md).
+        if not 1 <= int(x_subdivision) <= 4:
+            raise ValueError(f"x_subdivision must be 1 to 4 cells along x per cell along y and z, got {x_subdivision}")
+        self.x_subdivision = int(x_subdivision)
         self._table_schedule = self.rebuild_every
         self._steps_by_schedule: dict[int, int] = {}  # steps per build -> steps taken (report)
         # Workspaces whose table_age a write of the positions must reset, by id (a Workspace compares by
@@ -649,6 +655,7 @@ class CupyBackend(Backend):
         ``KernelSet`` compiles with. The defaults add none, so their program is the same as without ``params``."""
         defines = {"SPH_FAST_MATH": self.fast_math, "SPH_PAIR_CAPACITY": self.pair_list,
                    "SPH_KEEP_TABLE": self.rebuild_every > 1,
+                   **({"SPH_X_SUBDIVISION": self.x_subdivision} if self.x_subdivision > 1 else {}),
                    # Launch bounds were measured in float32; in float64 they spill hundreds of bytes per thread
                    # (density 196, forces 464, NVRTC 12.9), so there the compiler chooses.
                    "SPH_LAUNCH_BOUNDS": self.dtype == np.float32}
@@ -1187,8 +1194,8 @@ class CupyBackend(Backend):
         grid = self.table_grid(workspace)
         overflow = self._pair_list_overflow(state, workspace)
         return {
-            "neighbour_grid": {"cell_size": grid.cell_size, "dims": list(grid.dims),
-                               "support_radius": workspace.support_radius},
+            "neighbour_grid": {"cell_size": grid.cell_size, "cell_size_x": grid.cell_size / self.x_subdivision,
+                               "dims": list(grid.dims), "support_radius": workspace.support_radius},
             "pair_list": ({"entries": self.pair_list, "overflowed_fraction": overflow} if overflow is not None else
                           {"dropped": f"about {self._dropped_pair_list:.0f} neighbours per particle expected"}
                           if self._dropped_pair_list else None),
@@ -1236,7 +1243,8 @@ class CupyBackend(Backend):
             return self.to_numpy(counts), self.to_numpy(rows)
 
     def table_grid(self, workspace: Workspace) -> Grid:
-        """The grid of the fluid's cell table as the last ``build_grid`` fitted it over the particles."""
+        """The grid of the fluid's cell table as the last ``build_grid`` fitted it over the particles (its
+        cells along y and z; along x they are ``x_subdivision`` times finer)."""
         box = self.to_numpy(workspace.grid_box).astype(np.float64)
         return Grid(tuple(float(v) for v in box[:3]), float(box[3]), tuple(int(v) for v in box[4:7]))
 

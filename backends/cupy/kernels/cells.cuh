@@ -37,9 +37,18 @@ SPH_INLINE int cell_coordinate(T x, T origin, T cell_size, int cells) {
     return static_cast<int>(f);
 }
 
-template <typename T>
+// The fluid's grid may have finer cells along x than along y and z: cell_size / SPH_X_SUBDIVISION
+// (CupyBackend's x_subdivision, compile-time so that the default program is the one of cubic cells). A row's
+// run of cells then ends closer to the sphere of R: fewer candidates for more cells in the table. The
+// boundary's static table keeps cubic cells (X = 1 below). grid_box's nx counts the fine cells.
+#ifndef SPH_X_SUBDIVISION
+#define SPH_X_SUBDIVISION 1
+#endif
+
+// Cell hash on a grid of X cells along x per cell_size (1: cubic cells).
+template <int X = 1, typename T>
 SPH_INLINE int cell_hash(T x, T y, T z, const GridSpec<T>& g) {
-    const int ix = cell_coordinate(x, g.origin_x, g.cell_size, g.nx);
+    const int ix = cell_coordinate(x, g.origin_x, X == 1 ? g.cell_size : g.cell_size / T(X), g.nx);
     const int iy = cell_coordinate(y, g.origin_y, g.cell_size, g.ny);
     const int iz = cell_coordinate(z, g.origin_z, g.cell_size, g.nz);
     return ix + g.nx * (iy + g.ny * iz);
@@ -228,10 +237,12 @@ SPH_INLINE T cell_gap(T f, int k, int cells) {
 // 8 n eps: 0.03 cells on a float32 grid of 34 000 cells, where a fixed 1e-3 lost pairs at r = 0.9998 R.
 // `margin` (m) widens the cells visited, not the distance test: the distance the particles may have moved
 // since the table was built (table_drift below). Fixed order: z rows (outer), y rows, then the run's slots.
-template <Visit V, typename T, typename Body>
+// On a grid of X cells along x per cell_size (cell_hash), f_x is in those cells and a row's half-width w,
+// in cells of cell_size, spans X w of them (the margins scale with it).
+template <Visit V, int X = 1, typename T, typename Body>
 SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT start,
                                           const GridSpec<T>& g, T xi, T yi, T zi, T radius2, T margin, Body body) {
-    const T fx = (xi - g.origin_x) / g.cell_size;
+    const T fx = (xi - g.origin_x) / (X == 1 ? g.cell_size : g.cell_size / T(X));
     const T fy = (yi - g.origin_y) / g.cell_size;
     const T fz = (zi - g.origin_z) / g.cell_size;
     const int longest = g.nx > g.ny ? (g.nx > g.nz ? g.nx : g.nz) : (g.ny > g.nz ? g.ny : g.nz);
@@ -240,7 +251,7 @@ SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* 
     const T reach2 = reach * reach;
     const int z_lo = clamped_cell(fz - reach, g.nz), z_hi = clamped_cell(fz + reach, g.nz);
     const int y_lo = clamped_cell(fy - reach, g.ny), y_hi = clamped_cell(fy + reach, g.ny);
-    const int x_lo = clamped_cell(fx - reach, g.nx), x_hi = clamped_cell(fx + reach, g.nx);
+    const int x_lo = clamped_cell(fx - T(X) * reach, g.nx), x_hi = clamped_cell(fx + T(X) * reach, g.nx);
     for (int z = z_lo; z <= z_hi; ++z) {
         // Every run of this layer lies in the slots from its first row's x_lo to its last row's x_hi: a
         // layer with none there is skipped (the boundary's table, empty away from the walls).
@@ -252,7 +263,7 @@ SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* 
             const T gap_y = cell_gap(fy, y, g.ny);
             const T half_width2 = left_z - gap_y * gap_y;
             if (!(half_width2 > T(0))) continue;
-            const T half_width = sph_positive_sqrt(half_width2);
+            const T half_width = T(X) * sph_positive_sqrt(half_width2);
             const int row = g.nx * (y + g.ny * z);
             visit_run<V>(pos, start[row + clamped_cell(fx - half_width, g.nx)],
                          start[row + clamped_cell(fx + half_width, g.nx) + 1], xi, yi, zi, radius2, body);

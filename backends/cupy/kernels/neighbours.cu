@@ -66,8 +66,8 @@ __global__ void clear_bounds(int* SPH_RESTRICT bounds) {
 }
 
 // One thread: the fluid's grid over the particles' box (clipped to the domain box [lower, upper]) with cells
-// of `cell_size` (R / 2), enlarged by steps of at least 1 % until nx ny nz <= capacity cells and
-// each axis has at most 2^24 (the table has capacity + 1 entries). Writes grid_box (load_grid's layout) and
+// of `cell_size` (R / 2; along x SPH_X_SUBDIVISION times finer), enlarged by steps of at least 1 % until
+// nx ny nz <= capacity cells and each axis has at most 2^24 (the table has capacity + 1 entries). Writes grid_box (load_grid's layout) and
 // table_used[0] = nx ny nz + 1, the table's entries that this step's grid uses (clear_table and the scan
 // touch only those), and resets `bounds` for the next step. No particle with a finite position: one cell at
 // the domain's corner.
@@ -94,7 +94,7 @@ __global__ void fit_grid(int* SPH_RESTRICT bounds, T lower_x, T lower_y, T lower
         cells = 1.0;
         bool fits = true;
         for (int a = 0; a < 3; ++a) {
-            dims[a] = sph_floor(extent[a] / cell) + 1.0;
+            dims[a] = sph_floor(extent[a] / (a == 0 ? cell / SPH_X_SUBDIVISION : cell)) + 1.0;
             fits = fits && dims[a] <= 16777216.0;
             cells *= dims[a];
         }
@@ -136,7 +136,7 @@ __global__ void hash_count(const T* SPH_RESTRICT pos, int n, const T* SPH_RESTRI
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);
-    atomicAdd(table + cell_hash(pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], grid) + 1, 1);
+    atomicAdd(table + cell_hash<SPH_X_SUBDIVISION>(pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], grid) + 1, 1);
 }
 
 template <typename T>
@@ -145,7 +145,7 @@ __global__ void scatter_to_cells(const T* SPH_RESTRICT pos, int n, const T* SPH_
     const long long i = SPH_THREAD_INDEX;
     if (i >= n) return;
     const GridSpec<T> grid = load_grid(grid_box);
-    const int c = cell_hash(pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], grid);
+    const int c = cell_hash<SPH_X_SUBDIVISION>(pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], grid);
     slots[atomicAdd(table + c + 1, 1)] = static_cast<int>(i);
 }
 
@@ -163,7 +163,7 @@ __global__ void reorder_by_cell(const int* SPH_RESTRICT slots, const int* SPH_RE
     const GridSpec<T> grid = load_grid(grid_box);
     const int i = slots[s];
     const T x = pos[3 * i], y = pos[3 * i + 1], z = pos[3 * i + 2];
-    const int c = cell_hash(x, y, z, grid);
+    const int c = cell_hash<SPH_X_SUBDIVISION>(x, y, z, grid);
     const int begin = start[c];
     const int end = start[c + 1];
     int rank = 0;
@@ -196,6 +196,7 @@ __global__ void neighbour_list(const T* SPH_RESTRICT pos, const int* SPH_RESTRIC
         ++found;
     };
     const T xi = pos[3 * i], yi = pos[3 * i + 1], zi = pos[3 * i + 2];
-    for_each_neighbour_pruned<Visit::each>(pos, start, grid, xi, yi, zi, radius2, margin, add);
+    for_each_neighbour_pruned<Visit::each, SPH_X_SUBDIVISION>(pos, start, grid, xi, yi, zi, radius2, margin,
+                                                              add);
     counts[i] = found;
 }

@@ -256,7 +256,7 @@ __global__ void SPH_DENSITY_BOUNDS density_pressure(
     (void)grid;
     (void)margin;
 #else
-    for_each_neighbour_pruned<Visit::each>(pos, start, grid, xi, yi, zi, radius2, margin, add);
+    for_each_neighbour_pruned<Visit::each, SPH_X_SUBDIVISION>(pos, start, grid, xi, yi, zi, radius2, margin, add);
 #endif
 #if SPH_PAIR_CAPACITY > 0
     pair_count[i] = finish_pairs(noted);
@@ -427,11 +427,11 @@ SPH_INLINE void particle_acceleration(FORCE_PARAMS(T), const StepParams<T>& step
     } else {
         // The walk, over a table built drift_groups steps ago: the margin of how far its particles moved.
         const T margin = table_drift<0, T>(drift, step.drift_groups, support_radius);
-        for_each_neighbour_pruned<Visit::masked>(pos, start, grid, xi, yi, zi, radius2, margin, add);
+        for_each_neighbour_pruned<Visit::masked, SPH_X_SUBDIVISION>(pos, start, grid, xi, yi, zi, radius2, margin, add);
     }
 #else
     const T margin = table_drift<0, T>(drift, step.drift_groups, support_radius);
-    for_each_neighbour_pruned<Visit::masked>(pos, start, grid, xi, yi, zi, radius2, margin, add);
+    for_each_neighbour_pruned<Visit::masked, SPH_X_SUBDIVISION>(pos, start, grid, xi, yi, zi, radius2, margin, add);
 #endif
     if (step.boundary) {
 #if SPH_DYNAMIC_BOUNDARY
@@ -825,7 +825,8 @@ __global__ void boundary_update(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT
     T outside2 = T(0);
 #pragma unroll
     for (int a = 0; a < 3; ++a) {
-        const T upper = box_lower[a] + grid.cell_size * T(box_cells[a]);
+        const T cell = a == 0 && SPH_X_SUBDIVISION > 1 ? grid.cell_size / T(SPH_X_SUBDIVISION) : grid.cell_size;
+        const T upper = box_lower[a] + cell * T(box_cells[a]);
         const T gap = query[a] < box_lower[a] ? box_lower[a] - query[a] : (query[a] > upper ? query[a] - upper : T(0));
         outside2 += gap * gap;
     }
@@ -849,7 +850,7 @@ __global__ void boundary_update(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT
                                     dz, r2, grad_factor);
 #endif
     };
-    for_each_neighbour_pruned<Visit::each>(pos, start, grid, xb, yb, zb, step.radius2, margin, add);
+    for_each_neighbour_pruned<Visit::each, SPH_X_SUBDIVISION>(pos, start, grid, xb, yb, zb, step.radius2, margin, add);
     const T rho = rho_b + T(dt) * rate;
     bdensity[b] = rho < step.rest_density ? step.rest_density : rho;
 }
