@@ -257,7 +257,7 @@ def test_lane_model_tool_on_a_lattice():
     """tools/lane_model.py on a jittered cubic lattice with R = 4 s (the Wendland kernel with h = 2 dp): its
     neighbours per particle are a KD-tree's (itself included), a warp never runs fewer bodies than its busiest
     lane needs (the ideal), the masked form runs fewer than the body inside the test, and a queue of 32
-    reaches the ideal's bodies."""
+    reaches the ideal's bodies; with cells of R / 8 along x it finds them among fewer candidates."""
     import importlib.util
     from pathlib import Path
 
@@ -276,6 +276,11 @@ def test_lane_model_tool_on_a_lattice():
     ideal = result["ideal"]["bodies"]
     assert ideal <= result["queue 32"]["bodies"] < result["masked"]["bodies"] < result["each"]["bodies"]
     assert result["queue 32"]["bodies"] == pytest.approx(ideal)
+    # Cells of R / 8 along x: the same neighbours among fewer candidates and tests.
+    finer = tool.model(x, 4 * s, queues=(), x_subdivision=4)
+    assert finer["neighbours"] == pytest.approx(result["neighbours"])
+    assert finer["neighbours"] < finer["candidates"] < 0.9 * result["candidates"]
+    assert finer["masked"]["tests"] < result["masked"]["tests"]
 
 
 def test_drop_profile_tool_prints_the_fastest_step(capsys):

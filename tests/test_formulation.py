@@ -702,6 +702,36 @@ def test_boundary_diffusion_is_a_compile_time_choice_of_its_own_program(cases_di
     assert len(backend._variant(off)) == len(backend._kernel_key)
 
 
+def test_x_subdivision_follows_the_neighbours_unless_given(cases_dir):
+    """The fluid grid's cells along x: 4 per cell of R / 2 for a case with more neighbours than the default
+    pair list holds (SPHERIC 2 and the WCSPH dam break: Wendland, h = 2 dp, 267), 1 for the paper's 26
+    neighbours, the option's value wherever it is given; a program of its own (SPH_X_SUBDIVISION, none for
+    1), so one backend running both kinds of case compiles each; a value outside 1..4 is refused."""
+    from backends.cupy import CupyBackend
+    from backends.cupy.backend import expected_neighbours
+    from sph.config import load_case
+    from sph.model import Parameters
+
+    class NoDevice:
+        xp = np
+
+    many = Parameters.from_case(load_case(cases_dir / "dam_break_obstacle.toml"))
+    few = Parameters.from_case(load_case(cases_dir / "sphere_on_terrain.toml"))
+    assert expected_neighbours(many) > 200 and expected_neighbours(few) < 36
+    backend = CupyBackend("float32", device=NoDevice())
+    assert (backend.x_subdivision_for(many), backend.x_subdivision_for(few)) == (4, 1)
+    assert backend.compile_defines(many)["SPH_X_SUBDIVISION"] == 4
+    assert "SPH_X_SUBDIVISION" not in backend.compile_defines(few)
+    assert backend._variant(many)[-1] == 4 and backend._variant(few)[-1] == 1
+    for given in (1, 2, 3):
+        chosen = CupyBackend("float32", x_subdivision=given, device=NoDevice())
+        assert chosen.x_subdivision_for(many) == chosen.x_subdivision_for(few) == given
+        assert chosen.compile_defines(many).get("SPH_X_SUBDIVISION", 1) == given
+    for bad in (0, 5):
+        with pytest.raises(ValueError, match="x_subdivision"):
+            CupyBackend("float32", x_subdivision=bad, device=NoDevice())
+
+
 @pytest.mark.parametrize("dtype, boundary, diffusion", [
     ("float32", "reflect", "fourtakas"), ("float64", "reflect", "fourtakas"), ("float32", "particles", "fourtakas"),
     ("float64", "particles", "fourtakas"), ("float64", "particles", "molteni")])

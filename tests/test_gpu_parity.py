@@ -244,7 +244,8 @@ def test_neighbour_lists_equal_brute_force(make_backend, options):
     # cells are too few: then coarser, and within the table.
     assert table.cell_count <= workspace.capacity
     np.testing.assert_allclose(table.origin, x.min(axis=0), rtol=0, atol=1e-6)
-    along = np.array([1.0 / options.get("x_subdivision", 1), 1.0, 1.0])  # each axis's cell per cell_size
+    along = np.array([1.0 / workspace.x_subdivision, 1.0, 1.0])  # each axis's cell per cell_size
+    assert workspace.x_subdivision == options.get("x_subdivision", 1)  # given, or chosen: 32.5 neighbours
     cells_needed = np.prod(np.floor((x.max(axis=0) - x.min(axis=0)) / (radius / 2 * along)) + 1)
     if cells_needed <= workspace.capacity:
         assert table.cell_size == pytest.approx(radius / 2, rel=1e-12)
@@ -275,7 +276,7 @@ def test_bounding_box_is_the_particles_box_whatever_their_count(make_backend, n,
         x[1, 2] = 0.01                                   # in the first group
         x[n // 2, 0] = np.nan                            # a NaN coordinate: not part of the box
     finite = np.where(np.isnan(x), np.inf, x).min(axis=0), np.where(np.isnan(x), -np.inf, x).max(axis=0)
-    backend = make_backend(dtype)
+    backend = make_backend(dtype, x_subdivision=1)  # cubic cells, as the reference's cell_hash lays them
     radius = 0.05
     params = Parameters(0.001, 1000.0, 1.0, 0.0, radius, "cubic_spline", (0, 0, 0), 1e-4, tuple(lower),
                         tuple(upper), 0.5)
@@ -714,7 +715,7 @@ def test_kept_table_steps_within_rounding_of_a_table_built_every_step(make_backe
     assert not np.array_equal(kept.density, every_step.density)  # another order of the sums, not the same run
 
 
-@pytest.mark.parametrize("rebuild_every, x_subdivision", [(2, 1), (4, 1), (2, 2)])
+@pytest.mark.parametrize("rebuild_every, x_subdivision", [(2, 1), (4, 1), (2, 4)])
 def test_kept_table_in_the_clocked_step_within_rounding_of_a_table_built_every_step(make_backend, cases_dir,
                                                                                      rebuild_every, x_subdivision):
     """The WCSPH dam break (the clocked step: adaptive dt, Verlet, evolved density, dynamic boundary), stirred,
@@ -726,7 +727,7 @@ def test_kept_table_in_the_clocked_step_within_rounding_of_a_table_built_every_s
     host = stirred(case, seed=44)
     finals = []
     kept_options = {"rebuild_every": rebuild_every, "x_subdivision": x_subdivision}
-    for options in ({"rebuild_every": 1}, kept_options, {**kept_options, "graphs": False}):
+    for options in ({"rebuild_every": 1, "x_subdivision": 1}, kept_options, {**kept_options, "graphs": False}):
         backend = make_backend("float64", **options)
         solver = Solver(case, backend, state=host)
         solver.refresh_fields()

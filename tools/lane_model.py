@@ -16,6 +16,7 @@ per warp, the body and test iterations of the walk's forms:
 - the ideal: each warp as many bodies as its lane with the most neighbours in all.
 
     python tools/lane_model.py cases/dam_break_obstacle.toml [--set KEY=VALUE ...] [--queues 8,16,32]
+                               [--x-subdivision N]   (cells of R / 2 / N along x, as the backend's option)
 
 It counts iterations, not time: a body of the weakly compressible formulation is about 120 instructions, a
 test about 16 (tools/kernel_registers.py --sass), and docs/performance.md compares the counts with the
@@ -41,10 +42,11 @@ from sph.seeding import seed_particles  # noqa: E402
 WARP = 32
 
 
-def sorted_fluid(position: np.ndarray, support_radius: float):
-    """Positions in cell order of a grid of cells R/2 over their box, the table start (C + 1,), the grid's
-    origin and dims: the layout the GPU's fluid table has (inside a cell by x, a fixed order)."""
-    cell = support_radius / 2
+def sorted_fluid(position: np.ndarray, support_radius: float, x_subdivision: int = 1):
+    """Positions in cell order of a grid of cells R/2 over their box (R / 2 / x_subdivision along x), the
+    table start (C + 1,), the grid's origin, cell sizes (3,) and dims: the layout the GPU's fluid table has
+    (inside a cell by x, a fixed order)."""
+    cell = support_radius / 2 / np.array([x_subdivision, 1.0, 1.0])
     lower = position.min(axis=0)
     dims = np.maximum(1, np.ceil((position.max(axis=0) - lower) / cell).astype(np.int64) + 1)
     coords = np.clip(np.floor((position - lower) / cell).astype(np.int64), 0, dims - 1)
@@ -57,9 +59,11 @@ def sorted_fluid(position: np.ndarray, support_radius: float):
 def rows_of(position, start, lower, cell, dims, support_radius):
     """Each particle's rows as the pruned walk visits them: a list over the row index (z outer, then y, at
     most 6 x 6 for cells of R/2, whose reach is a little over 2 cells) of (begin, end) slot arrays (n,), empty
-    runs where the row is not walked."""
+    runs where the row is not walked. ``cell`` (3,): the cells along x may be finer (a row's half-width, in
+    cells along y and z, spans cell[1] / cell[0] times as many along x)."""
     f = (position - lower) / cell
-    reach = support_radius / cell * 1.00001 + 0.001
+    x_cells = cell[1] / cell[0]
+    reach = support_radius / cell[1] * 1.00001 + 0.001
     z_lo, z_hi = clamped(f[:, 2] - reach, dims[2]), clamped(f[:, 2] + reach, dims[2])
     y_lo, y_hi = clamped(f[:, 1] - reach, dims[1]), clamped(f[:, 1] + reach, dims[1])
     span = int(np.ceil(2 * reach)) + 1
@@ -72,16 +76,17 @@ def rows_of(position, start, lower, cell, dims, support_radius):
             walked = (z <= z_hi) & (y <= y_hi) & (half2 > 0)
             half = np.sqrt(np.maximum(half2, 0.0))
             row = dims[0] * (np.minimum(y, dims[1] - 1) + dims[1] * np.minimum(z, dims[2] - 1))
-            begin = np.where(walked, start[row + clamped(f[:, 0] - half, dims[0])], 0)
-            end = np.where(walked, start[row + clamped(f[:, 0] + half, dims[0]) + 1], 0)
+            begin = np.where(walked, start[row + clamped(f[:, 0] - x_cells * half, dims[0])], 0)
+            end = np.where(walked, start[row + clamped(f[:, 0] + x_cells * half, dims[0]) + 1], 0)
             rows.append((begin, end))
     return rows
 
 
-def model(position: np.ndarray, support_radius: float, queues=(8, 16, 32)) -> dict:
+def model(position: np.ndarray, support_radius: float, queues=(8, 16, 32), x_subdivision: int = 1) -> dict:
     """The iteration counts per warp of each walk form (module docstring), and the mean candidates and
     neighbours per particle."""
-    position, start, lower, cell, dims = sorted_fluid(np.asarray(position, dtype=np.float64), support_radius)
+    position, start, lower, cell, dims = sorted_fluid(np.asarray(position, dtype=np.float64), support_radius,
+                                                      x_subdivision)
     n = len(position) // WARP * WARP
     radius2 = support_radius ** 2
     rows = rows_of(position, start, lower, cell, dims, support_radius)
@@ -150,11 +155,12 @@ def main(argv=None) -> int:
     parser.add_argument("case")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--queues", default="8,16,32", help="queue lengths Q to model, comma-separated")
+    parser.add_argument("--x-subdivision", type=int, default=1, help="cells along x per cell of R/2 (1 to 4)")
     args = parser.parse_args(argv)
     case = load_case(args.case, overrides=parse_overrides(args.overrides))
     state = seed_particles(case)
     queues = tuple(int(q) for q in args.queues.split(",") if q)
-    result = model(np.asarray(state.position), case.fluid.support_radius, queues)
+    result = model(np.asarray(state.position), case.fluid.support_radius, queues, args.x_subdivision)
     print(f"{result['particles']:,} fluid particles: {result['candidates']:.1f} candidates, "
           f"{result['neighbours']:.1f} fluid neighbours each; per warp of {WARP}:")
     for name, figures in result.items():

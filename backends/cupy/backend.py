@@ -105,7 +105,8 @@ class Workspace:
                  clear_table and the scan stop there
     capacity:    cells the fluid's table holds (cell_start has capacity + 1 entries): table_cells x N, at
                  least 4096
-    fit_cell:    smallest cell of the fluid's grid, R / SUBDIVISION (m)
+    fit_cell:    smallest cell of the fluid's grid along y and z, R / SUBDIVISION (m)
+    x_subdivision: the grid's cells along x per cell along y and z (its program's SPH_X_SUBDIVISION)
     support_radius: R (m)
     domain_box:  (lower, upper) of the domain (m), which the fluid's grid is clipped to
     pairs:       (words x N,) int32 with ``pair_list`` > 0: the neighbours density_pressure found (cells.cuh
@@ -151,6 +152,7 @@ class Workspace:
     table_used: Any = None
     capacity: int = 0
     fit_cell: float = 0.0
+    x_subdivision: int = 1
     support_radius: float = 0.0
     domain_box: tuple = ()
     pairs: Any = None
@@ -220,6 +222,11 @@ DRIFT_INTS = DRIFT_GROUPS * 32 * 32 + 1
 # Cells of the fluid's grid per support radius: cells of R / 2 (the pruned loop then examines about twice
 # the neighbours; tools/count_candidates.py).
 SUBDIVISION = 2
+# Along x the fluid's cells may be finer still (x_subdivision; cells.cuh SPH_X_SUBDIVISION): up to 4 per cell,
+# and 4 where a case has many neighbours (x_subdivision_for; SPHERIC 2 at dp = 0.01, the first 1000 steps on
+# an H100: 1.687, 1.557, 1.562 and 1.539 ms per step with 1, 2, 3 and 4).
+MAX_X_SUBDIVISION = 4
+AUTO_X_SUBDIVISION = 4
 
 # StepParams' terrain fields when there is no terrain (StepParams.terrain 0: never read; a valid 2 x 2 map).
 _NO_TERRAIN = {"terrain_nx": 2, "terrain_ny": 2, "origin_a": 0.0, "origin_b": 0.0, "spacing_a": 1.0,
@@ -292,7 +299,7 @@ class CupyBackend(Backend):
 
     def __init__(self, dtype: str = "float32", *, graphs: bool = True, fast_math: bool = True,
                  pair_list: int | None = None, table_cells: float = 4.0, rebuild_every: int = 2,
-                 keep_table_below: float = 0.07, x_subdivision: int = 1, device=None):
+                 keep_table_below: float = 0.07, x_subdivision: int | None = None, device=None):
         if device is None:
             from .launch import CupyDevice
 
@@ -327,10 +334,12 @@ class CupyBackend(Backend):
                              f"{keep_table_below}")
         self.keep_table_below = float(keep_table_below)
         # The fluid grid's cells along x are R / SUBDIVISION / x_subdivision: each row's run of cells then ends
-        # closer to the sphere of R, for more cells in the table (docs/performance.md).
-        if not 1 <= int(x_subdivision) <= 4:
-            raise ValueError(f"x_subdivision must be 1 to 4 cells along x per cell along y and z, got {x_subdivision}")
-        self.x_subdivision = int(x_subdivision)
+        # closer to the sphere of R, for more cells in the table. None: chosen per case (x_subdivision_for).
+        if x_subdivision is not None and not 1 <= int(x_subdivision) <= MAX_X_SUBDIVISION:
+            raise ValueError(f"x_subdivision must be 1 to {MAX_X_SUBDIVISION} cells along x per cell along y and z, "
+                             f"got {x_subdivision}")
+        self._x_subdivision_chosen = None if x_subdivision is None else int(x_subdivision)
+        self.x_subdivision = self._x_subdivision_chosen or 1  # in effect: the last allocate's
         self._table_schedule = self.rebuild_every
         self._steps_by_schedule: dict[int, int] = {}  # steps per build -> steps taken (report)
         # Workspaces whose table_age a write of the positions must reset, by id (a Workspace compares by
@@ -340,7 +349,7 @@ class CupyBackend(Backend):
         self._graph_cache: dict[tuple, list[_GraphEntry]] = {}
         self._recording: _CaptureRecord | None = None
         self._terrains: dict[int, tuple[Any, dict]] = {}
-        self._kernel_key = (0, "linear", None, "laminar", "summation", False, False, False)  # the last allocate's _variant
+        self._kernel_key = (0, "linear", None, "laminar", "summation", False, False, False, 1)  # the last allocate's _variant
         # (workspace, position buffer) of the last density pass, until a stage moves the rows or positions:
         # then forces may read that pass's pair list.
         self._pairs_owner: tuple | None = None
@@ -509,6 +518,7 @@ class CupyBackend(Backend):
             self._drop_pair_list()
             self._dropped_pair_list = expected_neighbours(params)
         self._kernel_key = self._variant(params)
+        self.x_subdivision = self.x_subdivision_for(params)
         self._kernels(params).load()  # compile now, not inside a graph capture
         with self.device.context():
             workspace = Workspace(
@@ -527,6 +537,7 @@ class CupyBackend(Backend):
                 grid_box=xp.array(np.array([*grid.origin, grid.cell_size, *grid.dims], dtype=self.dtype)),
                 bounds=xp.zeros(6, dtype=np.int32),
                 fit_cell=params.support_radius / SUBDIVISION,
+                x_subdivision=self.x_subdivision,
                 support_radius=params.support_radius,
                 domain_box=(tuple(params.domain_min), tuple(params.domain_max)),
                 drift=xp.zeros(DRIFT_INTS, dtype=np.int32),
@@ -653,9 +664,10 @@ class CupyBackend(Backend):
         lists them), of the equation of state of ``params`` (sph.cu SPH_EOS_TAIT, SPH_TAIT_WHOLE_GAMMA;
         none for the linear EOS) and of its viscosity (SPH_ARTIFICIAL_VISCOSITY; none for the laminar one): what
         ``KernelSet`` compiles with. The defaults add none, so their program is the same as without ``params``."""
+        x_cells = self.x_subdivision_for(params) if params is not None else self.x_subdivision
         defines = {"SPH_FAST_MATH": self.fast_math, "SPH_PAIR_CAPACITY": self.pair_list,
                    "SPH_KEEP_TABLE": self.rebuild_every > 1,
-                   **({"SPH_X_SUBDIVISION": self.x_subdivision} if self.x_subdivision > 1 else {}),
+                   **({"SPH_X_SUBDIVISION": x_cells} if x_cells > 1 else {}),
                    # Launch bounds were measured in float32; in float64 they spill hundreds of bytes per thread
                    # (density 196, forces 464, NVRTC 12.9), so there the compiler chooses.
                    "SPH_LAUNCH_BOUNDS": self.dtype == np.float32}
@@ -685,14 +697,24 @@ class CupyBackend(Backend):
             kernels.observer = self._launch_observer
         return kernels
 
-    @staticmethod
-    def _variant(params: Parameters) -> tuple:
+    def _variant(self, params: Parameters) -> tuple:
         """(kernel id, eos, gamma, viscosity model, density method, dynamic boundary, adaptive step, boundary
-        diffusion): what a compiled program depends on among the parameters (each of compile_defines' choices),
-        the key of the backend's compiled programs."""
+        diffusion, x_subdivision): what a compiled program depends on among the parameters (each of
+        compile_defines' choices), the key of the backend's compiled programs."""
         return (loader.KERNEL_IDS[params.kernel], params.eos, params.gamma if params.eos == "tait" else None,
                 params.viscosity_model, params.density, params.dynamic_boundary, params.adaptive,
-                params.boundary_diffusion)
+                params.boundary_diffusion, self.x_subdivision_for(params))
+
+    def x_subdivision_for(self, params: Parameters) -> int:
+        """Cells of the fluid's grid along x per cell of R / 2 along y and z for a case of ``params``: the
+        option's value where it was given, else AUTO_X_SUBDIVISION where a lattice has more neighbours than
+        the default pair list holds (the weakly compressible cases, h = 2 dp: 267, where the forces pass walks
+        the cells and a finer x cuts each row's run closer to the sphere: SPHERIC 2 8.8 % faster), 1 otherwise
+        (the paper's 26 neighbours: there the table would need twice the cells for 1.5 % at 1e6;
+        docs/performance.md)."""
+        if self._x_subdivision_chosen is not None:
+            return self._x_subdivision_chosen
+        return AUTO_X_SUBDIVISION if expected_neighbours(params) > DEFAULT_PAIR_LIST else 1
 
     def observe_launches(self, observer) -> None:
         """Call ``observer(kernel_name)`` right after every kernel launch (None: stop). sph bench uses it to
@@ -1194,7 +1216,7 @@ class CupyBackend(Backend):
         grid = self.table_grid(workspace)
         overflow = self._pair_list_overflow(state, workspace)
         return {
-            "neighbour_grid": {"cell_size": grid.cell_size, "cell_size_x": grid.cell_size / self.x_subdivision,
+            "neighbour_grid": {"cell_size": grid.cell_size, "cell_size_x": grid.cell_size / workspace.x_subdivision,
                                "dims": list(grid.dims), "support_radius": workspace.support_radius},
             "pair_list": ({"entries": self.pair_list, "overflowed_fraction": overflow} if overflow is not None else
                           {"dropped": f"about {self._dropped_pair_list:.0f} neighbours per particle expected"}
