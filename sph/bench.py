@@ -326,6 +326,7 @@ def measure(case: Case, backend, particles: int, seconds: float = 1.0, warmup: i
         "spacing": scaled.spacing,
         "cells": solver.grid.cell_count,
         "table_cell_size": report.get("neighbour_grid", {}).get("cell_size", solver.grid.cell_size),
+        "table_cell_size_x": report.get("neighbour_grid", {}).get("cell_size_x", solver.grid.cell_size),
         "window_steps": window,
         "windows_timed": len(times),
         "ms_per_step": median / window * 1e3,

@@ -727,7 +727,7 @@ def test_x_subdivision_follows_the_neighbours_unless_given(cases_dir):
         chosen = CupyBackend("float32", x_subdivision=given, device=NoDevice())
         assert chosen.x_subdivision_for(many) == chosen.x_subdivision_for(few) == given
         assert chosen.compile_defines(many).get("SPH_X_SUBDIVISION", 1) == given
-    for bad in (0, 5):
+    for bad in (0, 5, 2.5):
         with pytest.raises(ValueError, match="x_subdivision"):
             CupyBackend("float32", x_subdivision=bad, device=NoDevice())
 

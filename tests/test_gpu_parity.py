@@ -753,6 +753,60 @@ def test_kept_table_in_the_clocked_step_within_rounding_of_a_table_built_every_s
     assert not np.array_equal(kept.density, every_step.density)  # another order of the sums, not the same run
 
 
+def test_table_schedule_of_an_adaptive_run_comes_from_the_state_and_the_case(make_backend, cases_dir):
+    """With time.dt = "auto" start_interval measures the fastest particle's step with the rest time step, so
+    the choice is the same with the clock's last step known (an uninterrupted run at a frame) as with it
+    reset (a run resumed there), even for a keep_table_below between the two steps' measures: the table is
+    kept just above s = |v|_max dt_rest / R and built every step just below."""
+    from sph.model import Parameters
+
+    case = small_case(cases_dir, "dam_break_wcsph.toml")
+    params = Parameters.from_case(case)
+    assert params.adaptive
+    host = stirred(case, seed=50)
+    probe = make_backend("float32")
+    solver = Solver(case, probe, state=host)
+    solver.refresh_fields()
+    solver.advance(3)
+    fastest = float(np.sqrt((probe.to_numpy(solver.state.velocity).astype(np.float64) ** 2).sum(axis=1).max()))
+    s_rest = fastest * params.dt / params.support_radius
+    s_last = fastest * probe.clock(solver.workspace).dt / params.support_radius
+    assert abs(s_last - s_rest) > 0.05 * s_rest  # the two measures differ
+    for below in (0.5 * (s_rest + s_last), 0.999 * s_rest, 1.001 * s_rest):
+        backend = make_backend("float32", keep_table_below=below)
+        solver = Solver(case, backend, state=host)
+        solver.refresh_fields()
+        solver.advance(3)
+        choices = []
+        for reset in (False, True):
+            if reset:
+                backend.start_clock(solver.workspace, solver.state.time, solver.state.step)
+            backend.start_interval(solver.state, params, solver.workspace)
+            choices.append(backend.search_settings(solver.workspace)["table_schedule"])
+        expected = 1 if s_rest >= below else 2
+        assert choices == [expected, expected], (below, s_rest, s_last, choices)
+
+
+def test_one_backend_steps_cases_of_two_x_subdivisions(make_backend, cases_dir):
+    """The WCSPH dam break (x_subdivision 4 chosen for its 267 neighbours) and the terrain scene (1) on one
+    backend, allocated one after the other and stepped in turn: each builds and walks its table with its own
+    program, so each equals the same case on a backend of its own, bit for bit."""
+    cases = [small_case(cases_dir, "dam_break_wcsph.toml"), small_case(cases_dir, "sphere_on_terrain.toml")]
+    hosts = [stirred(cases[0], seed=48), stirred(cases[1], seed=49)]
+
+    def run(backends):
+        solvers = [Solver(case, backend, state=host) for case, backend, host in zip(cases, backends, hosts)]
+        assert [s.workspace.x_subdivision for s in solvers] == [4, 1]
+        for piece in (3, 2, 5):
+            for solver in solvers:
+                solver.advance(piece)
+        return [by_id(s.backend, s.state) for s in solvers]
+
+    shared = make_backend("float32")
+    for together, alone in zip(run([shared, shared]), run([make_backend("float32"), make_backend("float32")])):
+        assert_bit_for_bit(together, alone)
+
+
 def test_kept_tables_of_two_solvers_on_one_backend(make_backend, cases_dir):
     """Two solvers sharing one backend, advanced in turn by uneven pieces: each graph depends on the schedule of
     its own workspace only, so sharing captures no more graphs than two backends do, and each solver's states
@@ -787,9 +841,9 @@ def test_kept_tables_of_two_solvers_on_one_backend(make_backend, cases_dir):
 
 
 def test_kept_table_is_built_again_when_positions_change_otherwise(make_backend, cases_dir):
-    """Only forces_move measures how far the particles move: a stage that moves them in place, the caller's
-    state_written (sph bench's restore), a new upload and start_interval (a resume point) each make the next
-    build_grid build the table."""
+    """Only the moving stage (here forces_move) measures how far the particles move: a stage that moves them
+    in place, the caller's state_written (sph bench's restore), a new upload and start_interval (a resume
+    point) each make the next build_grid build the table."""
     case = small_case(cases_dir, "sphere_on_terrain.toml")
     backend = make_backend("float32", rebuild_every=4)
     solver = Solver(case, backend, state=stirred(case, seed=44))

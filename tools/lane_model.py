@@ -155,7 +155,8 @@ def main(argv=None) -> int:
     parser.add_argument("case")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--queues", default="8,16,32", help="queue lengths Q to model, comma-separated")
-    parser.add_argument("--x-subdivision", type=int, default=1, help="cells along x per cell of R/2 (1 to 4)")
+    parser.add_argument("--x-subdivision", type=int, default=1,
+                        help="cells along x per cell of R/2 (1 to 4; the backend chooses 4 for many neighbours)")
     args = parser.parse_args(argv)
     case = load_case(args.case, overrides=parse_overrides(args.overrides))
     state = seed_particles(case)

@@ -2,15 +2,16 @@
 
 One step on the device (kernels in ``kernels/*.cu``; no host transfer, no allocation):
 
-1. ``build_grid``: the particles' bounding box and the fluid's own grid of cells R/2 over it, fitted on the
-   device (``bounding_box``, ``fit_grid``: larger cells when the table of ``table_cells`` x N cells would not
+1. ``build_grid``: the particles' bounding box and the fluid's own grid of cells R/2 over it (along x
+   ``x_subdivision`` times finer), fitted on the device (``bounding_box``, ``fit_grid``: larger cells when the table of ``table_cells`` x N cells would not
    hold them); the cell hash of each particle and a counting sort (``neighbours.cu``): count per cell,
    exclusive scan, scatter, in one int32 table of C + 1 entries that ends as ``start`` (first sorted slot of
    each cell, ``start[C] = N``), and a deterministic rank inside each cell. Position, velocity and id are
    then gathered into cell order, into a second set of buffers that become the state's: the state's rows are
    in cell order after every step (``id`` says which particle each row is), so that the neighbours of
    consecutive threads are consecutive in memory. Density, pressure and acceleration are not gathered: the
-   stages after ``build_grid`` overwrite them before anything reads them.
+   stages after ``build_grid`` overwrite them before anything reads them. The arrays a step carries (an
+   evolved density, Verlet's previous values) follow to the rows the reorder notes.
 2. ``density_pressure``: one thread per particle gathers, in a fixed order and summing in registers
    (``sph.cu``, ``cells.cuh``), over the rows of cells within R and in each the run of cells its sphere
    reaches; it notes the neighbours it finds in the pair list (``pair_list`` 16-bit entries per particle).
@@ -25,14 +26,15 @@ where that table holds no more cells than the fluid's, else cells of R), which t
 the fluid's table, row by row within R, for their density and pressure-force terms.
 
 In slow flows the cell table is built every ``rebuild_every`` (2) steps: the step between walks the kept
-table over the cells within R + D, D the largest displacement since the build, which ``forces_move``
-measures, and so finds the same neighbours. ``start_interval`` keeps the table only while the fastest
+table over the cells within R + D, D the largest displacement since the build, which ``forces_move`` (or
+the clocked step's ``advance_particles``) measures, and so finds the same neighbours. ``start_interval`` keeps the table only while the fastest
 particle moves less than ``keep_table_below`` (0.07) R per step: in a splash the kept step's wider walk
 costs more than the build it saves (docs/performance.md).
 
 ``repeat`` captures the step as a CUDA graph and replays it (``graphs``): about 10 kernels per step cost one
 graph launch instead of about 10 Python launches. The reorder and ``forces_move`` each swap the state's
-position and velocity buffers with the spare ones, so a graph holds the steps until the state's arrays are
+position and velocity buffers with the spare ones (the clocked step's ``advance_particles`` moves them in
+place), so a graph holds the steps until the state's arrays are
 back where they started and the table schedule back in its phase (``step_period``); a remainder is run
 directly.
 
@@ -44,8 +46,9 @@ the rank steps without graphs).
 Options: ``dtype`` ('float32' or 'float64'), ``graphs``, ``fast_math`` (reciprocal multiplies, fast float32
 division and approximate reciprocal square roots in float32; float64 always divides exactly),
 ``pair_list`` (entries of the neighbour list per particle; 0: none, 4 bytes per particle less per two
-entries), ``table_cells`` (cells of the fluid's table per particle), ``rebuild_every`` and
-``keep_table_below``. device_math.cuh says what each compile-time one changes.
+entries), ``table_cells`` (cells of the fluid's table per particle), ``rebuild_every``, ``keep_table_below``
+and ``x_subdivision`` (the fluid's cells along x per cell along y and z; None: chosen per case). device_math.cuh
+says what each compile-time one changes.
 """
 
 from __future__ import annotations
@@ -78,8 +81,8 @@ class Workspace:
     tile_sums:   (tiles,) int32, scan scratch
     spare_*:     the second set of position (n, 3), velocity (n, 3) and id (n,) buffers of the state's n rows
                  (``CupyBackend._fit_spares``), which the reorder and forces_move write into; spare_density
-                 (n,) with ``continuity``, which forces_move writes the integrated density into and the
-                 reorder passes it through by id ((1,) placeholder otherwise)
+                 (n,) with ``continuity`` outside the clocked step, which forces_move writes the integrated
+                 density into ((1,) placeholder otherwise)
     continuity:  fluid.density = "continuity": the density is evolved, so it follows the reorder
     carried:     names of the state's arrays that follow the reorder to the rows it noted (sph.cu carry_moved):
                  the evolved density, Verlet's previous velocity and density
@@ -115,8 +118,9 @@ class Workspace:
     pair_count:  (N,) int32, each row's number of neighbours, or 2^31 - 1 when they did not fit the list
     drift:       (SPH_DRIFT_INTS,) int32, the largest displacement of each step since the fluid's table was
                  built, as float bits, and the overrun flag (cells.cuh table_drift; ``rebuild_every``)
-    table_age:   steps taken since the table was built (forces_move calls), or None when the host does not
-                 know (positions written by other stages or code): the next build_grid then builds it
+    table_age:   steps taken since the table was built (calls of the moving stage: forces_move or
+                 advance_particles), or None when the host does not know (positions written by other stages
+                 or code): the next build_grid then builds it
     table_state: id of the state whose rows the table lists
     (Whether the list belongs to the state's current rows and positions, so that forces may use it, the
     backend keeps: ``CupyBackend.pair_list_current``.)
@@ -322,7 +326,7 @@ class CupyBackend(Backend):
             raise ValueError(f"table_cells must be a number of at least 0.5 cells per particle, got {table_cells}")
         self.table_cells = float(table_cells)
         # The fluid's cell table built every rebuild_every steps; the steps between walk it with the margin of
-        # how far the particles have moved since (cells.cuh table_drift), which forces_move measures.
+        # how far the particles have moved since (cells.cuh table_drift), which the moving stage measures.
         if not 1 <= int(rebuild_every) <= DRIFT_GROUPS:
             raise ValueError(f"rebuild_every must be 1 (every step) to {DRIFT_GROUPS} steps, got {rebuild_every}")
         self.rebuild_every = int(rebuild_every)
@@ -335,7 +339,8 @@ class CupyBackend(Backend):
         self.keep_table_below = float(keep_table_below)
         # The fluid grid's cells along x are R / SUBDIVISION / x_subdivision: each row's run of cells then ends
         # closer to the sphere of R, for more cells in the table. None: chosen per case (x_subdivision_for).
-        if x_subdivision is not None and not 1 <= int(x_subdivision) <= MAX_X_SUBDIVISION:
+        if x_subdivision is not None and (int(x_subdivision) != x_subdivision
+                                          or not 1 <= int(x_subdivision) <= MAX_X_SUBDIVISION):
             raise ValueError(f"x_subdivision must be 1 to {MAX_X_SUBDIVISION} cells along x per cell along y and z, "
                              f"got {x_subdivision}")
         self._x_subdivision_chosen = None if x_subdivision is None else int(x_subdivision)
@@ -616,7 +621,8 @@ class CupyBackend(Backend):
 
     @staticmethod
     def _carried(params: Parameters) -> tuple:
-        """The state's arrays that follow the reorder by id: the evolved density, Verlet's previous values."""
+        """The state's arrays that follow the reorder to the rows it notes: the evolved density, Verlet's
+        previous values."""
         return (("density",) if params.evolves_density else ()) + params.previous_arrays
 
     def _boundary_table(self, boundary, grid: Grid):
@@ -806,7 +812,7 @@ class CupyBackend(Backend):
 
     def build_grid(self, state: ParticleState, grid: Grid, workspace: Workspace) -> None:
         self._note(state, workspace)
-        k = self._kernels()
+        k = self._kernels(workspace.params)  # the program of this workspace's case: its grid's x_subdivision
         n, w = state.count, workspace
         if self._table_kept(state, w):
             return  # the rows stay where they are; the walks widen by the drift since the build
@@ -1095,8 +1101,8 @@ class CupyBackend(Backend):
     def _capture(self, stages) -> _GraphEntry:
         """Capture steps until the state is back in the buffers it started in and the table schedule back in
         its phase: one step, two when one step leaves the state in the other set of buffers, up to
-        step_period with rebuild_every (a step that keeps the table swaps the buffers once, one that builds
-        it twice)."""
+        step_period with rebuild_every (a step that keeps the table swaps the buffers once with forces_move and
+        not at all in the clocked step, one that builds it once more)."""
         record = _CaptureRecord(self._signature)
         start = {key: self._workspace_phase(w) for key, w in self._workspaces.items()}
         self._recording = record
@@ -1139,23 +1145,21 @@ class CupyBackend(Backend):
         saves costs the same: measured, the kept table gains in a falling sphere and loses in its splash
         (docs/performance.md)."""
         self._forget_tables()
-        keep = self._step_over_radius(state, params, workspace) < self.keep_table_below
+        keep = self._step_over_radius(state, params) < self.keep_table_below
         self._set_table_schedule(self.rebuild_every if keep else 1)
 
-    def _step_over_radius(self, state: ParticleState, params: Parameters, workspace: Workspace) -> float:
+    def _step_over_radius(self, state: ParticleState, params: Parameters) -> float:
         """|v|_max dt / R: how far the fastest particle moves in one step, in support radii (one reduction on
-        the device, one number to the host; 0 without particles). With ``time.dt = "auto"`` dt is the clock's
-        last step (the rest time step before the first)."""
+        the device, one number to the host; 0 without particles). With ``time.dt = "auto"`` dt is the rest
+        time step (sph.config.rest_time_step: the adaptive rule's step at rest, about the largest it takes): a
+        choice made from the state and the case alone, so that a run resumed at a frame chooses as the
+        uninterrupted one did (a checkpoint does not keep the clock's last step)."""
         v = state.velocity
         if v.shape[0] == 0:
             return 0.0
-        dt = params.dt
-        if params.adaptive:
-            last = self.clock(workspace).dt
-            dt = last if last > 0.0 else dt
         with self.device.context():
             fastest = float(((v * v).sum(axis=1)).max())
-        return fastest ** 0.5 * dt / params.support_radius
+        return fastest ** 0.5 * params.dt / params.support_radius
 
     def _set_table_schedule(self, steps: int) -> int:
         """Build the cell table every ``steps`` steps from the next step on (1 to rebuild_every; more is taken
@@ -1256,7 +1260,7 @@ class CupyBackend(Backend):
         n = state.count
         radius = grid.cell_size if radius is None else radius
         xp = self.xp
-        k = self._kernels()
+        k = self._kernels(workspace.params)
         with self.device.context():
             counts = xp.zeros(n, dtype=np.int32)
             rows = xp.full((n, max(capacity, 1)), -1, dtype=np.int32)

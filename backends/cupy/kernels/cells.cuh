@@ -1,5 +1,5 @@
 // The uniform grids of the neighbour search: the fluid's (fitted to the particles' box every step, cells of
-// R/2: neighbours.cu fit_grid) and the boundary's (the domain's box, sph.model.Grid, in cells of R/2 or R), over
+// R/2, along x SPH_X_SUBDIVISION times finer: neighbours.cu fit_grid) and the boundary's (the domain's box, sph.model.Grid, in cells of R/2 or R), over
 // which the boundary particles' static table lies. Cell (ix, iy, iz) has hash ix + nx (iy + ny iz), x fastest,
 // so consecutive cells of one row are consecutive hashes. With particles sorted by hash and the dense table
 // start[c] = first sorted slot of cell c (start[C] = N), the particles of cells x_lo..x_hi of a row are the
@@ -274,8 +274,8 @@ SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* 
 // ---- How far the particles have moved since the fluid's cell table was built (CupyBackend's rebuild_every).
 // The table may serve up to SPH_DRIFT_GROUPS steps after the one that built it: a particle j listed at x0_j
 // and now at x_j is within R of particle i only if |x_i - x0_j| < R + |x_j - x0_j|, so a walk over the cells
-// within R + D, D >= every particle's displacement since the build, finds every neighbour. forces_move notes
-// the largest displacement of each step after a build (group g for the g-th step), as float bits (>= 0, so
+// within R + D, D >= every particle's displacement since the build, finds every neighbour. The moving stage
+// (forces_move, or the clocked step's advance_particles) notes the largest displacement of each step after a build (group g for the g-th step), as float bits (>= 0, so
 // ordered as ints) with an atomicMax per warp, spread over SPH_DRIFT_SLOTS ints a cache line apart so that
 // the warps' atomics do not queue on one address; the walks of step g sum the maxima of groups 0 .. g - 1
 // (a sum of per-step maxima bounds the displacement over those steps). clear_table zeroes them with the table.

@@ -17,6 +17,8 @@
 // SPH_KEEP_TABLE     1: the fluid's cell table may serve the steps after the one that built it (cells.cuh
 //                    table_drift); 0: built every step, and the kernels carry no drift bookkeeping.
 // SPH_LAUNCH_BOUNDS  1: launch bounds on density_pressure and the force kernels (sph.cu; float32); 0: none.
+// SPH_X_SUBDIVISION  N: the fluid grid's cells along x are R / 2 / N (cells.cuh; CupyBackend x_subdivision);
+//                    1 (the default): cubic cells.
 // (The formulation's choices, SPH_EOS_TAIT, SPH_ARTIFICIAL_VISCOSITY, SPH_DENSITY_CONTINUITY,
 // SPH_DYNAMIC_BOUNDARY and SPH_ADAPTIVE_STEP, are described in sph.cu.)
 #ifndef SPH_FAST_MATH

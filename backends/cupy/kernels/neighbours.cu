@@ -3,9 +3,9 @@
 // entries, and made deterministic:
 //
 //  -2. bounding_box:    the box of the particles' positions, as ordered int keys (atomics)
-//  -1. fit_grid:        the fluid's grid over that box: cells of R / 2, larger when that many would not fit
-//                       the table; written to `grid_box` in device memory, which every later kernel of the
-//                       step reads
+//  -1. fit_grid:        the fluid's grid over that box: cells of R / 2 (along x SPH_X_SUBDIVISION times
+//                       finer), larger when that many would not fit the table; written to `grid_box` in
+//                       device memory, which every later kernel of the step reads
 //   0. clear_table:     table = 0 over the entries in use (nx ny nz + 1; fit_grid writes the number)
 //   1. hash_count:      table[hash(x_i) + 1] += 1 (atomic): table[c + 1] = particles in cell c
 //   2. exclusive scan:  in place (scan.cu), so table[c + 1] = first slot of cell c, table[0] = 0

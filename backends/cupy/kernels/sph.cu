@@ -78,7 +78,7 @@ struct StepParams {
     int boundary;               // 1: boundary particles exist (else their arrays are placeholders)
     int use_pairs;              // 1: this step's density pass listed the pairs of these rows and positions
     int drift_groups;           // the fluid's table was built that many steps ago (cells.cuh table_drift)
-    int note_group;             // forces_move: the drift group this step's displacement goes to, -1 none
+    int note_group;             // forces_move, advance_particles: this step's displacement's drift group, -1 none
     int terrain;                // forces_move: 1 to meet the terrain
     // The terrain's height map (ny, nx) and normal map: their size, origin and pixel spacing along the two
     // horizontal axes (axis_a, axis_b; axis_up vertical), -e and 1 - f.
