@@ -210,6 +210,19 @@ class Backend:
         grid, the pair list's overflow, the steps per cell-table schedule). JSON-able. Default: {}."""
         return {}
 
+    # --- instruments ------------------------------------------------------------------------------------
+
+    def point_sums(self, groups, state: ParticleState, params: Parameters, workspace):
+        """(2, T) float64: phi = sum_j V_j W(|x - x_j|) and phi_p = sum_j V_j P_j W(|x - x_j|), V_j = m / rho_j,
+        at every point x of ``groups`` (host (S, 3) arrays of m, T points in all) over the fluid particles of
+        ``state``: the probes' and gauges' sums (sph/probes.py). A backend may give them in its own array
+        namespace without waiting for the device. Default: sph.probes.group_sums (each group's particles
+        from its box, in id order)."""
+        from sph.kernels import get_kernel
+        from sph.probes import group_sums
+
+        return group_sums(groups, state, get_kernel(params.kernel), params.support_radius, params.particle_mass)
+
     # --- inspection (the bench, tests) --------------------------------------------------------------------
 
     def mean_neighbours(self, state: ParticleState, grid: Grid, workspace) -> float:

@@ -19,10 +19,15 @@ case's smoothing kernel W and the particle volumes V_j = m / rho_j:
   phi >= 1/2 (the mass-fraction criterion of DualSPHysics' height gauges), moved to where phi crosses 1/2 by
   linear interpolation to the sample above it. NaN where no sample reaches 1/2.
 
-The sums are written against the array API, like sph/physics.py, so they run on the state's own arrays (NumPy
-or CuPy) with no copy of the particles to the host. Each instrument first picks the particles in its box grown
-by R (one pass over N), then sums over those in order of particle id in float64, so that a reading does not
-depend on how a backend orders its rows: a resumed run writes the same digits as an uninterrupted one.
+The sums of :func:`group_sums` are written against the array API, like sph/physics.py, so they run on the
+state's own arrays (NumPy or CuPy) with no copy of the particles to the host. Each instrument first picks the
+particles in its box grown by R (one pass over N), then sums over those in order of particle id in float64, so
+that a reading does not depend on how a backend orders its rows. ``sph run`` asks the backend for the sums
+(``Backend.point_sums``, whose default is :func:`group_sums`): the GPU backend sums at every point at once on
+the device, walking its cell table (the particles in the table's order, the distances and W in the state's
+float type, accumulated in double), and the recorder does not wait for them (:meth:`ProbeRecorder.record`),
+since a run that reads its instruments every few steps would otherwise make the GPU wait at each reading. Either
+way a resumed run writes the same digits as an uninterrupted one (it resumes the rows' order too).
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ from .model import Parameters, ParticleState
 AXES = "xyz"
 SURFACE_FRACTION = 0.5  # phi on a flat free surface: half of the kernel's support lies in the fluid
 MAX_PAIRS = 1 << 20     # point-particle pairs held at once (their offsets: 24 MiB of float64)
+PENDING_READINGS = 256  # readings whose sums may wait on the device before they come to the host together
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -147,6 +153,16 @@ def kernel_sums(points: np.ndarray, box_lo, box_hi, state: ParticleState, kernel
     return np.concatenate(phi), np.concatenate(phi_p)
 
 
+def group_sums(groups, state: ParticleState, kernel, support_radius: float, mass: float,
+               max_pairs: int = MAX_PAIRS) -> np.ndarray:
+    """(2, T) float64 on the host: phi (row 0) and phi_p (row 1) of :func:`kernel_sums` at every point of
+    ``groups`` ((S, 3) arrays, T points in all), each group's particles picked from its own box and summed in
+    id order."""
+    found = [kernel_sums(points, points.min(axis=0), points.max(axis=0), state, kernel, support_radius, mass,
+                         max_pairs) for points in groups]
+    return np.stack([np.concatenate([phi for phi, _ in found]), np.concatenate([p for _, p in found])])
+
+
 @dataclass(frozen=True)
 class Column:
     name: str
@@ -181,37 +197,55 @@ class ProbeSet:
                 self.gauges.append((gauge, axis, samples))
         self.columns = ([Column(p.name, "Pa") for p in self.probes]
                         + [Column(g.name, "m") for g, _, _ in self.gauges])
+        self._groups = tuple([np.asarray([p.position], dtype=np.float64) for p in self.probes]
+                             + [samples for _, _, samples in self.gauges])
 
     def __len__(self) -> int:
         return len(self.columns)
 
-    def _sums(self, points: np.ndarray, state: ParticleState, max_pairs: int):
-        return kernel_sums(points, points.min(axis=0), points.max(axis=0), state, self.kernel,
-                           self.support_radius, self.mass, max_pairs)
+    @property
+    def groups(self) -> tuple[np.ndarray, ...]:
+        """The points the instruments sum at, one (S, 3) array per column in column order: a probe's point,
+        a gauge's samples (bottom first)."""
+        return self._groups
 
-    def pressure(self, probe: PressureProbe, state: ParticleState, max_pairs: int = MAX_PAIRS) -> float:
-        """P at the probe, Pa; NaN without fluid within the support radius."""
-        phi, phi_p = self._sums(np.asarray([probe.position], dtype=np.float64), state, max_pairs)
-        return float(phi_p[0] / phi[0]) if phi[0] > 0 else math.nan
+    def sums(self, state: ParticleState, max_pairs: int = MAX_PAIRS) -> np.ndarray:
+        """(2, T) float64 on the host: phi and phi_p at every point of :attr:`groups` (:func:`group_sums`)."""
+        return group_sums(self.groups, state, self.kernel, self.support_radius, self.mass, max_pairs)
 
-    def height(self, samples: np.ndarray, axis: int, state: ParticleState, max_pairs: int = MAX_PAIRS) -> float:
-        """The free surface on the gauge's line (``samples`` (S, 3), bottom first): its coordinate on the
-        vertical ``axis``, m; NaN where no sample has a fluid fraction of 1/2."""
-        phi, _ = self._sums(samples, state, max_pairs)
-        wet = np.nonzero(phi >= SURFACE_FRACTION)[0]
-        if wet.size == 0:
-            return math.nan
-        k = int(wet[-1])
-        if k + 1 == len(samples):
-            return float(samples[k, axis])
-        # phi[k] >= 1/2 > phi[k + 1]: where the straight line between them crosses 1/2.
-        fraction = (phi[k] - SURFACE_FRACTION) / (phi[k] - phi[k + 1])
-        return float(samples[k, axis] + fraction * (samples[k + 1, axis] - samples[k, axis]))
+    def values(self, sums) -> list[float]:
+        """One reading of every probe (Pa) and gauge (m), in column order, from the kernel sums at
+        :attr:`groups` ((2, T) on the host, as :meth:`sums` or ``Backend.point_sums`` give them)."""
+        phi_all, phi_p_all = np.asarray(sums[0], dtype=np.float64), np.asarray(sums[1], dtype=np.float64)
+        values, first = [], 0
+        for k, points in enumerate(self.groups):
+            phi, phi_p = phi_all[first:first + len(points)], phi_p_all[first:first + len(points)]
+            first += len(points)
+            if k < len(self.probes):
+                # P at the probe, Pa; NaN without fluid within the support radius.
+                values.append(float(phi_p[0] / phi[0]) if phi[0] > 0 else math.nan)
+            else:
+                _, axis, _ = self.gauges[k - len(self.probes)]
+                values.append(surface_height(phi, points, axis))
+        return values
 
     def read(self, state: ParticleState, max_pairs: int = MAX_PAIRS) -> list[float]:
         """One reading of every probe (Pa) and gauge (m), in column order."""
-        return ([self.pressure(p, state, max_pairs) for p in self.probes]
-                + [self.height(samples, axis, state, max_pairs) for _, axis, samples in self.gauges])
+        return self.values(self.sums(state, max_pairs))
+
+
+def surface_height(phi: np.ndarray, samples: np.ndarray, axis: int) -> float:
+    """The free surface on a gauge's line from the fluid fraction ``phi`` (S,) at its ``samples`` (S, 3),
+    bottom first: its coordinate on the vertical ``axis``, m; NaN where no sample has a fluid fraction of 1/2."""
+    wet = np.nonzero(phi >= SURFACE_FRACTION)[0]
+    if wet.size == 0:
+        return math.nan
+    k = int(wet[-1])
+    if k + 1 == len(samples):
+        return float(samples[k, axis])
+    # phi[k] >= 1/2 > phi[k + 1]: where the straight line between them crosses 1/2.
+    fraction = (phi[k] - SURFACE_FRACTION) / (phi[k] - phi[k + 1])
+    return float(samples[k, axis] + fraction * (samples[k + 1, axis] - samples[k, axis]))
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -249,6 +283,7 @@ class ProbeRecorder:
         self.every = case.probes.every  # None: at every regular frame
         self.path = Path(directory) / PROBES_NAME
         self._rows: list[str] = []
+        self._pending: list[tuple[float, int, object]] = []  # (time, step, sums not yet on the host)
         self._last_step: int | None = None  # the step of the last row (a step is read once)
 
     @property
@@ -293,15 +328,44 @@ class ProbeRecorder:
         if self.due(state.step, frame):
             self.record(state)
 
-    def record(self, state: ParticleState) -> None:
-        """Read every instrument from ``state`` (any array namespace) into a waiting row."""
+    def record(self, state: ParticleState, point_sums=None) -> None:
+        """Read every instrument from ``state`` (any array namespace) into a waiting row. With ``point_sums``
+        (a callable of :attr:`ProbeSet.groups` giving their (2, T) sums, as ``Backend.point_sums`` does on
+        the device) the sums are not waited for: the rows are made from them at the next :meth:`flush`, or
+        once PENDING_READINGS of them wait, with one transfer to the host. Without it they are summed here
+        (:meth:`ProbeSet.sums`)."""
         self._last_step = int(state.step)
-        values = self.set.read(state)
-        self._rows.append(",".join([repr(float(state.time)), str(int(state.step))] + [_cell(v) for v in values])
-                          + "\n")
+        if point_sums is None:
+            self._settle()
+            self._rows.append(self._row(float(state.time), int(state.step), self.set.sums(state)))
+            return
+        self._pending.append((float(state.time), int(state.step), point_sums(self.set.groups)))
+        if len(self._pending) >= PENDING_READINGS:
+            self._settle()
+
+    def _row(self, time: float, step: int, sums) -> str:
+        values = self.set.values(sums)
+        return ",".join([repr(time), str(step)] + [_cell(v) for v in values]) + "\n"
+
+    def _settle(self) -> None:
+        """The waiting readings' sums brought to the host together and made into rows, in reading order."""
+        if not self._pending:
+            return
+        arrays = [sums for _, _, sums in self._pending]
+        xp = array_api_compat.array_namespace(*arrays)
+        host = _to_host(xp.stack(arrays))
+        for (time, step, _), sums in zip(self._pending, host):
+            self._rows.append(self._row(time, step, sums))
+        self._pending = []
+
+    def drop_pending(self) -> None:
+        """Forget the readings whose sums still wait on the device (after a device fault they may not come
+        back; they all follow the last frame, whose checkpoint a resume cuts the rows at)."""
+        self._pending = []
 
     def flush(self, later) -> None:
         """Hand the waiting rows to ``later(what, work)``, the run's background writer."""
+        self._settle()
         if not self._rows:
             return
         text, path = "".join(self._rows), self.path

@@ -281,7 +281,8 @@ class DeviceStepping:
     A decomposed run has its own (``sph.parallel.launch.DecomposedStepping``) with the same methods: ``state``
     (its ``step``, ``time`` and ``count``), ``params``, ``advance`` (steps, finished on the device), ``stop_at``
     and ``steps_to`` (the adaptive step's frame times), ``refresh_fields``, ``start_interval``,
-    ``resumable_now``, ``submit_frame`` and ``host_state`` (host copies), ``probe_state``, ``check_health``,
+    ``resumable_now``, ``submit_frame`` and ``host_state`` (host copies), ``probe_state`` and ``probe_sums``
+    (what the instruments read), ``check_health``,
     ``diagnostics``, ``summary_fields``, ``checkpoint_fields``, ``report`` and ``finish``.
     """
 
@@ -335,8 +336,13 @@ class DeviceStepping:
         return self.solver.host_state()
 
     def probe_state(self) -> ParticleState:
-        """The state the probes read: the device's own arrays (the probes sum in id order)."""
+        """The state the probes read: the device's own arrays."""
         return self.solver.state
+
+    def probe_sums(self, groups):
+        """The instruments' kernel sums at ``groups`` on the backend (Backend.point_sums), not waited for."""
+        s = self.solver
+        return s.backend.point_sums(groups, s.state, s.params, s.workspace)
 
     def check_health(self, kept: str, since_step: int | None) -> None:
         with np.errstate(over="ignore", invalid="ignore"):  # a blown-up state overflows in its squares
@@ -444,7 +450,7 @@ def _run_loop(case, stepping, out_dir, plan, digest, case_dir, terrain, progress
 
     def record_probes(frame: bool = False) -> None:
         if probes.due(stepping.state.step, frame):
-            probes.record(stepping.probe_state())
+            probes.record(stepping.probe_state(), stepping.probe_sums)
 
     def write_regular_frame() -> None:
         record_probes(frame=True)
@@ -535,6 +541,7 @@ def _run_loop(case, stepping, out_dir, plan, digest, case_dir, terrain, progress
         summary["error"] = f"{type(error).__name__}: {error}"
         ending_error = True
         if not isinstance(error, SphError):
+            probes.drop_pending()  # their sums wait on a device that may have failed; all are past last_good
             _keep_last_good(record, checkpoint)  # a device fault must not lose the last good state
         raise
     finally:

@@ -807,6 +807,84 @@ def test_one_backend_steps_cases_of_two_x_subdivisions(make_backend, cases_dir):
         assert_bit_for_bit(together, alone)
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_point_sums_on_the_device_equal_the_reference(make_backend, cases_dir, dtype):
+    """Backend.point_sums, the instruments' kernel sums (sph/probes.py): on the GPU backend one kernel walks the
+    fluid's cell table from every point (the particles in the table's order), and gives the reference's sums
+    (each group's particles in id order, on a host copy) to rounding, on tables built this step and kept from
+    the step before (the drift margin), at points in the water, on its surface, at a wall and in the air.
+    Where the table does not list the rows as they are (positions written since), or no drift is noted
+    (rebuild_every 1), the backend takes the reference's path itself: no kernel launched, the same digits."""
+    from backends.protocol import Backend
+    from sph.model import Parameters
+
+    case = small_case(cases_dir, "dam_break_wcsph.toml")
+    params = Parameters.from_case(case)
+    line = np.zeros((80, 3))
+    line[:, 0], line[:, 1], line[:, 2] = 0.03, 0.014, np.linspace(0.0, 0.15, 80)  # a gauge through the surface
+    points = np.array([[0.02, 0.014, 0.03], [0.0005, 0.01, 0.05], [0.3, 0.014, 0.12], [0.056, 0.02, 0.1]])
+    groups = (line, points[:2], points[2:])
+    for options in ({}, {"rebuild_every": 1}):
+        backend = make_backend(dtype, **options)
+        launched = []
+        backend.observe_launches(launched.append)
+        solver = Solver(case, backend, state=stirred(case, seed=45))
+        solver.refresh_fields()
+        ages = []
+        for step in range(3):
+            solver.advance(1)
+            ages.append(solver.workspace.table_age)
+            launched.clear()
+            sums = backend.to_numpy(backend.point_sums(groups, solver.state, params, solver.workspace))
+            expected = Backend.point_sums(backend, groups, backend.download(solver.state), params, None)
+            assert sums.shape == (2, 84) and expected.shape == (2, 84)
+            on_device = "point_sums" in launched
+            assert on_device == (not options), (options, launched)
+            if on_device:
+                tolerance = 2e-6 if dtype == "float32" else 1e-12
+                np.testing.assert_allclose(sums, expected, rtol=tolerance, atol=tolerance * np.abs(expected).max())
+            else:
+                np.testing.assert_array_equal(sums, expected)
+        assert expected[0, :80].max() > 0.9 and expected[0, 79] == 0  # the line runs from the water into the air
+        assert expected[0, 83 - 1] == 0 and expected[0, 81] > 0  # the air point and the wall point
+        if not options:
+            assert {1, 2} <= set(ages), ages  # tables built the step before and kept from two steps before
+    # Positions written outside the stages: the table no longer lists the rows as they are.
+    backend = make_backend(dtype)
+    backend.observe_launches(launched.append)
+    solver = Solver(case, backend, state=stirred(case, seed=45))
+    solver.refresh_fields()
+    solver.advance(1)
+    backend.state_written(solver.state)
+    launched.clear()
+    sums = backend.to_numpy(backend.point_sums(groups, solver.state, params, solver.workspace))
+    assert "point_sums" not in launched
+    np.testing.assert_array_equal(sums, Backend.point_sums(backend, groups, backend.download(solver.state), params,
+                                                           None))
+
+
+def test_point_sums_never_flag_a_search_overrun(make_backend):
+    """rebuild_every 4 with particles moving 0.3 R a step: the steps' walks sum at most three steps' drift
+    (0.9 R), a reading after the fourth kept step sums four (1.2 R) and walks that far without the cap, so
+    it neither flags the overrun that the run's health check stops at nor misses a neighbour."""
+    from backends.protocol import Backend
+
+    grid, params, host = fast_cloud(speed=9.0)
+    backend = make_backend("float64", rebuild_every=4)
+    state = backend.upload(host)
+    workspace = backend.allocate(state.count, grid, params)
+    groups = (np.array([[0.15, 0.15, 0.15], [0.05, 0.2, 0.1]]), np.array([[0.25, 0.05, 0.28]]))
+    for age in range(4):
+        backend.build_grid(state, grid, workspace)
+        backend.density_pressure(state, params, workspace)
+        backend.forces_and_move(state, params, workspace, None)
+        sums = backend.to_numpy(backend.point_sums(groups, state, params, workspace))
+        expected = Backend.point_sums(backend, groups, backend.download(state), params, None)
+        np.testing.assert_allclose(sums, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+    assert workspace.table_age == 4
+    assert not backend.search_overrun(workspace)
+
+
 def test_kept_tables_of_two_solvers_on_one_backend(make_backend, cases_dir):
     """Two solvers sharing one backend, advanced in turn by uneven pieces: each graph depends on the schedule of
     its own workspace only, so sharing captures no more graphs than two backends do, and each solver's states

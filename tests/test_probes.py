@@ -243,6 +243,87 @@ def test_a_case_without_probes_leaves_no_probes_csv(tmp_path):
         RunFolder(folder).probes()
 
 
+def test_recorder_waits_for_sums_it_is_given_until_a_flush(tmp_path, monkeypatch):
+    """With a backend's point sums (a callable of the instruments' points) a reading's row is made at the next
+    flush, or once PENDING_READINGS readings wait, from the sums brought to the host together: the same rows,
+    in reading order, as readings summed at once; a reading summed at once after them keeps the order."""
+    import sph.probes as probes_module
+    from sph.probes import group_sums
+
+    case = load_case(tiny_case(tmp_path, None))
+    host = seed_particles(case)
+    states = []
+    for k in range(5):
+        moved = host.replace(position=host.position + 0.001 * k, pressure=host.pressure + 10.0 * k)
+        moved.step, moved.time = k, 0.0005 * k
+        states.append(moved)
+    at_once, later = ProbeRecorder(case, tmp_path / "a"), ProbeRecorder(case, tmp_path / "b")
+    calls = []
+
+    def point_sums(groups):
+        calls.append(len(groups))
+        return group_sums(groups, states[len(calls) - 1], at_once.set.kernel, at_once.set.support_radius,
+                          at_once.set.mass)
+
+    monkeypatch.setattr(probes_module, "PENDING_READINGS", 3)
+    for state in states[:4]:
+        at_once.record(state)
+        later.record(state, point_sums)
+    assert len(later._rows) == 3 and len(later._pending) == 1  # three settled together, one waits
+    at_once.record(states[4])
+    later.record(states[4])  # summed at once: the waiting one is settled first
+    written = {}
+    for recorder, name in ((at_once, "a"), (later, "b")):
+        recorder.flush(lambda what, work, name=name: written.setdefault(name, work))
+    assert at_once._rows == later._rows == [] and calls == [3, 3, 3, 3]
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    written["a"](), written["b"]()
+    rows = (tmp_path / "b" / "probes.csv").read_text()
+    assert rows == (tmp_path / "a" / "probes.csv").read_text() and len(rows.splitlines()) == 5
+    assert [line.split(",")[1] for line in rows.splitlines()] == ["0", "1", "2", "3", "4"]
+
+
+def test_a_device_fault_keeps_the_last_good_checkpoint_while_readings_wait(tmp_path, monkeypatch):
+    """A device that faults for good at step 22 (readings every 3 steps wait on it, a frame every 5 steps):
+    the run raises the fault itself, and the last good frame's checkpoint (step 20) is written although the
+    waiting readings can no longer be brought to the host; its rows end before it."""
+    import sph.probes as probes_module
+    from sph.io.checkpoint import checkpoint_path, read_checkpoint
+
+    class DeviceFault(RuntimeError):
+        pass
+
+    class Faulty:
+        def __init__(self, backend):
+            self._backend, self.taken, self.broken = backend, 0, False
+
+        def __getattr__(self, name):
+            return getattr(self._backend, name)
+
+        def repeat(self, stages, steps):
+            for _ in range(steps):
+                if self.taken == 22:
+                    self.broken = True
+                    raise DeviceFault("illegal memory access")
+                stages()
+                self.taken += 1
+
+    monkeypatch.setattr(Pacer, "SECONDS", 0.0)
+    backend = Faulty(emulated_gpu_backend("float32"))
+    to_host = probes_module._to_host
+
+    def failing_to_host(array):
+        if backend.broken:
+            raise DeviceFault("every later call fails")
+        return to_host(array)
+
+    monkeypatch.setattr(probes_module, "_to_host", failing_to_host)
+    with pytest.raises(DeviceFault, match="illegal memory access"):
+        run_case(load_case(tiny_case(tmp_path, 3)), backend, tmp_path / "run", progress=False)
+    assert read_checkpoint(checkpoint_path(tmp_path / "run")).step == 20
+    assert read_probes(tmp_path / "run" / "probes.csv").step.max() <= 20
+
+
 def test_recorder_rewrites_a_stale_header_on_a_fresh_run(tmp_path):
     case = load_case(tiny_case(tmp_path, None))
     (tmp_path / "probes.csv").write_text("time [s],step,old [Pa]\n0.0,0,1.0\n")

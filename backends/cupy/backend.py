@@ -354,6 +354,7 @@ class CupyBackend(Backend):
         self._graph_cache: dict[tuple, list[_GraphEntry]] = {}
         self._recording: _CaptureRecord | None = None
         self._terrains: dict[int, tuple[Any, dict]] = {}
+        self._points: dict[int, tuple[Any, Any]] = {}  # id(groups) -> (groups, their points on the device)
         self._kernel_key = (0, "linear", None, "laminar", "summation", False, False, False, 1)  # the last allocate's _variant
         # (workspace, position buffer) of the last density pass, until a stage moves the rows or positions:
         # then forces may read that pass's pair list.
@@ -1267,6 +1268,29 @@ class CupyBackend(Backend):
             k("neighbour_list", n, state.position, workspace.cell_start, n, workspace.grid_box, radius * radius,
               capacity, counts, rows, workspace.drift, self._drift_groups(workspace), grid.cell_size)
             return self.to_numpy(counts), self.to_numpy(rows)
+
+    def point_sums(self, groups, state: ParticleState, params: Parameters, workspace: Workspace):
+        """Backend.point_sums on the device, with nothing waited for: one launch of sph.cu point_sums over all
+        the points, each walking the fluid's cell table within R (and the drift since its build), the
+        particles in the table's order. Where the table does not list this state's rows as they are now (not
+        built since the positions were written, or built with no drift noted: rebuild_every 1), the
+        default's sums instead. The points are uploaded once per ``groups`` tuple."""
+        w = workspace
+        table_current = (self.rebuild_every > 1 and w.table_state == id(state) and w.table_age is not None
+                         and w.table_age <= DRIFT_GROUPS)
+        if not table_current or state.count == 0:  # on the device too, as the kernel's sums are
+            return self.xp.asarray(super().point_sums(groups, state, params, workspace))
+        cached = self._points.get(id(groups))
+        with self.device.context():
+            if cached is None or cached[0] is not groups:
+                host = np.ascontiguousarray(np.concatenate([np.asarray(g, dtype=np.float64) for g in groups]))
+                cached = self._points[id(groups)] = (groups, self.xp.asarray(host))
+            points = cached[1]
+            count = int(points.shape[0])
+            sums = self.xp.empty(2 * count, dtype=np.float64)
+            self._kernels(w.params)("point_sums", count, state.position, state.density, state.pressure, w.cell_start,
+                                  w.grid_box, w.drift, points, count, sums, self._step_params(state, params, w))
+        return sums.reshape(2, count)
 
     def table_grid(self, workspace: Workspace) -> Grid:
         """The grid of the fluid's cell table as the last ``build_grid`` fitted it over the particles (its

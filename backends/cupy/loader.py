@@ -50,6 +50,7 @@ SIGNATURES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "forces": ("sph.cu", ("T", "K"), (*FORCE_ARRAYS, "T*", "T*", "i*", "P")),
     "forces_move": ("sph.cu", ("T", "K"), (*FORCE_ARRAYS, "T*", "T*", "T*", "T*", "T*", "T*", "P")),
     "carry_moved": ("sph.cu", ("T",), ("T*", "i*", "i", "i", "T*")),
+    "point_sums": ("sph.cu", ("T", "K"), ("T*", "T*", "T*", "i*", "T*", "i*", "d*", "i", "d*", "P")),
     "copy_values": ("sph.cu", ("T",), ("T*", "i", "T*")),
     "boundary_pressure": ("sph.cu", ("T",), ("T*", "T*", "P")),
     "choose_step": ("sph.cu", ("T",), ("i*", "d*", "P")),

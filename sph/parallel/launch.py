@@ -169,7 +169,9 @@ class DecomposedStepping:
         return host
 
     def probe_state(self) -> ParticleState:
-        return self.host_state()   # the probes sum in id order: the gathered state reads as the plain run's
+        return self.host_state()   # the probes sum in id order on the host: it reads as a plain CPU run's
+
+    probe_sums = None  # the probes sum on the host, from probe_state (sph/probes.py ProbeRecorder.record)
 
     def check_health(self, kept: str, since_step: int | None) -> None:
         totals = self._totals()

@@ -722,6 +722,36 @@ __global__ void copy_values(const T* SPH_RESTRICT from, int count, T* SPH_RESTRI
 
 // ---- The clocked step.
 
+// The instruments' kernel sums (sph/probes.py; Backend.point_sums): at each of `count` points x (double,
+// (count, 3), m), phi = sum_j V_j W(|x - x_j|) and phi_p = sum_j V_j P_j W(|x - x_j|), V_j = m / rho_j, over
+// the fluid particles within R, walking the fluid's cell table as the other walks do (with the drift since
+// its build), in the table's order, summed in double: out[k] = phi, out[count + k] = phi_p. One thread a point.
+template <typename T, int K>
+__global__ void point_sums(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT density, const T* SPH_RESTRICT pressure,
+                           const int* SPH_RESTRICT start, const T* SPH_RESTRICT grid_box, int* SPH_RESTRICT drift,
+                           const double* SPH_RESTRICT points, int count, double* SPH_RESTRICT out,
+                           StepParams<T> step) {
+    const long long k = SPH_THREAD_INDEX;
+    if (k >= count) return;
+    const T support_radius = step.support_radius;
+    // Every group since the build (the steps' own walks sum one fewer, the next step building anew), with no
+    // cap, so a reading never sets the overrun flag that the steps' walks set (a wider walk is still exact).
+    const T margin = table_drift<0, T>(drift, step.drift_groups, T(SPH_FLOAT_MAX));
+    const GridSpec<T> grid = load_grid(grid_box);
+    const double mass = double(step.mass);
+    double phi = 0.0, phi_p = 0.0;
+    auto add = [&](int j, T, T, T, T r2) {
+        const double weight = double(kernel_w<K>(sph_distance(r2), support_radius)) * mass / double(density[j]);
+        phi += weight;
+        phi_p += weight * double(pressure[j]);
+    };
+    for_each_neighbour_pruned<Visit::each, SPH_X_SUBDIVISION>(pos, start, grid, T(points[3 * k]),
+                                                              T(points[3 * k + 1]), T(points[3 * k + 2]),
+                                                              step.radius2, margin, add);
+    out[k] = phi;
+    out[count + k] = phi_p;
+}
+
 // P_b = EOS(rho_b) of every dynamic boundary particle (density_pressure's EOS; SPH_DYNAMIC_BOUNDARY).
 template <typename T>
 __global__ void boundary_pressure(const T* SPH_RESTRICT bdensity, T* SPH_RESTRICT bpressure, StepParams<T> step) {
