@@ -45,10 +45,16 @@ SPH_INLINE int cell_coordinate(T x, T origin, T cell_size, int cells) {
 #define SPH_X_SUBDIVISION 1
 #endif
 
-// Cell hash on a grid of X cells along x per cell_size (1: cubic cells).
+// The cells' size along x (m) on a grid of X cells along x per cell_size (1: cubic cells).
+template <int X, typename T>
+SPH_INLINE T x_cell_size(const GridSpec<T>& g) {
+    return X == 1 ? g.cell_size : g.cell_size / T(X);
+}
+
+// Cell hash on a grid of X cells along x per cell_size.
 template <int X = 1, typename T>
 SPH_INLINE int cell_hash(T x, T y, T z, const GridSpec<T>& g) {
-    const int ix = cell_coordinate(x, g.origin_x, X == 1 ? g.cell_size : g.cell_size / T(X), g.nx);
+    const int ix = cell_coordinate(x, g.origin_x, x_cell_size<X>(g), g.nx);
     const int iy = cell_coordinate(y, g.origin_y, g.cell_size, g.ny);
     const int iz = cell_coordinate(z, g.origin_z, g.cell_size, g.nz);
     return ix + g.nx * (iy + g.ny * iz);
@@ -242,7 +248,7 @@ SPH_INLINE T cell_gap(T f, int k, int cells) {
 template <Visit V, int X = 1, typename T, typename Body>
 SPH_INLINE void for_each_neighbour_pruned(const T* SPH_RESTRICT pos, const int* SPH_RESTRICT start,
                                           const GridSpec<T>& g, T xi, T yi, T zi, T radius2, T margin, Body body) {
-    const T fx = (xi - g.origin_x) / (X == 1 ? g.cell_size : g.cell_size / T(X));
+    const T fx = (xi - g.origin_x) / x_cell_size<X>(g);
     const T fy = (yi - g.origin_y) / g.cell_size;
     const T fz = (zi - g.origin_z) / g.cell_size;
     const int longest = g.nx > g.ny ? (g.nx > g.nz ? g.nx : g.nz) : (g.ny > g.nz ? g.ny : g.nz);

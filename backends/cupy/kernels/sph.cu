@@ -855,7 +855,7 @@ __global__ void boundary_update(const T* SPH_RESTRICT pos, const T* SPH_RESTRICT
     T outside2 = T(0);
 #pragma unroll
     for (int a = 0; a < 3; ++a) {
-        const T cell = a == 0 && SPH_X_SUBDIVISION > 1 ? grid.cell_size / T(SPH_X_SUBDIVISION) : grid.cell_size;
+        const T cell = a == 0 ? x_cell_size<SPH_X_SUBDIVISION>(grid) : grid.cell_size;
         const T upper = box_lower[a] + cell * T(box_cells[a]);
         const T gap = query[a] < box_lower[a] ? box_lower[a] - query[a] : (query[a] > upper ? query[a] - upper : T(0));
         outside2 += gap * gap;
